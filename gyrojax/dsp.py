@@ -1,0 +1,169 @@
+r"""Digital signal processing blocks: NCO, mixers, Butterworth SOS filters, PI controllers.
+
+Each block is a small pure step function `step(state, input, params) -> (state, output)`
+that a `lax.scan` composes. Filter coefficients are designed by scipy
+(`scipy.signal.butter(..., output="sos")`) and run by JAX at the controller rate in
+transposed direct form II, exactly as `scipy.signal.sosfilt` runs them, from zero state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+import scipy.signal
+from jaxtyping import Array, Float
+
+from . import _x64  # noqa: F401
+
+TWO_PI = 2.0 * np.pi
+
+
+# --- numerically controlled oscillator ------------------------------------------------
+
+
+def nco_step(phase_cycles, freq_hz, sample_period_s):
+    r"""DDS phase accumulator, in cycles wrapped to [0, 1): $\theta_{k+1}=\theta_k+2\pi f_kT_s$.
+
+    Keeping the phase in wrapped cycles keeps float64 resolution at 1e-16 cycles for any
+    run length (an unwrapped radian phase after 30 s at 3.4 kHz would have lost 5 digits).
+    """
+    nxt = phase_cycles + freq_hz * sample_period_s
+    return nxt - jnp.floor(nxt)
+
+
+def references(phase_cycles, demod_phase_rad):
+    r"""Demodulation references $\sin(\theta+\varphi_0)$, $\cos(\theta+\varphi_0)$ (Sec. 3 step 2)."""
+    arg = TWO_PI * phase_cycles + demod_phase_rad
+    return jnp.sin(arg), jnp.cos(arg)
+
+
+# --- Butterworth filters in second-order sections ------------------------------------
+
+
+@dataclass(frozen=True)
+class LowPass:
+    """Butterworth low-pass design (static): `order`, `cutoff_hz` at `sample_rate_hz`."""
+
+    order: int
+    cutoff_hz: float
+    sample_rate_hz: float
+
+    def __post_init__(self):
+        if self.order < 1:
+            raise ValueError(f"LPF order must be >= 1, got {self.order}")
+        if not (0.0 < self.cutoff_hz < 0.5 * self.sample_rate_hz):
+            raise ValueError(
+                f"LPF cutoff_hz must be in (0, Nyquist={0.5 * self.sample_rate_hz:g}) Hz, "
+                f"got {self.cutoff_hz:g}"
+            )
+
+    def sos(self) -> np.ndarray:
+        """scipy's second-order sections, shape (n_sections, 6)."""
+        return scipy.signal.butter(
+            self.order, self.cutoff_hz, fs=self.sample_rate_hz, output="sos"
+        ).astype(np.float64)
+
+
+def sos_init(sos, batch_shape=()) -> Float[Array, "..."]:
+    """Zero state of a cascade of transposed-direct-form-II sections, shape (*batch, n, 2)."""
+    return jnp.zeros((*batch_shape, np.shape(sos)[0], 2))
+
+
+def sos_step(state, x, sos):
+    """One sample through the cascade, exactly `scipy.signal.sosfilt`'s recurrence.
+
+    **Arguments:**
+
+    - `state`: shape (..., n_sections, 2) delay registers.
+    - `x`: input sample, shape (...).
+    - `sos`: (n_sections, 6) coefficients `[b0, b1, b2, 1, a1, a2]`.
+
+    **Returns:** `(new_state, y)`.
+    """
+    sos = jnp.asarray(sos)
+    new = []
+    for i in range(sos.shape[0]):
+        b0, b1, b2, _, a1, a2 = (sos[i, j] for j in range(6))
+        z1 = state[..., i, 0]
+        z2 = state[..., i, 1]
+        y = b0 * x + z1
+        new.append(jnp.stack([b1 * x - a1 * y + z2, b2 * x - a2 * y], axis=-1))
+        x = y
+    return jnp.stack(new, axis=-2), x
+
+
+def sos_state_space(sos) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    r"""State-space $(A, B, C, D)$ of the DF2T cascade, state = the stacked delay registers.
+
+    $q_{k+1} = A q_k + B v_k$, $y_k = C q_k + D v_k$, with the same state as `sos_step`.
+    """
+    sos = np.asarray(sos, dtype=np.float64)
+    n = 2 * sos.shape[0]
+    A = np.zeros((n, n))
+    B = np.zeros(n)
+    # Section i sees input  u_i = c_i . q + d_i v  and emits y_i = z1_i + b0_i u_i.
+    c_in = np.zeros(n)
+    d_in = 1.0
+    for i, (b0, b1, b2, _, a1, a2) in enumerate(sos):
+        e = np.zeros(n)
+        e[2 * i] = 1.0
+        c_out = b0 * c_in + e
+        d_out = b0 * d_in
+        # z1' = b1 u - a1 y + z2 ; z2' = b2 u - a2 y
+        A[2 * i] = b1 * c_in - a1 * c_out
+        A[2 * i, 2 * i + 1] += 1.0
+        B[2 * i] = b1 * d_in - a1 * d_out
+        A[2 * i + 1] = b2 * c_in - a2 * c_out
+        B[2 * i + 1] = b2 * d_in - a2 * d_out
+        c_in, d_in = c_out, d_out
+    return A, B, c_in, d_in
+
+
+class BlockFilter(NamedTuple):
+    r"""A filter evaluated only at the last sample of each block of `L` inputs.
+
+    With $q_n$ the state at the start of block $n$ and $v_{n,j}$ its inputs:
+    $y_n = c_n\cdot q_n + \sum_j k_j v_{n,j}$ and $q_{n+1} = A^L q_n + \sum_j M_j v_{n,j}$.
+    """
+
+    A_L: np.ndarray  # (n, n)
+    c_last: np.ndarray  # (n,)
+    k: np.ndarray  # (L,)
+    M: np.ndarray  # (L, n)
+
+
+def block_filter(sos, block_length: int) -> BlockFilter:
+    """Precompute `BlockFilter` for a DF2T cascade and a decimation `block_length`."""
+    A, B, C, D = sos_state_space(sos)
+    n = A.shape[0]
+    L = int(block_length)
+    # powers[j] = A^j for j = 0..L
+    powers = np.empty((L + 1, n, n))
+    powers[0] = np.eye(n)
+    for j in range(1, L + 1):
+        powers[j] = A @ powers[j - 1]
+    # State at the last sample (index L-1) of the block: A^{L-1} q + sum_{j<L-1} A^{L-2-j} B v_j.
+    k = np.empty(L)
+    for j in range(L - 1):
+        k[j] = C @ powers[L - 2 - j] @ B
+    k[L - 1] = D
+    M = np.stack([powers[L - 1 - j] @ B for j in range(L)])
+    return BlockFilter(A_L=powers[L], c_last=C @ powers[L - 1], k=k, M=M)
+
+
+# --- PI controller ---------------------------------------------------------------
+
+
+class PIState(NamedTuple):
+    integral: Array
+
+
+def pi_step(state: PIState, error, kp, ki, sample_period_s, lo=-jnp.inf, hi=jnp.inf):
+    """Parallel PI with clamping anti-windup: output = kp·e + ∫ki·e dt, limited to [lo, hi]."""
+    integral = state.integral + ki * error * sample_period_s
+    integral = jnp.clip(integral, lo, hi)
+    out = jnp.clip(kp * error + integral, lo, hi)
+    return PIState(integral), out

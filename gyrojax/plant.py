@@ -1,0 +1,142 @@
+r"""Exact discretisation of the resonator with a fractional transport delay.
+
+The DAC holds code $u_k$ from $kT_s+\tau$ to $(k+1)T_s+\tau$ (DESIGN Sec. 3). With
+$\tau = (d+\alpha)T_s$, $d\in\mathbb N$, $0\le\alpha<1$, the modified z-transform gives
+
+$s_{k+1} = A_d s_k + \Gamma_1(\alpha) u_{k-d-1} + \Gamma_0(\alpha) u_{k-d}$,
+
+$A_d = e^{AT_s}$, $\Gamma_0 = \int_0^{(1-\alpha)T_s} e^{A\sigma}d\sigma\,B$,
+$\Gamma_1 = e^{A(1-\alpha)T_s}\int_0^{\alpha T_s} e^{A\sigma}d\sigma\,B$,
+
+all from Van Loan's augmented exponential, so the update is exact for the held input
+and smooth in $\alpha$ (the fit differentiates with respect to $\tau$). At $\alpha\to1$ it
+joins the $d+1$, $\alpha=0$ form continuously.
+
+A rotation rate $\Omega$ enters the state matrix, $A(\Omega) = A_0 + \Omega A_\Omega$;
+`discretize_rate_expansion` returns the first-order expansion
+$A_d(\Omega) \approx A_d(0) + \Omega\,\partial A_d/\partial\Omega$ from the Fréchet
+derivative of the exponential (error $O((\Omega T_s)^2)$), never a held Coriolis input.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+from jaxtyping import Array, Float
+
+from . import _x64  # noqa: F401
+from .params import DriveMode, Resonator
+
+
+class DiscretePlant(NamedTuple):
+    """$s_{k+1} = A_d s_k + \\Gamma_1 u_{k-d-1} + \\Gamma_0 u_{k-d}$."""
+
+    Ad: Float[Array, "n n"]
+    gamma0: Float[Array, "n m"]
+    gamma1: Float[Array, "n m"]
+
+
+class RateExpansion(NamedTuple):
+    """Derivatives of a `DiscretePlant` with respect to $\\Omega$ (first-order expansion)."""
+
+    dAd: Float[Array, "n n"]
+    dgamma0: Float[Array, "n m"]
+    dgamma1: Float[Array, "n m"]
+
+
+def split_delay(loop_delay_s, sample_rate_hz: float):
+    r"""Split $\tau$ into whole samples $d$ (int) and the fraction $\alpha\in[0,1)$.
+
+    $d$ carries no derivative; $\partial\alpha/\partial\tau = f_s$.
+    """
+    t = jnp.asarray(loop_delay_s) * sample_rate_hz
+    d = jnp.floor(t)
+    return d.astype(jnp.int32), t - d
+
+
+def _augmented(A, B, t):
+    """Van Loan: expm([[A, B], [0, 0]] t) = [[e^{At}, ∫_0^t e^{Aσ}dσ B], [0, I]]."""
+    n, m = B.shape
+    M = jnp.zeros((n + m, n + m), A.dtype)
+    M = M.at[:n, :n].set(A).at[:n, n:].set(B)
+    return M * t
+
+
+def _blocks(E, n):
+    return E[:n, :n], E[:n, n:]
+
+
+def discretize(A, B, sample_period_s: float, alpha) -> DiscretePlant:
+    """Exact ZOH discretisation of $\\dot s = As + Bu(t-\\tau)$, fractional part `alpha`."""
+    n = A.shape[0]
+    t0 = (1.0 - alpha) * sample_period_s
+    t1 = alpha * sample_period_s
+    E0 = jsl.expm(_augmented(A, B, t0))
+    E1 = jsl.expm(_augmented(A, B, t1))
+    Phi0, G0 = _blocks(E0, n)
+    Phi1, G1 = _blocks(E1, n)
+    return DiscretePlant(Ad=Phi0 @ Phi1, gamma0=G0, gamma1=Phi0 @ G1)
+
+
+def discretize_rate_expansion(A0, A_rate, B, sample_period_s: float, alpha):
+    r"""`discretize` at $\Omega=0$ and its derivative with respect to $\Omega$.
+
+    Uses the Fréchet derivative of the augmented exponential in the direction of the
+    Coriolis matrix, so $A_d(\Omega) = A_d + \Omega\,dA_d$ is exact to first order.
+    """
+    n = A0.shape[0]
+    t0 = (1.0 - alpha) * sample_period_s
+    t1 = alpha * sample_period_s
+    zeros_B = jnp.zeros_like(B)
+    E0, dE0 = jsl.expm_frechet(_augmented(A0, B, t0), _augmented(A_rate, zeros_B, t0))
+    E1, dE1 = jsl.expm_frechet(_augmented(A0, B, t1), _augmented(A_rate, zeros_B, t1))
+    Phi0, G0 = _blocks(E0, n)
+    Phi1, G1 = _blocks(E1, n)
+    dPhi0, dG0 = _blocks(dE0, n)
+    dPhi1, dG1 = _blocks(dE1, n)
+    plant = DiscretePlant(Ad=Phi0 @ Phi1, gamma0=G0, gamma1=Phi0 @ G1)
+    deriv = RateExpansion(
+        dAd=dPhi0 @ Phi1 + Phi0 @ dPhi1,
+        dgamma0=dG0,
+        dgamma1=dPhi0 @ G1 + Phi0 @ dG1,
+    )
+    return plant, deriv
+
+
+def drive_mode_matrices(device: DriveMode):
+    r"""Continuous $(A, B)$ of the drive mode alone, state $[x, \dot x]$, unit-mass force input."""
+    w = 2.0 * jnp.pi * device.f_hz
+    A = jnp.array([[0.0, 1.0], [-(w**2), -w / device.Q]])
+    B = jnp.array([[0.0], [1.0]])
+    return A, B
+
+
+def resonator_matrices(res: Resonator):
+    r"""Continuous $(A_0, A_\Omega, B)$ of the two-mode resonator, state $[x,\dot x,y,\dot y]$.
+
+    $A(\Omega) = A_0 + \Omega A_\Omega$; inputs are forces per unit mass $[f_x, f_y]$.
+    """
+    wx = 2.0 * jnp.pi * res.fx_hz
+    wy = 2.0 * jnp.pi * res.fy_hz
+    z = jnp.zeros(())
+    one = jnp.ones(())
+    A0 = jnp.array(
+        [
+            [z, one, z, z],
+            [-(wx**2), -wx / res.Qx, -res.kxy, -res.dxy],
+            [z, z, z, one],
+            [-res.kyx, -res.dyx, -(wy**2), -wy / res.Qy],
+        ]
+    )
+    A_rate = jnp.zeros((4, 4)).at[1, 3].set(2.0).at[3, 1].set(-2.0)
+    B = jnp.zeros((4, 2)).at[1, 0].set(1.0).at[3, 1].set(1.0)
+    return A0, A_rate, B
+
+
+def discretize_drive_mode(device: DriveMode, sample_rate_hz: float):
+    """Exact delayed-ZOH drive-mode plant and its whole-sample delay $d$."""
+    A, B = drive_mode_matrices(device)
+    d, alpha = split_delay(device.loop_delay_s, sample_rate_hz)
+    return discretize(A, B, 1.0 / sample_rate_hz, alpha), d

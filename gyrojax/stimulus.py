@@ -1,0 +1,113 @@
+r"""Sweep stimuli of DESIGN Sec. 5: the DDS frequency $f_k$ and phase $\theta_k$ per sample.
+
+$\theta_0 = 0$ and $\theta_{k+1} = \theta_k + 2\pi f_k T_s$, so $\theta_k = 2\pi T_s\sum_{j<k} f_j$;
+both stimuli have that sum in closed form, evaluated here in float64 on integer sample
+indices (exact integer arithmetic for $k(k-1)/2$), wrapped to cycles in [0, 1).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Chirp:
+    """Linear chirp: $f_k = f_0 + (f_1 - f_0)\\,k/N$, $N = \\mathrm{round}(T f_s)$."""
+
+    start_hz: float
+    stop_hz: float
+    duration_s: float
+    amplitude: float = 1.0
+    kind: str = "chirp"
+
+    def n_steps(self, sample_rate_hz: float) -> int:
+        return int(round(self.duration_s * sample_rate_hz))
+
+    def freq_hz(self, k, sample_rate_hz: float):
+        n = self.n_steps(sample_rate_hz)
+        return self.start_hz + (self.stop_hz - self.start_hz) * (np.asarray(k) / n)
+
+    def phase_cycles(self, k, sample_rate_hz: float):
+        k = np.asarray(k, dtype=np.int64)
+        n = self.n_steps(sample_rate_hz)
+        ts = 1.0 / sample_rate_hz
+        # sum_{j<k} f_j = f0 k + (f1 - f0)/N * k(k-1)/2
+        tri = (k * (k - 1) // 2).astype(np.float64)
+        a = _frac(self.start_hz * ts * k.astype(np.float64))
+        b = _frac((self.stop_hz - self.start_hz) * ts / n * tri)
+        return _frac(a + b)
+
+    def to_json(self) -> dict:
+        return {
+            "kind": "chirp",
+            "start_hz": self.start_hz,
+            "stop_hz": self.stop_hz,
+            "duration_s": self.duration_s,
+            "amplitude": self.amplitude,
+        }
+
+
+@dataclass(frozen=True)
+class Stepped:
+    """Stepped sine: $f_k = f_0 + \\Delta f\\,\\min(\\lfloor k/M\\rfloor, S-1)$, $M$ samples a dwell."""
+
+    start_hz: float
+    stop_hz: float
+    step_hz: float
+    dwell_s: float
+    amplitude: float = 1.0
+    kind: str = "stepped"
+
+    @property
+    def n_levels(self) -> int:
+        return int(round((self.stop_hz - self.start_hz) / self.step_hz)) + 1
+
+    @property
+    def duration_s(self) -> float:
+        return self.n_levels * self.dwell_s
+
+    def dwell_steps(self, sample_rate_hz: float) -> int:
+        return int(round(self.dwell_s * sample_rate_hz))
+
+    def n_steps(self, sample_rate_hz: float) -> int:
+        return self.n_levels * self.dwell_steps(sample_rate_hz)
+
+    def level(self, k, sample_rate_hz: float):
+        m = self.dwell_steps(sample_rate_hz)
+        return np.minimum(np.asarray(k, dtype=np.int64) // m, self.n_levels - 1)
+
+    def freq_hz(self, k, sample_rate_hz: float):
+        return self.start_hz + self.step_hz * self.level(k, sample_rate_hz)
+
+    def phase_cycles(self, k, sample_rate_hz: float):
+        k = np.asarray(k, dtype=np.int64)
+        ts = 1.0 / sample_rate_hz
+        m = self.dwell_steps(sample_rate_hz)
+        s = self.n_levels
+        # sum_{j<k} min(floor(j/M), S-1): q full dwells below k, r samples into the next.
+        q = np.minimum(k // m, s - 1)
+        r = k - q * m
+        levels = m * (q * (q - 1) // 2) + q * r
+        a = _frac(self.start_hz * ts * k.astype(np.float64))
+        b = _frac(self.step_hz * ts * levels.astype(np.float64))
+        return _frac(a + b)
+
+    def to_json(self) -> dict:
+        return {
+            "kind": "stepped",
+            "start_hz": self.start_hz,
+            "stop_hz": self.stop_hz,
+            "step_hz": self.step_hz,
+            "dwell_s": self.dwell_s,
+            "duration_s": self.duration_s,
+            "amplitude": self.amplitude,
+        }
+
+
+Stimulus = Chirp | Stepped
+
+
+def _frac(x):
+    return x - np.floor(x)

@@ -1,0 +1,308 @@
+r"""Open-loop frequency sweep of the drive mode: the chain the fit differentiates.
+
+At controller step $k$ (DESIGN Sec. 3): the ADC reads $x_m = g\,x(kT_s)$ (+ noise,
+rounded to LSB); the DDS gives $\theta_k$; $D_I = \mathrm{LPF}[x_m\sin(\theta_k+\varphi_0)]$,
+$D_Q = \mathrm{LPF}[x_m\cos(\theta_k+\varphi_0)]$; the drive code $u_k = a\sin\theta_k$
+acts through the delayed ZOH of `gyrojax.plant`. Row $n$ of the recording is sample
+$k = (n+1)D - 1$ for decimation $D$.
+
+Two evaluations of the same chain:
+
+- `simulate_sweep_reference`: the literal per-sample recurrence, a nested `lax.scan`
+  (outer over output rows, inner over the decimation), memory $O(\text{rows})$. It is the
+  reference the fast path is tested against.
+- `SweepModel`: the same arithmetic reorganised for speed. The chain is linear in
+  $x$ apart from the known mixer references, so each block of $D$ samples is solved
+  from zero state for all blocks at once (a scan of length $D$ over vectors of length
+  rows), block-start states are propagated by a scan over rows with $A_d^D$, and the
+  LPF is evaluated only where the recording samples it, through precomputed block
+  kernels (`gyrojax.dsp.block_filter`). Results agree with the reference to
+  round-off (tests: 1e-10 relative).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from . import _x64  # noqa: F401
+from .dsp import LowPass, block_filter, nco_step, references, sos_init, sos_step
+from .params import DriveMode
+from .plant import discretize_drive_mode
+from .stimulus import Chirp, Stepped, Stimulus
+
+MAX_LOOP_DELAY_S = 100e-6
+"""Longest transport delay a sweep model can represent (delay-line length)."""
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """Everything static about a sweep recording (the sidecar minus `truth`).
+
+    **Arguments:**
+
+    - `stimulus`: `Chirp` or `Stepped`.
+    - `sample_rate_hz`: controller rate $f_s$.
+    - `demod_phase_deg`: demodulation initial phase $\\varphi_0$.
+    - `lpf_order`, `lpf_cutoff_hz`: Butterworth LPF of both demodulator channels.
+    - `decimation`: controller samples per output row.
+    - `adc_bits`: ADC width; `None` for an unquantised ADC.
+    """
+
+    stimulus: Stimulus
+    sample_rate_hz: float = 200_000.0
+    demod_phase_deg: float = 0.0
+    lpf_order: int = 2
+    lpf_cutoff_hz: float = 20.0
+    decimation: int = 200
+    adc_bits: int | None = None
+    extra: dict = field(default_factory=dict, compare=False, hash=False, repr=False)
+
+    def __post_init__(self):
+        if not self.sample_rate_hz > 0:
+            raise ValueError(f"sample_rate_hz must be > 0, got {self.sample_rate_hz}")
+        if self.decimation < 1:
+            raise ValueError(f"decimation must be >= 1, got {self.decimation}")
+        self.lowpass  # validates the cutoff
+
+    @property
+    def lowpass(self) -> LowPass:
+        return LowPass(self.lpf_order, self.lpf_cutoff_hz, self.sample_rate_hz)
+
+    @property
+    def sample_period_s(self) -> float:
+        return 1.0 / self.sample_rate_hz
+
+    @property
+    def n_steps(self) -> int:
+        return self.stimulus.n_steps(self.sample_rate_hz)
+
+    @property
+    def n_rows(self) -> int:
+        return self.n_steps // self.decimation
+
+    @property
+    def row_steps(self) -> np.ndarray:
+        """Controller sample index of each output row, $k = (n+1)D - 1$."""
+        return (np.arange(self.n_rows, dtype=np.int64) + 1) * self.decimation - 1
+
+    @property
+    def time_s(self) -> np.ndarray:
+        return self.row_steps * self.sample_period_s
+
+    @property
+    def freq_hz(self) -> np.ndarray:
+        return self.stimulus.freq_hz(self.row_steps, self.sample_rate_hz)
+
+    @property
+    def delay_line_length(self) -> int:
+        return int(math.ceil(MAX_LOOP_DELAY_S * self.sample_rate_hz)) + 2
+
+    def drive_code(self, k) -> np.ndarray:
+        """$u_k = a\\sin\\theta_k$ for $k\\ge0$, 0 before the sweep starts."""
+        k = np.asarray(k, dtype=np.int64)
+        phase = self.stimulus.phase_cycles(np.maximum(k, 0), self.sample_rate_hz)
+        u = self.stimulus.amplitude * np.sin(2.0 * np.pi * phase)
+        return np.where(k >= 0, u, 0.0)
+
+
+def paper_chirp_config(duration_s: float = 20.0, span_hz: float = 2.0, **kw) -> SweepConfig:
+    """±`span_hz` linear chirp around the paper's $f_x$ (the bundled default)."""
+    f0 = 3436.88
+    return SweepConfig(Chirp(f0 - span_hz, f0 + span_hz, duration_s, 1.0), **kw)
+
+
+# --- the literal recurrence -------------------------------------------------------
+
+
+def _freq_fn(config: SweepConfig):
+    st = config.stimulus
+    fs = config.sample_rate_hz
+    if isinstance(st, Chirp):
+        n = st.n_steps(fs)
+        return lambda k: st.start_hz + (st.stop_hz - st.start_hz) * (k / n)
+    if isinstance(st, Stepped):
+        m = st.dwell_steps(fs)
+        return lambda k: st.start_hz + st.step_hz * jnp.minimum(k // m, st.n_levels - 1)
+    raise TypeError(f"unknown stimulus {st!r}")
+
+
+def _quantise(xm, adc_bits):
+    if adc_bits is None:
+        return xm
+    full = 2.0 ** (adc_bits - 1)
+    return jnp.clip(jnp.round(xm), -full, full - 1)
+
+
+def simulate_sweep_reference(
+    device: DriveMode,
+    config: SweepConfig,
+    adc_noise_lsb: Float[Array, "rows dec"] | None = None,
+) -> tuple[Float[Array, " rows"], Float[Array, " rows"]]:
+    """Sample-by-sample sweep as the FPGA runs it; returns `(d_i, d_q)` per output row.
+
+    **Arguments:**
+
+    - `device`: the drive mode (`f_hz`, `Q`, `loop_delay_s`, `gain`).
+    - `config`: the static sweep description.
+    - `adc_noise_lsb`: optional additive ADC noise per controller sample, in time order
+      reshaped to (rows, decimation).
+    """
+    return _reference(device, config, adc_noise_lsb)
+
+
+@eqx.filter_jit
+def _reference(device, config, adc_noise_lsb):
+    fs = config.sample_rate_hz
+    ts = 1.0 / fs
+    dec = config.decimation
+    rows = config.n_rows
+    sos = jnp.asarray(config.lowpass.sos())
+    freq = _freq_fn(config)
+    amp = config.stimulus.amplitude
+    phi0 = np.deg2rad(config.demod_phase_deg)
+    nbuf = config.delay_line_length
+    plant, d = discretize_drive_mode(device, fs)
+    d = jnp.clip(d, 0, nbuf - 2)
+    g0 = plant.gamma0[:, 0]
+    g1 = plant.gamma1[:, 0]
+    if adc_noise_lsb is None:
+        adc_noise_lsb = jnp.zeros((rows, dec))
+
+    def inner(carry, xs):
+        s, buf, phase, zi, zq = carry
+        k, noise = xs
+        xm = _quantise(device.gain * s[0] + noise, config.adc_bits)
+        sin_r, cos_r = references(phase, phi0)
+        zi, yi = sos_step(zi, xm * sin_r, sos)
+        zq, yq = sos_step(zq, xm * cos_r, sos)
+        u = amp * jnp.sin(2.0 * jnp.pi * phase)
+        buf = jnp.concatenate([u[None], buf[:-1]])
+        s = plant.Ad @ s + g0 * buf[d] + g1 * buf[d + 1]
+        phase = nco_step(phase, freq(k), ts)
+        return (s, buf, phase, zi, zq), (yi, yq)
+
+    def outer(carry, xs):
+        n, noise_row = xs
+        ks = n * dec + jnp.arange(dec)
+        carry, (yi, yq) = jax.lax.scan(inner, carry, (ks, noise_row))
+        return carry, (yi[-1], yq[-1])
+
+    init = (jnp.zeros(2), jnp.zeros(nbuf), jnp.zeros(()), sos_init(sos), sos_init(sos))
+    _, (d_i, d_q) = jax.lax.scan(outer, init, (jnp.arange(rows), adc_noise_lsb))
+    return d_i, d_q
+
+
+# --- the block-parallel evaluation ------------------------------------------------
+
+
+class SweepModel(eqx.Module):
+    """Fast, exact, forward-differentiable evaluation of one sweep configuration.
+
+    Build once per recording (`SweepModel(config)` precomputes the drive code and the
+    mixer references, which depend only on the configuration); call with a
+    `DriveMode` to get the noise-free `(d_i, d_q)`.
+    """
+
+    config: SweepConfig = eqx.field(static=True)
+    drive_code: Float[Array, " n"]  # u_k for k = -nbuf .. rows*dec - 1
+    ref_sin: Float[Array, "dec rows"]
+    ref_cos: Float[Array, "dec rows"]
+    filt_A_L: Float[Array, "q q"]
+    filt_c_last: Float[Array, " q"]
+    filt_k: Float[Array, " dec"]
+    filt_M: Float[Array, "dec q"]
+
+    def __init__(self, config: SweepConfig):
+        self.config = config
+        dec, rows = config.decimation, config.n_rows
+        nbuf = config.delay_line_length
+        k = np.arange(-nbuf, rows * dec, dtype=np.int64)
+        self.drive_code = jnp.asarray(config.drive_code(k))
+        phase = config.stimulus.phase_cycles(np.arange(rows * dec), config.sample_rate_hz)
+        arg = 2.0 * np.pi * phase + np.deg2rad(config.demod_phase_deg)
+        self.ref_sin = jnp.asarray(np.sin(arg).reshape(rows, dec).T)
+        self.ref_cos = jnp.asarray(np.cos(arg).reshape(rows, dec).T)
+        bf = block_filter(config.lowpass.sos(), dec)
+        self.filt_A_L = jnp.asarray(bf.A_L)
+        self.filt_c_last = jnp.asarray(bf.c_last)
+        self.filt_k = jnp.asarray(bf.k)
+        self.filt_M = jnp.asarray(bf.M)
+
+    def displacement(self, device: DriveMode) -> Float[Array, "dec rows"]:
+        """Drive displacement $x(kT_s)$, sample $k = nD + j$ at `[j, n]`."""
+        cfg = self.config
+        dec, rows = cfg.decimation, cfg.n_rows
+        nbuf = cfg.delay_line_length
+        plant, d = discretize_drive_mode(device, cfg.sample_rate_hz)
+        d = jnp.clip(d, 0, nbuf - 2)
+        # drive_code[nbuf + k] = u_k
+        u0 = jax.lax.dynamic_slice(self.drive_code, (nbuf - d,), (rows * dec,))
+        u1 = jax.lax.dynamic_slice(self.drive_code, (nbuf - d - 1,), (rows * dec,))
+        u0 = u0.reshape(rows, dec).T
+        u1 = u1.reshape(rows, dec).T
+        Ad = plant.Ad
+        g0 = plant.gamma0[:, 0]
+        g1 = plant.gamma1[:, 0]
+
+        # Response of every block from zero state, all blocks at once.
+        def within(p, xs):
+            a, b = xs
+            x_j = p[0]
+            p = Ad @ p + g0[:, None] * a + g1[:, None] * b
+            return p, x_j
+
+        p_end, x_part = jax.lax.scan(within, jnp.zeros((2, rows)), (u0, u1))
+
+        # Block-start states s_n, then the free response A_d^j s_n inside each block.
+        Ad_L = jnp.linalg.matrix_power(Ad, dec)
+
+        def across(s, p):
+            return Ad_L @ s + p, s
+
+        _, s_start = jax.lax.scan(across, jnp.zeros(2), p_end.T)
+
+        def powers(P, _):
+            return P @ Ad, P[0]
+
+        _, first_rows = jax.lax.scan(powers, jnp.eye(2), None, length=dec)
+        return x_part + first_rows @ s_start.T
+
+    def demodulate(self, x_m: Float[Array, "dec rows"]):
+        """LPF'd mixer outputs at the recorded rows, from the ADC reading `x_m`."""
+        v = jnp.stack([x_m * self.ref_sin, x_m * self.ref_cos], axis=-1)  # (dec, rows, 2)
+        direct = jnp.einsum("j,jnc->nc", self.filt_k, v)
+        drive = jnp.einsum("jq,jnc->nqc", self.filt_M, v)
+
+        def across(q, xs):
+            g, dk = xs
+            y = self.filt_c_last @ q + dk
+            return self.filt_A_L @ q + g, y
+
+        q0 = jnp.zeros((self.filt_A_L.shape[0], 2))
+        _, y = jax.lax.scan(across, q0, (drive, direct))
+        return y[:, 0], y[:, 1]
+
+    def __call__(self, device: DriveMode):
+        """Noise-free `(d_i, d_q)` of the device on this sweep (gain applied at the end)."""
+        x = self.displacement(device)
+        d_i, d_q = self.demodulate(x)
+        return device.gain * d_i, device.gain * d_q
+
+    def measure(self, device: DriveMode, adc_noise_lsb=None):
+        """`(d_i, d_q)` with ADC noise `(rows, dec)` in time order and quantisation."""
+        x_m = device.gain * self.displacement(device)
+        if adc_noise_lsb is not None:
+            x_m = x_m + jnp.asarray(adc_noise_lsb).T
+        return self.demodulate(_quantise(x_m, self.config.adc_bits))
+
+
+def adc_noise(key, config: SweepConfig, noise_lsb) -> Float[Array, "rows dec"]:
+    """White Gaussian ADC noise per controller sample, (rows, decimation) in time order."""
+    return noise_lsb * jax.random.normal(key, (config.n_rows, config.decimation))
