@@ -93,13 +93,16 @@ def config_from_sidecar(meta: dict, file: Path) -> SweepConfig:
     if fmt != SWEEP_FORMAT:
         raise RecordingError(f"{file}: key 'format' is {fmt!r}, expected '{SWEEP_FORMAT}'")
     ctl = _get(meta, "controller", "", file, dict)
-    fs = _positive(_get(ctl, "sample_rate_hz", "controller.", file), "controller.sample_rate_hz", file)
+    fs = _get(ctl, "sample_rate_hz", "controller.", file)
+    fs = _positive(fs, "controller.sample_rate_hz", file)
     phi0 = float(ctl.get("demod_phase_deg", 0.0))
     adc_bits = ctl.get("adc_bits")
     if adc_bits is not None:
         adc_bits = _get(ctl, "adc_bits", "controller.", file, int)
         if not 2 <= adc_bits <= 32:
-            raise RecordingError(f"{file}: key 'controller.adc_bits' must be in 2..32, got {adc_bits}")
+            raise RecordingError(
+                f"{file}: key 'controller.adc_bits' must be in 2..32, got {adc_bits}"
+            )
 
     stim = _get(meta, "stimulus", "", file, dict)
     kind = stim.get("kind")
@@ -152,14 +155,21 @@ def config_from_sidecar(meta: dict, file: Path) -> SweepConfig:
 
 
 def sidecar_from_config(config: SweepConfig, truth: dict | None = None, extra=None) -> dict:
-    controller = {"sample_rate_hz": config.sample_rate_hz, "demod_phase_deg": config.demod_phase_deg}
+    controller = {
+        "sample_rate_hz": config.sample_rate_hz,
+        "demod_phase_deg": config.demod_phase_deg,
+    }
     if config.adc_bits is not None:
         controller["adc_bits"] = config.adc_bits
     meta = {
         "format": SWEEP_FORMAT,
         "controller": controller,
         "stimulus": config.stimulus.to_json(),
-        "lpf": {"kind": "butterworth", "order": config.lpf_order, "cutoff_hz": config.lpf_cutoff_hz},
+        "lpf": {
+            "kind": "butterworth",
+            "order": config.lpf_order,
+            "cutoff_hz": config.lpf_cutoff_hz,
+        },
         "output": {"decimation": config.decimation},
         "units": {"d_i": "LSB", "d_q": "LSB"},
     }
@@ -323,9 +333,13 @@ def write_sweep(stem, recording: SweepRecording) -> tuple[Path, Path]:
     for k, v in (recording.sidecar or {}).items():
         if k not in ("format", "controller", "stimulus", "lpf", "output", "units", "truth"):
             meta[k] = v
-    text = format_csv(
-        {"time_s": recording.time_s, "freq_hz": recording.freq_hz, "d_i": recording.d_i, "d_q": recording.d_q}
-    )
+    columns = {
+        "time_s": recording.time_s,
+        "freq_hz": recording.freq_hz,
+        "d_i": recording.d_i,
+        "d_q": recording.d_q,
+    }
+    text = format_csv(columns)
     atomic_write_text(csv_file, text)
     write_json(json_file, meta)
     return csv_file, json_file

@@ -51,7 +51,7 @@ class Chirp:
 
 @dataclass(frozen=True)
 class Stepped:
-    """Stepped sine: $f_k = f_0 + \\Delta f\\,\\min(\\lfloor k/M\\rfloor, S-1)$, $M$ samples a dwell."""
+    """Stepped sine: $f_k = f_0 + \\Delta f\\,\\min(\\lfloor k/M\\rfloor, S-1)$, $M$ per dwell."""
 
     start_hz: float
     stop_hz: float

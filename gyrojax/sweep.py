@@ -69,7 +69,7 @@ class SweepConfig:
             raise ValueError(f"sample_rate_hz must be > 0, got {self.sample_rate_hz}")
         if self.decimation < 1:
             raise ValueError(f"decimation must be >= 1, got {self.decimation}")
-        self.lowpass  # validates the cutoff
+        _ = self.lowpass  # validates the cutoff
 
     @property
     def lowpass(self) -> LowPass:
