@@ -13,8 +13,8 @@ import sys
 
 # Modules that each add one top-level subcommand, in the order `--help` lists them.
 COMMAND_MODULES = (
-    "fitting.commands.fit",
-    "gyrojax.commands.simulate",
+    # "fitting.commands.fit", "fitting.commands.posterior", "fitting.commands.compare",
+    # "gyrojax.commands.simulate": each is added here when its module exists.
 )
 
 

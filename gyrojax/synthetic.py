@@ -1,0 +1,59 @@
+"""Synthetic sweep recordings: the chain of `gyrojax.sweep` plus ADC noise, with `truth`."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from . import _x64  # noqa: F401
+from .io import SweepRecording
+from .params import DriveMode, phase_delay_deg
+from .sweep import SweepConfig, SweepModel, adc_noise
+
+
+def truth_block(device: DriveMode, config: SweepConfig, noise_lsb: float) -> dict:
+    """The sidecar `truth` of DESIGN Sec. 5 for a drive-mode-only device."""
+    f = float(device.f_hz)
+    tau = float(device.loop_delay_s)
+    return {
+        "f_hz": f,
+        "Q": float(device.Q),
+        "loop_delay_s": tau,
+        "gain": float(device.gain),
+        "phase_delay_deg": float(phase_delay_deg(f, tau, config.sample_rate_hz)),
+        "noise_lsb": float(noise_lsb),
+    }
+
+
+def synthesize_sweep(
+    device: DriveMode,
+    config: SweepConfig,
+    noise_lsb: float = 0.0,
+    seed: int = 0,
+    model: SweepModel | None = None,
+) -> SweepRecording:
+    """Simulate the recording `config` describes for `device`, with white ADC noise.
+
+    **Arguments:**
+
+    - `device`: the drive mode that produced the recording (becomes `truth`).
+    - `config`: the sweep; `config.adc_bits` sets quantisation to integer LSB.
+    - `noise_lsb`: RMS of white Gaussian ADC noise per controller sample, in LSB.
+    - `seed`: PRNG seed of the noise (same seed, same recording, bit for bit).
+    - `model`: a prebuilt `SweepModel(config)` to reuse across many recordings.
+
+    **Returns:** a `SweepRecording` with `truth` filled in.
+    """
+    model = SweepModel(config) if model is None else model
+    noise = None
+    if noise_lsb > 0:
+        noise = adc_noise(jax.random.PRNGKey(seed), config, noise_lsb)
+    d_i, d_q = jax.jit(lambda m, d, n: m.measure(d, n))(model, device, noise)
+    return SweepRecording(
+        config=config,
+        time_s=config.time_s,
+        freq_hz=config.freq_hz,
+        d_i=np.asarray(d_i),
+        d_q=np.asarray(d_q),
+        truth=truth_block(device, config, noise_lsb),
+    )
