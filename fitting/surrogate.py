@@ -1,0 +1,121 @@
+r"""A fast, exact-to-second-order model of the sweep likelihood for posterior sampling.
+
+The carrier-rate chain (`gyrojax.SweepModel`) costs ~0.15 s per evaluation of a 20 s
+chirp; an ensemble sampler needs ~1e5 evaluations. Around the least-squares solution
+$\hat\theta$ the whitened residual is expanded to second order,
+
+$r(\hat\theta+\delta) \approx r_0 + J\delta + \tfrac12 H[\delta,\delta]$,
+
+with $J$ and $H$ from forward-mode derivatives of the *exact* chain, and the sum of
+squares $S(\delta) = \lVert r\rVert^2$ is then an exact quartic polynomial in $\delta$:
+
+$S = s_0 + 2a^T\delta + \delta^T B\delta + C[\delta,\delta,\delta]
++ \tfrac14 D[\delta,\delta,\delta,\delta]$,
+
+$a = J^Tr_0$, $B = J^TJ + \sum_m r_{0,m}H_m$, $C_{kij} = \sum_m J_{mk}H_{mij}$,
+$D_{ijkl} = \sum_m H_{mij}H_{mkl}$. One evaluation is $O(p^4)$ flops, independent of the
+recording length. The truncation error is $O(\delta^3)$; `SurrogateCheck` measures it
+against the exact chain at posterior draws (in nats of log-likelihood) so every posterior
+reports how far its fast model is from the carrier-rate simulation.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+import gyrojax  # noqa: F401  (float64)
+
+
+class QuadraticSurrogate(eqx.Module):
+    """Sum of squares of a residual vector, exact to second order in the parameters.
+
+    Build with `QuadraticSurrogate.expand(residual_fn, theta_hat)`; call
+    `sum_squares(theta)` (jittable, vmappable).
+    """
+
+    theta_hat: Float[Array, " p"]
+    s0: Float[Array, ""]
+    a: Float[Array, " p"]
+    B: Float[Array, "p p"]
+    C: Float[Array, "p p p"]
+    D: Float[Array, "p p p p"]
+    n_residuals: int = eqx.field(static=True)
+
+    @classmethod
+    def expand(
+        cls, residual_fn: Callable[[Array], Array], theta_hat, second_order: bool = True
+    ) -> QuadraticSurrogate:
+        """Expand `residual_fn` (theta -> whitened residual vector) about `theta_hat`.
+
+        Derivatives are forward mode (`jax.jacfwd`, twice for $H$): the residual has
+        ~1e4–1e5 entries and the chain millions of steps, so reverse mode is never used.
+        """
+        theta_hat = jnp.asarray(theta_hat, dtype=jnp.float64)
+        r0 = residual_fn(theta_hat)
+        J = jax.jacfwd(residual_fn)(theta_hat)
+        p = theta_hat.shape[0]
+        if second_order:
+            H = jax.jacfwd(jax.jacfwd(residual_fn))(theta_hat)
+            H = 0.5 * (H + jnp.swapaxes(H, 1, 2))  # symmetric to round-off; make it exact
+        else:
+            H = jnp.zeros((r0.shape[0], p, p))
+        return cls(
+            theta_hat=theta_hat,
+            s0=r0 @ r0,
+            a=J.T @ r0,
+            B=J.T @ J + jnp.einsum("m,mij->ij", r0, H),
+            C=jnp.einsum("mk,mij->kij", J, H),
+            D=jnp.einsum("mij,mkl->ijkl", H, H),
+            n_residuals=int(r0.shape[0]),
+        )
+
+    def sum_squares(self, theta) -> Float[Array, ""]:
+        d = jnp.asarray(theta) - self.theta_hat
+        quad = d @ self.B @ d
+        cubic = jnp.einsum("kij,k,i,j->", self.C, d, d, d)
+        quartic = jnp.einsum("ijkl,i,j,k,l->", self.D, d, d, d, d)
+        return self.s0 + 2.0 * (self.a @ d) + quad + cubic + 0.25 * quartic
+
+
+class SurrogateCheck(NamedTuple):
+    """Surrogate vs exact chain at a set of parameter points."""
+
+    max_loglik_error_nats: float
+    max_residual_error_sigma: float
+    n_points: int
+
+
+def check_surrogate(
+    surrogate: QuadraticSurrogate,
+    residual_fn: Callable[[Array], Array],
+    thetas,
+    sigma: float,
+) -> SurrogateCheck:
+    r"""Compare the surrogate with the exact chain at `thetas` (e.g. posterior draws).
+
+    Reports the largest log-likelihood error $|S_\text{sur}-S|/(2\sigma^2)$ in nats and the
+    largest residual error of the linear+quadratic prediction in units of the noise $\sigma$.
+    """
+    thetas = np.atleast_2d(np.asarray(thetas))
+    exact = jax.jit(residual_fn)
+    J = jax.jacfwd(residual_fn)(surrogate.theta_hat)
+    H = jax.jacfwd(jax.jacfwd(residual_fn))(surrogate.theta_hat)
+    r0 = exact(surrogate.theta_hat)
+    worst_nats = 0.0
+    worst_sigma = 0.0
+    for th in thetas:
+        r = exact(jnp.asarray(th))
+        d = jnp.asarray(th) - surrogate.theta_hat
+        pred = r0 + J @ d + 0.5 * jnp.einsum("mij,i,j->m", H, d, d)
+        s_exact = float(r @ r)
+        s_sur = float(surrogate.sum_squares(th))
+        worst_nats = max(worst_nats, abs(s_sur - s_exact) / (2.0 * sigma**2))
+        worst_sigma = max(worst_sigma, float(jnp.max(jnp.abs(pred - r))) / sigma)
+    return SurrogateCheck(worst_nats, worst_sigma, len(thetas))
