@@ -15,6 +15,7 @@ import sys
 COMMAND_MODULES = (
     # "fitting.commands.fit", "fitting.commands.posterior", "fitting.commands.compare",
     # "gyrojax.commands.simulate": each is added here when its module exists.
+    "gyrojax.commands.simulate",
 )
 
 

@@ -2,8 +2,13 @@
 
 A recording is `STEM.csv` (header row, SI units) plus the JSON sidecar `STEM.json`.
 Every malformed input raises `RecordingError` with one message that names the file, the
-row or key, and what was expected. Writes are atomic: each file goes to a temporary file
-in the same folder and is renamed into place, so a reader never sees half a recording.
+row or key, and what was expected. "Row N" in a message is line N of the CSV file, the
+header being row 1. Unknown extra sidecar keys are kept on read (`SweepRecording.sidecar`)
+and otherwise ignored.
+
+Writes are atomic: each file goes to a temporary file in the same folder and is renamed
+into place, so a reader never sees a half-written file, and a failed write leaves neither
+a partial file nor a temporary one behind.
 """
 
 from __future__ import annotations
@@ -23,6 +28,18 @@ from .sweep import SweepConfig
 
 SWEEP_FORMAT = "gyrojax-sweep/1"
 SWEEP_COLUMNS = ("time_s", "freq_hz", "d_i", "d_q")
+SWEEP_KEYS = ("format", "controller", "stimulus", "lpf", "output", "units", "truth")
+"""The sidecar keys of DESIGN Sec. 5, in the order they are written; others are extras."""
+TRUTH_KEYS = ("f_hz", "Q", "loop_delay_s", "gain", "noise_lsb")
+"""The `truth` keys a simulation needs (`phase_delay_deg` is derived from them)."""
+
+# A row's time must identify its controller sample unambiguously: a quarter of a sample
+# period tolerates times printed with a few significant digits fewer than float64 holds.
+TIME_TOLERANCE_SAMPLES = 0.25
+# freq_hz is the DDS frequency the sidecar's stimulus defines. 1 mHz tolerates rounded
+# printing and is far below the resonator's 0.42 Hz bandwidth, so no tolerated mismatch
+# can matter to a fit.
+FREQ_TOLERANCE_HZ = 1e-3
 
 
 class RecordingError(ValueError):
@@ -31,7 +48,18 @@ class RecordingError(ValueError):
 
 @dataclass
 class SweepRecording:
-    """One sweep recording in memory: the rows, the static config and the sidecar."""
+    """One sweep recording in memory: the rows, the static config and the sidecar.
+
+    **Arguments:**
+
+    - `config`: the `SweepConfig` the sidecar describes.
+    - `time_s`, `freq_hz`, `d_i`, `d_q`: the CSV columns, one entry per output row.
+    - `truth`: the sidecar's `truth` block (synthetic recordings only), else `None`.
+    - `sidecar`: the whole sidecar as read, unknown extra keys included. On write, the
+      keys of DESIGN Sec. 5 are regenerated from `config` and `truth`; the others are
+      written back unchanged after them.
+    - `path`: the CSV file it was read from, if any.
+    """
 
     config: SweepConfig
     time_s: np.ndarray
@@ -48,6 +76,7 @@ class SweepRecording:
 
 
 def sidecar_path(csv_path) -> Path:
+    """`STEM.json` beside `STEM.csv`."""
     return Path(csv_path).with_suffix(".json")
 
 
@@ -69,11 +98,17 @@ def _get(d: dict, key: str, where: str, file: Path, kind=float):
             raise RecordingError(f"{file}: key '{where}{key}' must be a finite number, got {v!r}")
         return float(v)
     if kind is int:
-        if isinstance(v, bool) or not isinstance(v, int | float) or v != int(v):
+        if (
+            isinstance(v, bool)
+            or not isinstance(v, int | float)
+            or not math.isfinite(v)
+            or v != int(v)
+        ):
             raise RecordingError(f"{file}: key '{where}{key}' must be an integer, got {v!r}")
         return int(v)
     if not isinstance(v, kind):
-        raise RecordingError(f"{file}: key '{where}{key}' must be {kind.__name__}, got {v!r}")
+        name = "a JSON object" if kind is dict else kind.__name__
+        raise RecordingError(f"{file}: key '{where}{key}' must be {name}, got {v!r}")
     return v
 
 
@@ -83,8 +118,35 @@ def _positive(v, key, file):
     return v
 
 
+def read_sidecar(path) -> tuple[dict, Path]:
+    """Load the JSON sidecar of a recording (`STEM`, `STEM.csv` or `STEM.json`).
+
+    **Returns:** `(sidecar, sidecar_file)`; the dict is not validated beyond being JSON.
+    """
+    side = sidecar_path(csv_path_of(path))
+    if not side.exists():
+        raise RecordingError(
+            f"{side}: missing sidecar for {csv_path_of(path)} (expected STEM.json beside it)"
+        )
+    try:
+        meta = json.loads(side.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise RecordingError(f"{side}: not valid JSON ({e})") from None
+    if not isinstance(meta, dict):
+        raise RecordingError(f"{side}: sidecar must be a JSON object, got {type(meta).__name__}")
+    return meta, side
+
+
 def config_from_sidecar(meta: dict, file: Path) -> SweepConfig:
-    """Validate a `gyrojax-sweep/1` sidecar and build its `SweepConfig`."""
+    """Validate a `gyrojax-sweep/1` sidecar and build its `SweepConfig`.
+
+    **Arguments:**
+
+    - `meta`: the parsed sidecar.
+    - `file`: its path, for messages.
+
+    **Returns:** the `SweepConfig`; raises `RecordingError` naming the offending key.
+    """
     if not isinstance(meta, dict):
         raise RecordingError(f"{file}: sidecar must be a JSON object")
     fmt = meta.get("format")
@@ -95,7 +157,9 @@ def config_from_sidecar(meta: dict, file: Path) -> SweepConfig:
     ctl = _get(meta, "controller", "", file, dict)
     fs = _get(ctl, "sample_rate_hz", "controller.", file)
     fs = _positive(fs, "controller.sample_rate_hz", file)
-    phi0 = float(ctl.get("demod_phase_deg", 0.0))
+    phi0 = 0.0
+    if "demod_phase_deg" in ctl:
+        phi0 = _get(ctl, "demod_phase_deg", "controller.", file)
     adc_bits = ctl.get("adc_bits")
     if adc_bits is not None:
         adc_bits = _get(ctl, "adc_bits", "controller.", file, int)
@@ -105,26 +169,42 @@ def config_from_sidecar(meta: dict, file: Path) -> SweepConfig:
             )
 
     stim = _get(meta, "stimulus", "", file, dict)
-    kind = stim.get("kind")
+    if "kind" not in stim:
+        raise RecordingError(f"{file}: missing key 'stimulus.kind' (expected 'chirp' or 'stepped')")
+    kind = stim["kind"]
+    if kind not in ("chirp", "stepped"):
+        raise RecordingError(
+            f"{file}: key 'stimulus.kind' is {kind!r}, expected 'chirp' or 'stepped'"
+        )
     amplitude = _get(stim, "amplitude", "stimulus.", file)
     start = _get(stim, "start_hz", "stimulus.", file)
     stop = _get(stim, "stop_hz", "stimulus.", file)
     if not 0 < start < stop:
         raise RecordingError(
-            f"{file}: stimulus must sweep upwards from a positive start_hz, got "
-            f"start_hz={start}, stop_hz={stop}"
+            f"{file}: keys 'stimulus.start_hz', 'stimulus.stop_hz' must sweep upwards from "
+            f"a positive start, got start_hz={start}, stop_hz={stop}"
         )
     if kind == "chirp":
         dur = _positive(_get(stim, "duration_s", "stimulus.", file), "stimulus.duration_s", file)
         stimulus = Chirp(start, stop, dur, amplitude)
-    elif kind == "stepped":
+    else:
         step = _positive(_get(stim, "step_hz", "stimulus.", file), "stimulus.step_hz", file)
         dwell = _positive(_get(stim, "dwell_s", "stimulus.", file), "stimulus.dwell_s", file)
         stimulus = Stepped(start, stop, step, dwell, amplitude)
-    else:
-        raise RecordingError(
-            f"{file}: key 'stimulus.kind' is {kind!r}, expected 'chirp' or 'stepped'"
-        )
+        if stimulus.dwell_steps(fs) < 1:
+            raise RecordingError(
+                f"{file}: key 'stimulus.dwell_s' = {dwell:g} s is shorter than one "
+                f"controller sample (1/{fs:g} s)"
+            )
+        if "duration_s" in stim:
+            # Optional for a stepped sweep; when given it must agree with nsteps * dwell.
+            dur = _get(stim, "duration_s", "stimulus.", file)
+            if not math.isclose(dur, stimulus.duration_s, rel_tol=1e-9):
+                raise RecordingError(
+                    f"{file}: key 'stimulus.duration_s' = {dur!r} contradicts "
+                    f"{stimulus.n_levels} steps of dwell_s {dwell!r} "
+                    f"(expected {stimulus.duration_s!r})"
+                )
 
     lpf = _get(meta, "lpf", "", file, dict)
     lpf_kind = lpf.get("kind", "butterworth")
@@ -143,7 +223,7 @@ def config_from_sidecar(meta: dict, file: Path) -> SweepConfig:
     dec = _get(out, "decimation", "output.", file, int)
     if dec < 1:
         raise RecordingError(f"{file}: key 'output.decimation' must be >= 1, got {dec}")
-    return SweepConfig(
+    config = SweepConfig(
         stimulus=stimulus,
         sample_rate_hz=fs,
         demod_phase_deg=phi0,
@@ -152,9 +232,38 @@ def config_from_sidecar(meta: dict, file: Path) -> SweepConfig:
         decimation=dec,
         adc_bits=adc_bits,
     )
+    if config.n_rows < 1:
+        raise RecordingError(
+            f"{file}: key 'output.decimation' = {dec} exceeds the stimulus's "
+            f"{config.n_steps} controller samples, so the recording has no rows"
+        )
+    return config
+
+
+def truth_from_sidecar(meta: dict, file: Path) -> dict:
+    """Validate the sidecar's `truth` block (DESIGN Sec. 5) and return it as floats.
+
+    `f_hz`, `Q`, `loop_delay_s`, `gain` and `noise_lsb` are required; `phase_delay_deg`
+    is derived from them and not needed. A recording without `truth` (a measured one)
+    is an error here, since only synthetic recordings carry one.
+    """
+    if "truth" not in meta:
+        raise RecordingError(
+            f"{file}: missing key 'truth' (only synthetic recordings carry the device that "
+            f"made them; expected keys {', '.join(TRUTH_KEYS)})"
+        )
+    truth = _get(meta, "truth", "", file, dict)
+    values = {k: _get(truth, k, "truth.", file) for k in TRUTH_KEYS}
+    for k in ("f_hz", "Q", "gain"):
+        _positive(values[k], f"truth.{k}", file)
+    for k in ("loop_delay_s", "noise_lsb"):
+        if values[k] < 0:
+            raise RecordingError(f"{file}: key 'truth.{k}' must be >= 0, got {values[k]!r}")
+    return values
 
 
 def sidecar_from_config(config: SweepConfig, truth: dict | None = None, extra=None) -> dict:
+    """The `gyrojax-sweep/1` sidecar for `config`; `extra` keys follow the standard ones."""
     controller = {
         "sample_rate_hz": config.sample_rate_hz,
         "demod_phase_deg": config.demod_phase_deg,
@@ -185,17 +294,28 @@ def sidecar_from_config(config: SweepConfig, truth: dict | None = None, extra=No
 
 
 def read_csv_columns(path: Path, columns) -> dict[str, np.ndarray]:
-    """Read a numeric CSV with a header, requiring `columns`; extra columns are kept."""
+    """Read a numeric CSV with a header row, requiring `columns`; extra columns are kept.
+
+    Blank lines are allowed only at the end of the file, so that data row $i$ (from 0)
+    is always row $i + 2$ of the file in messages.
+    """
     try:
-        fh = open(path, newline="")
+        fh = open(path, newline="", encoding="utf-8")
     except FileNotFoundError:
         raise RecordingError(f"{path}: file not found") from None
+    except OSError as e:
+        raise RecordingError(f"{path}: cannot open ({e.strerror})") from None
     with fh:
         reader = csv.reader(fh)
         try:
             header = [h.strip() for h in next(reader)]
         except StopIteration:
             raise RecordingError(f"{path}: empty file, expected a header row") from None
+        except (UnicodeDecodeError, csv.Error) as e:
+            raise RecordingError(f"{path}: row 1: unreadable header ({e})") from None
+        dup = sorted({h for h in header if header.count(h) > 1})
+        if dup:
+            raise RecordingError(f"{path}: row 1: column '{dup[0]}' appears more than once")
         missing = [c for c in columns if c not in header]
         if missing:
             raise RecordingError(
@@ -203,25 +323,36 @@ def read_csv_columns(path: Path, columns) -> dict[str, np.ndarray]:
                 f"expected {', '.join(columns)})"
             )
         cols = {h: [] for h in header}
-        for lineno, row in enumerate(reader, start=2):
-            if not row or all(not c.strip() for c in row):
-                continue
-            if len(row) != len(header):
-                raise RecordingError(
-                    f"{path}: row {lineno} has {len(row)} fields, expected {len(header)}"
-                )
-            for h, cell in zip(header, row, strict=True):
-                try:
-                    v = float(cell)
-                except ValueError:
+        blank_at = None
+        lineno = 1
+        try:
+            for lineno, row in enumerate(reader, start=2):
+                if not row or all(not c.strip() for c in row):
+                    blank_at = blank_at or lineno
+                    continue
+                if blank_at is not None:
                     raise RecordingError(
-                        f"{path}: row {lineno}, column '{h}': {cell!r} is not a number"
-                    ) from None
-                if not math.isfinite(v):
-                    raise RecordingError(
-                        f"{path}: row {lineno}, column '{h}': {cell!r} is not finite"
+                        f"{path}: row {blank_at} is blank but data follows at row {lineno} "
+                        f"(blank lines are allowed only at the end)"
                     )
-                cols[h].append(v)
+                if len(row) != len(header):
+                    raise RecordingError(
+                        f"{path}: row {lineno} has {len(row)} fields, expected {len(header)}"
+                    )
+                for h, cell in zip(header, row, strict=True):
+                    try:
+                        v = float(cell)
+                    except ValueError:
+                        raise RecordingError(
+                            f"{path}: row {lineno}, column '{h}': {cell!r} is not a number"
+                        ) from None
+                    if not math.isfinite(v):
+                        raise RecordingError(
+                            f"{path}: row {lineno}, column '{h}': {cell!r} is not finite"
+                        )
+                    cols[h].append(v)
+        except (UnicodeDecodeError, csv.Error) as e:
+            raise RecordingError(f"{path}: row {lineno + 1}: unreadable ({e})") from None
     return {h: np.asarray(v, dtype=np.float64) for h, v in cols.items()}
 
 
@@ -242,26 +373,35 @@ def _check_rows(path: Path, cols, config: SweepConfig):
             f"(previous row has {t[i - 1]!r})"
         )
     expected = config.time_s
-    tol = 1e-6 * config.sample_period_s
-    off = np.nonzero(np.abs(t - expected) > tol + 1e-12 * np.abs(expected))[0]
+    off = np.nonzero(np.abs(t - expected) > TIME_TOLERANCE_SAMPLES * config.sample_period_s)[0]
     if off.size:
         i = int(off[0])
         raise RecordingError(
             f"{path}: row {i + 2}, column 'time_s': {t[i]!r} does not match sample "
             f"k = {config.row_steps[i]} of the sidecar's timing (expected {expected[i]!r})"
         )
+    f = cols["freq_hz"]
+    f_expected = config.freq_hz
+    off = np.nonzero(np.abs(f - f_expected) > FREQ_TOLERANCE_HZ)[0]
+    if off.size:
+        i = int(off[0])
+        raise RecordingError(
+            f"{path}: row {i + 2}, column 'freq_hz': {f[i]!r} is not the sidecar's stimulus "
+            f"frequency at sample k = {config.row_steps[i]} (expected {f_expected[i]!r})"
+        )
 
 
 def read_sweep(path) -> SweepRecording:
-    """Read and validate a `gyrojax-sweep/1` recording (`STEM.csv` + `STEM.json`)."""
+    """Read and validate a `gyrojax-sweep/1` recording.
+
+    **Arguments:**
+
+    - `path`: `STEM`, `STEM.csv` or `STEM.json`; both files must exist.
+
+    **Returns:** a `SweepRecording`. Raises `RecordingError` on any nonconformity.
+    """
     path = csv_path_of(path)
-    side = sidecar_path(path)
-    if not side.exists():
-        raise RecordingError(f"{side}: missing sidecar for {path} (expected STEM.json beside it)")
-    try:
-        meta = json.loads(side.read_text())
-    except json.JSONDecodeError as e:
-        raise RecordingError(f"{side}: not valid JSON ({e})") from None
+    meta, side = read_sidecar(path)
     config = config_from_sidecar(meta, side)
     cols = read_csv_columns(path, SWEEP_COLUMNS)
     _check_rows(path, cols, config)
@@ -280,37 +420,68 @@ def read_sweep(path) -> SweepRecording:
 # --- atomic writes ----------------------------------------------------------------
 
 
-def atomic_write_text(path, text: str) -> None:
-    """Write `text` to `path` through a temporary file in the same folder and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", newline="") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+def _file_mode() -> int:
+    # mkstemp creates 0600 files; give the result the mode open() would have given it.
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
 
 
-def atomic_write_bytes(path, data: bytes) -> None:
-    path = Path(path)
+def _write_temp(path: Path, data: bytes) -> str:
+    """Write `data` to a new temporary file beside `path`; returns its name."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
-        os.replace(tmp, path)
+        os.chmod(tmp, _file_mode())
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+    return tmp
+
+
+def atomic_write_files(files: dict) -> None:
+    """Write several files `{path: bytes or str}` so that a failure leaves none changed.
+
+    Every file is first written in full to a temporary file beside its target; only when
+    all are written are they renamed into place, in the given order. A failure while
+    writing removes every temporary file and leaves the targets untouched.
+    """
+    temps = []
+    try:
+        for path, data in files.items():
+            if isinstance(data, str):
+                data = data.encode("utf-8")
+            temps.append((_write_temp(Path(path), data), Path(path)))
+        for tmp, path in temps:
+            os.replace(tmp, path)
+    except BaseException:
+        for tmp, _ in temps:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path, text: str) -> None:
+    """Write `text` (UTF-8) to `path` through a temporary file in the same folder."""
+    atomic_write_files({Path(path): text})
+
+
+def atomic_write_bytes(path, data: bytes) -> None:
+    """Write `data` to `path` through a temporary file in the same folder."""
+    atomic_write_files({Path(path): data})
+
+
+def format_json(obj) -> str:
+    """Indented JSON text with a final newline; NaN/inf are refused, not written."""
+    return json.dumps(obj, indent=2, sort_keys=False, allow_nan=False) + "\n"
 
 
 def write_json(path, obj) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
+    """Write `obj` as indented JSON, atomically."""
+    atomic_write_text(path, format_json(obj))
 
 
 def format_csv(columns: dict[str, np.ndarray]) -> str:
@@ -324,22 +495,35 @@ def format_csv(columns: dict[str, np.ndarray]) -> str:
 
 
 def write_sweep(stem, recording: SweepRecording) -> tuple[Path, Path]:
-    """Write `STEM.csv` and `STEM.json`; returns both paths. The CSV is written first."""
+    """Write `STEM.csv` and `STEM.json` together (`atomic_write_files`).
+
+    The standard sidecar keys come from `recording.config` and `recording.truth`; the
+    other keys of `recording.sidecar` are kept, after them.
+
+    **Returns:** `(csv_path, json_path)`.
+    """
     stem = Path(stem)
-    csv_file = stem.with_suffix(".csv")
-    json_file = stem.with_suffix(".json")
-    meta = dict(recording.sidecar) if recording.sidecar else {}
-    meta.update(sidecar_from_config(recording.config, recording.truth))
-    for k, v in (recording.sidecar or {}).items():
-        if k not in ("format", "controller", "stimulus", "lpf", "output", "units", "truth"):
-            meta[k] = v
+    if stem.suffix in (".csv", ".json"):
+        stem = stem.with_suffix("")
+    csv_file = stem.with_name(stem.name + ".csv")
+    json_file = stem.with_name(stem.name + ".json")
+    n = recording.config.n_rows
     columns = {
         "time_s": recording.time_s,
         "freq_hz": recording.freq_hz,
         "d_i": recording.d_i,
         "d_q": recording.d_q,
     }
-    text = format_csv(columns)
-    atomic_write_text(csv_file, text)
-    write_json(json_file, meta)
+    for name, values in columns.items():
+        if np.shape(values) != (n,):
+            raise ValueError(
+                f"write_sweep({csv_file}): column '{name}' has shape {np.shape(values)}, "
+                f"expected ({n},) rows for this config"
+            )
+    extra = {k: v for k, v in (recording.sidecar or {}).items() if k not in SWEEP_KEYS}
+    meta = sidecar_from_config(recording.config, recording.truth, extra)
+    # Both texts are built before anything touches the disk, so a formatting error
+    # (a NaN in the sidecar, say) writes nothing.
+    files = {csv_file: format_csv(columns), json_file: format_json(meta)}
+    atomic_write_files(files)
     return csv_file, json_file

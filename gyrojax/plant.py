@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 from jaxtyping import Array, Float
@@ -68,13 +69,50 @@ def _blocks(E, n):
     return E[:n, :n], E[:n, n:]
 
 
+def _balancing_scale(M, sweeps: int = 3):
+    r"""Powers of two $s$ with $S^{-1}MS$ balanced, $S = \mathrm{diag}(s)$ (Osborne sweeps).
+
+    The oscillator's $AT_s$ holds $\omega^2T_s \approx 2\times10^3$ next to $T_s$, and
+    `jax.scipy.linalg.expm` (no balancing) then loses ~9 digits in $e^{AT_s}[0,1]$;
+    balanced, every entry is exact to ~1e-15 relative (`tests/test_plant.py`). Powers of
+    two make the similarity exact in floating point; the scale carries no derivative.
+    """
+    Ma = jnp.abs(jax.lax.stop_gradient(M))
+    n = M.shape[0]
+    s = jnp.ones(n, M.dtype)
+    for _ in range(sweeps):
+        for i in range(n):
+            B = (Ma * s[None, :] / s[:, None]).at[i, i].set(0.0)
+            c = jnp.sum(B[:, i])
+            r = jnp.sum(B[i, :])
+            ok = (c > 0) & (r > 0)
+            ratio = jnp.where(ok, r, 1.0) / jnp.where(ok, c, 1.0)
+            s = s.at[i].multiply(jnp.exp2(jnp.round(0.5 * jnp.log2(ratio))))
+    return s
+
+
+def _expm(M):
+    """`expm` of a badly scaled matrix through a balancing similarity."""
+    s = _balancing_scale(M)
+    return jsl.expm(M * s[None, :] / s[:, None]) * s[:, None] / s[None, :]
+
+
+def _expm_frechet(M, E):
+    """`expm_frechet` through the same balancing similarity as `_expm`."""
+    s = _balancing_scale(M)
+    fwd = lambda X: X * s[None, :] / s[:, None]
+    back = lambda X: X * s[:, None] / s[None, :]
+    eM, dE = jsl.expm_frechet(fwd(M), fwd(E))
+    return back(eM), back(dE)
+
+
 def discretize(A, B, sample_period_s: float, alpha) -> DiscretePlant:
     """Exact ZOH discretisation of $\\dot s = As + Bu(t-\\tau)$, fractional part `alpha`."""
     n = A.shape[0]
     t0 = (1.0 - alpha) * sample_period_s
     t1 = alpha * sample_period_s
-    E0 = jsl.expm(_augmented(A, B, t0))
-    E1 = jsl.expm(_augmented(A, B, t1))
+    E0 = _expm(_augmented(A, B, t0))
+    E1 = _expm(_augmented(A, B, t1))
     Phi0, G0 = _blocks(E0, n)
     Phi1, G1 = _blocks(E1, n)
     return DiscretePlant(Ad=Phi0 @ Phi1, gamma0=G0, gamma1=Phi0 @ G1)
@@ -90,8 +128,8 @@ def discretize_rate_expansion(A0, A_rate, B, sample_period_s: float, alpha):
     t0 = (1.0 - alpha) * sample_period_s
     t1 = alpha * sample_period_s
     zeros_B = jnp.zeros_like(B)
-    E0, dE0 = jsl.expm_frechet(_augmented(A0, B, t0), _augmented(A_rate, zeros_B, t0))
-    E1, dE1 = jsl.expm_frechet(_augmented(A0, B, t1), _augmented(A_rate, zeros_B, t1))
+    E0, dE0 = _expm_frechet(_augmented(A0, B, t0), _augmented(A_rate, zeros_B, t0))
+    E1, dE1 = _expm_frechet(_augmented(A0, B, t1), _augmented(A_rate, zeros_B, t1))
     Phi0, G0 = _blocks(E0, n)
     Phi1, G1 = _blocks(E1, n)
     dPhi0, dG0 = _blocks(dE0, n)

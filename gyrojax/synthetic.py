@@ -11,6 +11,12 @@ from .params import DriveMode, phase_delay_deg
 from .sweep import SweepConfig, SweepModel, adc_noise
 
 
+@jax.jit
+def _measure(model: SweepModel, device: DriveMode, noise):
+    # One module-level jitted function: repeated simulations of the same shape reuse it.
+    return model.measure(device, noise)
+
+
 def truth_block(device: DriveMode, config: SweepConfig, noise_lsb: float) -> dict:
     """The sidecar `truth` of DESIGN Sec. 5 for a drive-mode-only device."""
     f = float(device.f_hz)
@@ -48,7 +54,7 @@ def synthesize_sweep(
     noise = None
     if noise_lsb > 0:
         noise = adc_noise(jax.random.PRNGKey(seed), config, noise_lsb)
-    d_i, d_q = jax.jit(lambda m, d, n: m.measure(d, n))(model, device, noise)
+    d_i, d_q = _measure(model, device, noise)
     return SweepRecording(
         config=config,
         time_s=config.time_s,

@@ -1,0 +1,280 @@
+"""`gyrojax simulate`: synthetic recordings from the simulated instrument.
+
+`gyrojax simulate sweep` writes a `gyrojax-sweep/1` recording (DESIGN Sec. 5): either a
+new sweep described by options (defaults: the paper's resonator and a 20 s ±2 Hz chirp),
+or, with `--like SIDECAR.json`, a re-simulation of the sweep and device another
+synthetic recording's sidecar describes. `gyrojax simulate closed-loop` comes from
+`gyrojax.commands.closed_loop`.
+
+The sweep is computed on the CPU whatever accelerator is present, so that a seed gives
+the same bytes on every run (a 20 s sweep takes about 2 s there).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from gyrojax.commands import closed_loop
+
+PAPER_F_HZ = 3436.88
+PAPER_Q = 8129.82
+PAPER_PHASE_DELAY_DEG = -5.56
+
+DEFAULT_NOISE_LSB = 3.0
+"""ADC noise of a new sweep, LSB rms per controller sample.
+
+A full-scale sine of a 20-bit converter is $2^{19}/\\sqrt2$ = 370 728 LSB rms; precision
+20-bit SAR ADCs specify an SNR of about 100–104 dB, i.e. 2.3–3.7 LSB rms of noise.
+3 LSB rms is an SNR of 101.8 dB (16.6 effective bits). The rounding to integer LSB
+adds its own $1/\\sqrt{12}$ = 0.29 LSB rms on top.
+"""
+
+DEFAULT_SPAN_HZ = {"chirp": 2.0, "stepped": 1.0}
+"""Half-width of the default sweep around `--f-hz`, per stimulus kind."""
+
+# Options of a new sweep: (flag, type, default, help). Every default is None in argparse
+# so that `--like` can tell which ones were given; the defaults below fill in the rest.
+SWEEP_OPTIONS = (
+    ("--kind", str, "chirp", "stimulus: linear 'chirp' or 'stepped' sine"),
+    ("--start-hz", float, None, "first frequency (default: f_hz - 2 Hz chirp, - 1 Hz stepped)"),
+    ("--stop-hz", float, None, "last frequency (default: f_hz + 2 Hz chirp, + 1 Hz stepped)"),
+    ("--duration-s", float, 20.0, "chirp duration"),
+    ("--step-hz", float, 0.1, "stepped sweep: frequency step"),
+    ("--dwell-s", float, 2.0, "stepped sweep: time on each step"),
+    ("--amplitude", float, 1.0, "drive code amplitude a, u_k = a sin(theta_k)"),
+    ("--sample-rate-hz", float, 200_000.0, "controller sample rate f_s"),
+    ("--decimation", int, 200, "controller samples per output row"),
+    ("--lpf-order", int, 2, "Butterworth LPF order of the demodulator"),
+    ("--lpf-cutoff-hz", float, 20.0, "LPF cutoff"),
+    ("--demod-phase-deg", float, 0.0, "demodulation initial phase phi_0"),
+    ("--adc-bits", int, 20, "ADC width; 0 for an unquantised ADC"),
+    ("--f-hz", float, PAPER_F_HZ, "device: natural frequency of the drive mode"),
+    ("--q", float, PAPER_Q, "device: quality factor"),
+    ("--gain", float, 1e10, "device: ADC reading per unit displacement, LSB/m"),
+)
+DELAY_OPTIONS = (
+    ("--loop-delay-s", float, None, "device: transport delay tau"),
+    (
+        "--phase-delay-deg",
+        float,
+        PAPER_PHASE_DELAY_DEG,
+        "device: phase delay phi_e at f_hz, sets tau (DESIGN Sec. 3)",
+    ),
+)
+KIND_ONLY = {"duration_s": "chirp", "step_hz": "stepped", "dwell_s": "stepped"}
+
+
+def _dest(flag: str) -> str:
+    return flag.lstrip("-").replace("-", "_")
+
+
+def register(subparsers) -> None:
+    """Add `simulate` with its `sweep` and `closed-loop` subcommands."""
+    parser = subparsers.add_parser(
+        "simulate",
+        help="simulate recordings (sweeps, the closed loop)",
+        description="Simulate the instrument and write recordings with their sidecars.",
+    )
+    sub = parser.add_subparsers(dest="simulate_command", metavar="WHAT", required=True)
+    _register_sweep(sub)
+    closed_loop.register(sub)
+
+
+def _register_sweep(sub) -> None:
+    p = sub.add_parser(
+        "sweep",
+        help="simulate an open-loop frequency sweep recording (gyrojax-sweep/1)",
+        description=(
+            "Simulate an open-loop frequency sweep of the drive mode and write STEM.csv and "
+            "STEM.json (gyrojax-sweep/1, with a 'truth' block). With --like, re-simulate the "
+            "sweep and device a synthetic recording's sidecar describes; otherwise describe "
+            "a new sweep with the options below (defaults: the paper's resonator, a 20 s "
+            "+-2 Hz chirp at 200 kHz)."
+        ),
+    )
+    p.add_argument("--out", required=True, metavar="STEM", help="write STEM.csv and STEM.json")
+    p.add_argument(
+        "--like",
+        metavar="SIDECAR",
+        help="re-simulate the recording this sidecar (STEM.json) describes, its 'truth' "
+        "block as the device; combines only with --seed, --noise/--no-noise, --noise-lsb",
+    )
+    p.add_argument(
+        "--noise",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="add white Gaussian ADC noise, or with --no-noise only the ADC's rounding "
+        "(default: --noise)",
+    )
+    p.add_argument(
+        "--noise-lsb",
+        type=float,
+        default=None,
+        help=f"ADC noise, LSB rms per controller sample (default: {DEFAULT_NOISE_LSB:g}, "
+        "or the sidecar's truth.noise_lsb with --like)",
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="PRNG seed of the noise (default: 0, or the seed the --like sidecar records)",
+    )
+    group = p.add_argument_group("new sweep (not with --like)")
+    for flag, kind, default, text in SWEEP_OPTIONS:
+        extra = {"choices": ("chirp", "stepped")} if flag == "--kind" else {}
+        if default is not None:
+            text = f"{text} (default: {default:g})" if kind is not str else f"{text} ({default})"
+        group.add_argument(flag, type=kind, default=None, help=text, **extra)
+    delay = group.add_mutually_exclusive_group()
+    for flag, kind, default, text in DELAY_OPTIONS:
+        if default is not None:
+            text = f"{text} (default: {default:g})"
+        delay.add_argument(flag, type=kind, default=None, help=text)
+    p.set_defaults(func=run_sweep)
+
+
+def run_sweep(args) -> int:
+    """`gyrojax simulate sweep`: build device and config, simulate, write, summarise."""
+    import jax
+
+    from gyrojax.cli import CommandError
+    from gyrojax.io import RecordingError, write_sweep
+    from gyrojax.params import DriveMode, phase_delay_deg
+    from gyrojax.sweep import MAX_LOOP_DELAY_S
+    from gyrojax.synthetic import synthesize_sweep
+
+    try:
+        if args.like is not None:
+            truth, config, noise_lsb, seed = _like(args)
+        else:
+            truth, config, noise_lsb, seed = _new(args)
+    except RecordingError as e:
+        raise CommandError(str(e)) from None
+    except ValueError as e:  # SweepConfig / LowPass refuse impossible settings
+        raise CommandError(str(e)) from None
+
+    f_hz, tau = truth["f_hz"], truth["loop_delay_s"]
+    if not 0.0 <= tau <= MAX_LOOP_DELAY_S:
+        raise CommandError(
+            f"loop delay {tau:g} s is outside 0..{MAX_LOOP_DELAY_S:g} s, the range the sweep "
+            f"model represents (phase delay {phase_delay_deg(f_hz, tau, config.sample_rate_hz):g}"
+            f" deg at {f_hz:g} Hz)"
+        )
+    with jax.default_device(jax.devices("cpu")[0]):
+        device = DriveMode(f_hz, truth["Q"], tau, truth["gain"])
+        recording = synthesize_sweep(device, config, noise_lsb=noise_lsb, seed=seed)
+    recording.sidecar = {"simulation": {"generator": "gyrojax simulate sweep", "seed": seed}}
+    csv_file, json_file = write_sweep(args.out, recording)
+
+    st = config.stimulus
+    noise = f"noise {noise_lsb:g} LSB rms, seed {seed}" if noise_lsb else "no ADC noise"
+    phi = recording.truth["phase_delay_deg"]
+    print(
+        f"wrote {csv_file} and {json_file}: {st.kind} {st.start_hz:g}-{st.stop_hz:g} Hz over "
+        f"{st.duration_s:g} s, {config.n_rows} rows; f {f_hz:g} Hz, Q {truth['Q']:g}, "
+        f"phase delay {phi:.3f} deg (tau {tau * 1e6:.4f} us); {noise}"
+    )
+    return 0
+
+
+def _noise(args, default: float) -> float:
+    from gyrojax.cli import CommandError
+
+    if args.noise_lsb is not None and not args.noise_lsb >= 0:
+        raise CommandError(f"--noise-lsb must be >= 0, got {args.noise_lsb:g}")
+    if not args.noise:
+        if args.noise_lsb:
+            raise CommandError(f"--no-noise contradicts --noise-lsb {args.noise_lsb:g}")
+        return 0.0
+    return default if args.noise_lsb is None else args.noise_lsb
+
+
+def _seed(args, default: int) -> int:
+    from gyrojax.cli import CommandError
+
+    seed = default if args.seed is None else args.seed
+    if not 0 <= seed < 2**63:
+        raise CommandError(f"--seed must be in 0..2**63-1, got {seed}")
+    return seed
+
+
+def _like(args):
+    from gyrojax.cli import CommandError
+    from gyrojax.io import config_from_sidecar, read_sidecar, truth_from_sidecar
+
+    given = [
+        flag for flag, *_ in SWEEP_OPTIONS + DELAY_OPTIONS if getattr(args, _dest(flag)) is not None
+    ]
+    if given:
+        raise CommandError(
+            f"--like takes the sweep and the device from its sidecar; {given[0]} cannot be "
+            f"combined with it (only --seed, --noise/--no-noise, --noise-lsb)"
+        )
+    meta, side = read_sidecar(args.like)
+    config = config_from_sidecar(meta, side)
+    truth = truth_from_sidecar(meta, side)
+    recorded = meta.get("simulation", {})
+    recorded_seed = recorded.get("seed", 0) if isinstance(recorded, dict) else 0
+    if isinstance(recorded_seed, bool) or not isinstance(recorded_seed, int):
+        raise CommandError(
+            f"{side}: key 'simulation.seed' must be an integer, got {recorded_seed!r}"
+        )
+    return truth, config, _noise(args, truth["noise_lsb"]), _seed(args, recorded_seed)
+
+
+def _new(args):
+    from gyrojax.cli import CommandError
+    from gyrojax.params import loop_delay_from_phase
+    from gyrojax.stimulus import Chirp, Stepped
+    from gyrojax.sweep import SweepConfig
+
+    opt = {}
+    for flag, _, default, _ in SWEEP_OPTIONS + DELAY_OPTIONS:
+        value = getattr(args, _dest(flag))
+        opt[_dest(flag)] = default if value is None else value
+    kind = opt["kind"]
+    for name, only in KIND_ONLY.items():
+        if getattr(args, name) is not None and kind != only:
+            flag = "--" + name.replace("_", "-")
+            raise CommandError(f"{flag} applies to --kind {only}, not --kind {kind}")
+    for name in ("f_hz", "q", "gain", "amplitude"):
+        if not opt[name] > 0:
+            raise CommandError(f"--{name.replace('_', '-')} must be > 0, got {opt[name]:g}")
+
+    f_hz, fs = opt["f_hz"], opt["sample_rate_hz"]
+    span = DEFAULT_SPAN_HZ[kind]
+    # round() keeps f +- span at the decimal the user typed (3436.88 - 2 -> 3434.88).
+    start = round(f_hz - span, 9) if opt["start_hz"] is None else opt["start_hz"]
+    stop = round(f_hz + span, 9) if opt["stop_hz"] is None else opt["stop_hz"]
+    if not 0 < start < stop:
+        raise CommandError(f"need 0 < --start-hz < --stop-hz, got {start:g} and {stop:g}")
+    if kind == "chirp":
+        if not opt["duration_s"] > 0:
+            raise CommandError(f"--duration-s must be > 0, got {opt['duration_s']:g}")
+        stimulus = Chirp(start, stop, opt["duration_s"], opt["amplitude"])
+    else:
+        if not (opt["step_hz"] > 0 and opt["dwell_s"] > 0):
+            raise CommandError("--step-hz and --dwell-s must be > 0")
+        stimulus = Stepped(start, stop, opt["step_hz"], opt["dwell_s"], opt["amplitude"])
+    if opt["adc_bits"] != 0 and not 2 <= opt["adc_bits"] <= 32:
+        raise CommandError(f"--adc-bits must be 0 (unquantised) or 2..32, got {opt['adc_bits']}")
+    config = SweepConfig(
+        stimulus=stimulus,
+        sample_rate_hz=fs,
+        demod_phase_deg=opt["demod_phase_deg"],
+        lpf_order=opt["lpf_order"],
+        lpf_cutoff_hz=opt["lpf_cutoff_hz"],
+        decimation=opt["decimation"],
+        adc_bits=opt["adc_bits"] or None,
+    )
+    if config.n_rows < 1:
+        raise CommandError(
+            f"--decimation {config.decimation} exceeds the sweep's {config.n_steps} controller "
+            f"samples: the recording would have no rows"
+        )
+    if opt["loop_delay_s"] is not None:
+        tau = opt["loop_delay_s"]
+    else:
+        tau = float(loop_delay_from_phase(opt["phase_delay_deg"], f_hz, fs))
+    truth = {"f_hz": f_hz, "Q": opt["q"], "loop_delay_s": tau, "gain": opt["gain"]}
+    return truth, config, _noise(args, DEFAULT_NOISE_LSB), _seed(args, 0)
