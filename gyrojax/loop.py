@@ -54,6 +54,9 @@ from .plant import discretize_rate_expansion, resonator_matrices, split_delay
 
 TWO_PI = 2.0 * np.pi
 DEG = np.pi / 180.0
+LOCK_FRACTION = 0.01
+UNROLL = 1
+"""The PLL's phase detector counts only above this fraction of the amplitude setpoint."""
 
 # Telemetry channels (DESIGN Sec. 4), in CSV column order. Units in `TELEMETRY_UNITS`.
 TELEMETRY_CHANNELS = (
@@ -514,6 +517,7 @@ def _row_runner(params: LoopParams, config: LoopConfig, key):
     kp = jnp.stack([ctl.pll_kp, ctl.agc_kp, ctl.ftr_kp, ctl.ftr_kp, 0.0])
     ki_ts = jnp.stack([ctl.pll_ki, ctl.agc_ki, ctl.ftr_ki, ctl.ftr_ki, ctl.comp_ki]) * ts
     dds_offset = jnp.stack([0.0, ctl.reference_offset_hz])
+    lock_level = LOCK_FRACTION * ctl.amplitude_ref
 
     temperature0 = _temperature_c(env, 0.0)
     if not config.time_varying_plant:
@@ -577,10 +581,16 @@ def _row_runner(params: LoopParams, config: LoopConfig, key):
             mix = meas[np.array([0, 0, 1, 1])] * tr[np.array([0, 1, 0, 1])]
             lpf, dem = sos_step(st.lpf, mix, sos)
             lpf_ref, d_ref = sos_step(st.lpf_ref, meas[0] * tr[4], sos_r)
-            e_pll = jnp.arctan2(dem[0], -dem[1])
             amp = jnp.hypot(dem[0], dem[1])
+            # No phase before there is amplitude (a lock detector): atan2(0, -0) = π.
+            e_pll = jnp.where(amp > lock_level, jnp.arctan2(dem[0], -dem[1]), 0.0)
             err = jnp.stack([e_pll, ctl.amplitude_ref - amp, dem[2], dem[3], -comp_gate * d_ref])
-            integ = jnp.clip(st.integ + ki_ts * err, lo, hi)
+            # Conditional integration (anti-windup): hold an integrator whose output is
+            # saturated in the direction it would move.
+            step_i = ki_ts * err
+            pre = kp * err + st.integ
+            held = ((pre >= hi) & (step_i > 0)) | ((pre <= lo) & (step_i < 0))
+            integ = jnp.clip(jnp.where(held, st.integ, st.integ + step_i), lo, hi)
             u = jnp.clip(kp * err + integ, lo, hi)  # [Δf, a_d, V_Ω, V_Q, φ0]
             f = ctl.f_center_hz + u[0]
             code_x = u[1] * tr[2] + ref_amp * tr[5]
@@ -596,7 +606,7 @@ def _row_runner(params: LoopParams, config: LoopConfig, key):
             return LoopState(s, dac, dds, lpf, lpf_ref, integ, out, st.drift), None
 
         state = state._replace(drift=drift)
-        state, _ = jax.lax.scan(step, state, noise, length=dec)
+        state, _ = jax.lax.scan(step, state, noise, length=dec, unroll=UNROLL)
         o = state.out
         f = o[0]
         k_last = (n + 1) * dec - 1

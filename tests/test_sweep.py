@@ -58,18 +58,24 @@ def _level_ends(config):
 
 
 @pytest.mark.parametrize(
-    "device, stimulus",
+    "device, stimulus, options",
     [
         # Q = 400: ring-down Q/(pi f) = 37 ms, 0.6 s dwell = 16 ring-downs; +-12 Hz is
         # +-1.4 half-power bandwidths (f/Q = 8.6 Hz).
-        (fast_device(), Stepped(FX - 12.0, FX + 12.0, 4.0, 0.6)),
+        (fast_device(), Stepped(FX - 12.0, FX + 12.0, 4.0, 0.6), {}),
+        # Same with a demodulation phase and an order-4 LPF (slowest pole 48/s: e^-29).
+        (
+            fast_device(),
+            Stepped(FX - 12.0, FX + 12.0, 4.0, 0.6),
+            dict(demod_phase_deg=40.0, lpf_order=4),
+        ),
         # The paper's Q = 8130: ring-down 0.75 s, 10 s dwell = 13 ring-downs; +-0.4 Hz is
         # +-1 bandwidth (0.42 Hz).
-        (paper_device(), Stepped(FX - 0.4, FX + 0.4, 0.2, 10.0)),
+        (paper_device(), Stepped(FX - 0.4, FX + 0.4, 0.2, 10.0), {}),
     ],
-    ids=["Q400", "paper"],
+    ids=["Q400", "Q400-phi0-order4", "paper"],
 )
-def test_settled_sweep_matches_sampled_steady_state(device, stimulus):
+def test_settled_sweep_matches_sampled_steady_state(device, stimulus, options):
     # After a step the free response at fx has amplitude at most
     # (|X_prev| + |X_new|) (position and velocity mismatch, f ~ fx) and decays as
     # exp(-pi fx t / Q); the LPF passes it (beat < cutoff) with gain <= 1. The LPF's own
@@ -77,7 +83,7 @@ def test_settled_sweep_matches_sampled_steady_state(device, stimulus):
     # last row of each dwell is below 2 (1 + |X_prev|/|X_new|) exp(-pi fx T_dwell / Q)
     # (factor 2 for the LPF's passband overshoot and velocity ratio ~ f/fx), plus the
     # chain's round-off. The criteria (1e-4 amplitude, 1e-3 deg) must hold too.
-    config = gyrojax.SweepConfig(stimulus, decimation=200)
+    config = gyrojax.SweepConfig(stimulus, decimation=200, **options)
     d_i, d_q = (np.asarray(v) for v in _run(gyrojax.SweepModel(config), device))
     decay = np.exp(-np.pi * float(device.f_hz) * stimulus.dwell_s / float(device.Q))
     prev_amp = 0.0
@@ -90,9 +96,10 @@ def test_settled_sweep_matches_sampled_steady_state(device, stimulus):
         assert rel < min(bound, 1e-4), (f - FX, rel, bound)
         assert abs(dphase) < min(np.degrees(bound), 1e-3), (f - FX, dphase)
         prev_amp = amp
-    # The oracle's phase really spans resonance: -90 deg + phi_e at fx.
+    # The oracle's phase really spans resonance: -90 deg + phi_e - phi0 at fx.
     mid = analytic.sweep_steady_state(FX, device, config)
-    assert float(mid.phase_deg) == pytest.approx(-90.0 - 5.56, abs=1e-3)
+    expected = -90.0 - 5.56 - config.demod_phase_deg
+    assert float(mid.phase_deg) == pytest.approx(expected, abs=1e-3)
 
 
 def test_phase_is_linear_in_loop_delay_across_sample_boundaries():
@@ -125,6 +132,10 @@ def test_phase_is_linear_in_loop_delay_across_sample_boundaries():
     line = phases[0] - 360.0 * f * (taus - taus[0])
     tol = 2 * np.ptp(alias) + 1e-7
     assert np.max(np.abs(phases - line)) < tol, (np.max(np.abs(phases - line)), tol)
+    # Sharper: the departure from the line *is* the aliasing term (measured: it swings by
+    # 4e-7 deg and is matched to ~3e-9 deg). Transient 2 e^-22 rad = 3e-8 deg; 1e-7 deg.
+    alias = np.array(alias)
+    assert np.max(np.abs(phases - line - (alias - alias[0]))) < 1e-7
     # Continuity: tau = b Ts -+ 1e-9 Ts differ in phase by 360 f 2e-9 Ts = 1.2e-8 deg.
     for b in (1, 2, 3):
         lo = np.argmin(np.abs(taus - (b - 1e-9) * TS))

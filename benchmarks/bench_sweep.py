@@ -1,0 +1,254 @@
+"""Sweep simulation speed: JAX evaluations against a numba loop of the same chain.
+
+Measures controller steps per second of the open-loop sweep chain of `gyrojax.sweep`
+(delayed-ZOH drive-mode plant, DDS, mixers, DF2T Butterworth LPFs, decimated output):
+
+(a) `SweepModel` (block-parallel), jitted;
+(b) `simulate_sweep_reference` (literal nested `lax.scan`);
+(c) `jax.jacfwd` of `SweepModel` over (f, Q, tau, gain): value and 4 tangents;
+(d) a `numba.njit` sequential loop of the same recurrence, in the same run.
+
+(d)'s output is checked against (a) to 1e-9 of max|D| (the round-off budget of the
+chain, see `tests/test_sweep.py`), so the comparison is of one computation; the script
+fails (exit 1, no table) otherwise.
+Each time is the median of `--repeats` runs after a warm-up call (compile excluded,
+reported separately). Writes a markdown table to `benchmarks/results/sweep.md`.
+
+Usage: `python benchmarks/bench_sweep.py [--quick] [--repeats N] [--output PATH]`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+RESULTS = Path(__file__).resolve().parent / "results" / "sweep.md"
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _timed(fn, repeats):
+    """(compile+first call seconds, median seconds of `repeats` later calls)."""
+    t0 = time.perf_counter()
+    fn()
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return first, statistics.median(times)
+
+
+def _numba_sweep_fn():
+    import numba
+
+    @numba.njit(cache=False, fastmath=False)
+    def sweep(Ad, g0, g1, d, gain, amp, f0, df_per_step, fs, phi0, sos, dec, rows, nbuf):
+        ts = 1.0 / fs
+        nsec = sos.shape[0]
+        zi = np.zeros((nsec, 2))
+        zq = np.zeros((nsec, 2))
+        buf = np.zeros(nbuf)
+        s0 = 0.0
+        s1 = 0.0
+        phase = 0.0
+        head = 0  # buf[(head + j) % nbuf] = u_{k-j}
+        out_i = np.empty(rows)
+        out_q = np.empty(rows)
+        two_pi = 2.0 * np.pi
+        k = 0
+        for n in range(rows):
+            yi = 0.0
+            yq = 0.0
+            for _ in range(dec):
+                xm = gain * s0
+                arg = two_pi * phase + phi0
+                vi = xm * np.sin(arg)
+                vq = xm * np.cos(arg)
+                for i in range(nsec):
+                    b0, b1, b2 = sos[i, 0], sos[i, 1], sos[i, 2]
+                    a1, a2 = sos[i, 4], sos[i, 5]
+                    yi = b0 * vi + zi[i, 0]
+                    zi[i, 0] = b1 * vi - a1 * yi + zi[i, 1]
+                    zi[i, 1] = b2 * vi - a2 * yi
+                    vi = yi
+                    yq = b0 * vq + zq[i, 0]
+                    zq[i, 0] = b1 * vq - a1 * yq + zq[i, 1]
+                    zq[i, 1] = b2 * vq - a2 * yq
+                    vq = yq
+                u = amp * np.sin(two_pi * phase)
+                head = (head - 1) % nbuf
+                buf[head] = u
+                ud = buf[(head + d) % nbuf]
+                ud1 = buf[(head + d + 1) % nbuf]
+                n0 = Ad[0, 0] * s0 + Ad[0, 1] * s1 + g0[0] * ud + g1[0] * ud1
+                n1 = Ad[1, 0] * s0 + Ad[1, 1] * s1 + g0[1] * ud + g1[1] * ud1
+                s0 = n0
+                s1 = n1
+                nxt = phase + (f0 + df_per_step * k) * ts
+                phase = nxt - np.floor(nxt)
+                k += 1
+            out_i[n] = yi
+            out_q[n] = yq
+        return out_i, out_q
+
+    return sweep
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        epilog="Results: benchmarks/results/sweep.md (markdown table, overwritten).",
+    )
+    parser.add_argument("--quick", action="store_true", help="2 s chirp instead of 20 s")
+    parser.add_argument("--repeats", type=int, default=5, help="timed runs per method (>=5)")
+    parser.add_argument("--output", type=Path, default=RESULTS, help="markdown file to write")
+    args = parser.parse_args(argv)
+    if args.repeats < 5:
+        parser.error("--repeats must be >= 5")
+
+    import jax
+    import jax.numpy as jnp
+
+    import gyrojax
+    from gyrojax.plant import discretize_drive_mode
+
+    duration = 2.0 if args.quick else 20.0
+    config = gyrojax.paper_chirp_config(duration_s=duration)
+    device = gyrojax.DriveMode.paper()
+    n_steps = config.n_rows * config.decimation
+    print(f"chirp {duration:g} s: {n_steps} controller steps, {config.n_rows} rows", flush=True)
+
+    t0 = time.perf_counter()
+    model = gyrojax.SweepModel(config)
+    t_build = time.perf_counter() - t0
+    run_model = jax.jit(lambda m, d: m(d))
+
+    def params_fn(p):
+        d_i, d_q = model(gyrojax.DriveMode(p[0], p[1], p[2], p[3]))
+        return jnp.stack([d_i, d_q])
+
+    jac = jax.jit(jax.jacfwd(params_fn))
+    p0 = jnp.stack([device.f_hz, device.Q, device.loop_delay_s, device.gain])
+
+    # (d) numba, with the plant matrices of gyrojax.plant (the same discretisation).
+    plant, d = discretize_drive_mode(device, config.sample_rate_hz)
+    st = config.stimulus
+    nbuf = config.delay_line_length
+    numba_args = (
+        np.asarray(plant.Ad),
+        np.asarray(plant.gamma0[:, 0]),
+        np.asarray(plant.gamma1[:, 0]),
+        int(d),
+        float(device.gain),
+        float(st.amplitude),
+        float(st.start_hz),
+        (st.stop_hz - st.start_hz) / st.n_steps(config.sample_rate_hz),
+        float(config.sample_rate_hz),
+        float(np.deg2rad(config.demod_phase_deg)),
+        np.ascontiguousarray(config.lowpass.sos()),
+        int(config.decimation),
+        int(config.n_rows),
+        int(nbuf),
+    )
+    sweep_numba = _numba_sweep_fn()
+
+    block = jax.block_until_ready
+    outputs = {}
+
+    def keep(key, fn):
+        def call():
+            outputs[key] = fn()
+
+        return call
+
+    methods = [
+        (
+            "SweepModel (block-parallel, jit)",
+            keep("model", lambda: block(run_model(model, device))),
+        ),
+        (
+            "simulate_sweep_reference (nested scan)",
+            lambda: block(gyrojax.simulate_sweep_reference(device, config)),
+        ),
+        ("jacfwd(SweepModel), 4 params", lambda: block(jac(p0))),
+        ("numba njit sequential loop", keep("numba", lambda: sweep_numba(*numba_args))),
+    ]
+    results = []
+    for name, fn in methods:
+        first, med = _timed(fn, args.repeats)
+        results.append((name, first, med))
+        rate = n_steps / med / 1e6
+        print(f"{name:40s} first {first:7.3f} s  median {med:8.4f} s  {rate:8.2f} M steps/s")
+
+    # Same computation: numba's rows against SweepModel's, within the chain's budget.
+    ref = tuple(np.asarray(v) for v in outputs["model"])
+    nb = outputs["numba"]
+    diff = max(np.max(np.abs(a - b)) for a, b in zip(nb, ref, strict=True))
+    rel = diff / max(np.max(np.abs(b)) for b in ref)
+    print(f"numba vs SweepModel: {rel:.2e} of max|D|", flush=True)
+    if not rel < 1e-9:
+        print(f"FAIL: numba and SweepModel differ by {rel:.2e} > 1e-9", file=sys.stderr)
+        return 1
+    t_numba = results[-1][2]
+
+    lines = [
+        "# Sweep simulation benchmark",
+        "",
+        f"Generated by `python benchmarks/bench_sweep.py{' --quick' if args.quick else ''}`.",
+        "",
+        f"- date: {datetime.datetime.now().astimezone().isoformat(timespec='seconds')}",
+        f"- machine: `{platform.machine()}`, {_cpu_model()}, {os.cpu_count()} cores",
+        f"- jax {jax.__version__}, numba {__import__('numba').__version__}, "
+        f"numpy {np.__version__}, python {platform.python_version()}",
+        f"- load average at start: {', '.join(f'{x:.2f}' for x in os.getloadavg())}",
+        f"- problem: paper chirp ±2 Hz around 3436.88 Hz, {duration:g} s at 200 kHz = "
+        f"{n_steps} controller steps, decimation {config.decimation}, LPF order "
+        f"{config.lpf_order} at {config.lpf_cutoff_hz:g} Hz; paper drive mode.",
+        f"- numba output agrees with SweepModel to {rel:.1e} of max|D| (checked < 1e-9).",
+        f"- median of {args.repeats} runs after one warm-up call; 'first call' includes "
+        "JIT compilation.",
+        f"- `SweepModel(config)` precomputes the drive code and mixer references in numpy "
+        f"once per recording ({t_build:.2f} s here, not in the per-call times); the numba "
+        "loop computes its sines every call.",
+        "- **caveat**: measured on a machine shared with other engineers' jobs at the same "
+        "time; absolute rates are noisy, ratios measured in one run are more robust.",
+        "",
+        "| method | first call (s) | median (s) | M steps/s | speed vs numba |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for name, first, med in results:
+        lines.append(
+            f"| {name} | {first:.3f} | {med:.4f} | {n_steps / med / 1e6:.2f} | "
+            f"{t_numba / med:.2f}x |"
+        )
+    lines += [
+        "",
+        "jacfwd rate counts each controller step once (it carries the value and 4 tangents).",
+        "",
+    ]
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    args.output.write_text("\n".join(lines))
+    print(f"wrote {args.output}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

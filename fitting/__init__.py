@@ -1,0 +1,30 @@
+"""Identification of a sweep recording: $f$, $Q$, loop delay and gain with honest errors.
+
+Public API (everything else is private to its module):
+
+- `fit_sweep(recording, model=..., fit_offsets=..., fitter=...) -> FitResult`
+- `fit_steady_state(recording) -> FitResult` (the Lorentzian baseline)
+- `fit_many(recordings, ...) -> list[FitResult]` (one `vmap`ped solve)
+- `estimate_start(recording) -> StartEstimate`
+- `TimeDomainFitter(config)`, `TimeDomainModel(config)`, `RowNoiseWhitener.from_config`
+- errors: `FitError`, `ResonanceNotInSweep`, `RecordingTooShort`, `FitNotConverged`,
+  `ParameterNotIdentified`
+"""
+
+from gyrojax import _x64  # noqa: F401
+
+from .errors import FitError as FitError
+from .errors import FitNotConverged as FitNotConverged
+from .errors import ParameterNotIdentified as ParameterNotIdentified
+from .errors import RecordingTooShort as RecordingTooShort
+from .errors import ResonanceNotInSweep as ResonanceNotInSweep
+from .least_squares import TimeDomainFitter as TimeDomainFitter
+from .least_squares import fit_sweep as fit_sweep
+from .model import PARAMETER_NAMES as PARAMETER_NAMES
+from .model import TimeDomainModel as TimeDomainModel
+from .model import steady_state_response as steady_state_response
+from .noise import RowNoiseWhitener as RowNoiseWhitener
+from .result import FitResult as FitResult
+from .steady_state import StartEstimate as StartEstimate
+from .steady_state import estimate_start as estimate_start
+from .steady_state import fit_steady_state as fit_steady_state

@@ -1,0 +1,263 @@
+r"""Identify $f$, $Q$, loop delay and gain from a sweep by fitting the exact signal chain.
+
+The residual is $r(\theta) = W\,(D_\mathrm{model}(\theta) - D_\mathrm{data})$, with
+$D_\mathrm{model}$ the noise-free `TimeDomainModel` (resonator transient, delayed ZOH,
+mixers, LPF from zero state, decimation: everything that made the recording) and $W$ the
+`RowNoiseWhitener` of the recording's LPF and decimation, which turns the strongly
+correlated row noise into independent innovations. The sum of squares is then the exact
+Gaussian negative log-likelihood up to the ADC noise $\sigma$, estimated from the
+whitened residual, and the Gauss–Newton covariance $\hat\sigma^2(J^\top J)^{-1}$ is the
+honest one (tests: coverage over seeded recordings).
+
+Pipeline of `fit_sweep(..., model="time-domain")`:
+
+1. `estimate_start`: peak, half-power width and phase of $|D|$ (fails loudly when the
+   resonance is not inside the sweep or the response has not rung down).
+2. `fit_steady_state`: the Lorentzian-with-delay fit of every row, a robust coarse
+   refinement (cheap: no scan over controller steps). Its result starts step 3.
+3. Levenberg–Marquardt on the whitened time-domain residual, solver coordinates in
+   units of the steady-state model's nominal standard deviations.
+4. Delay branch: a sweep sees $\tau$ modulo $1/f$. If the fit lands outside the
+   reported branch $[-T_s/2, 1/f - T_s/2)$ (its start can be pushed across the wrap
+   by the chirp's phase lag), it is refitted once from $\tau \pm 1/f$ and the better
+   likelihood is kept.
+5. Checks: solver success; the fitted $f$ inside the sweep; $Q$ identified (relative
+   standard deviation below `MAX_RELATIVE_STD_Q`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from gyrojax.io import SweepRecording
+from gyrojax.params import DriveMode
+from gyrojax.sweep import MAX_LOOP_DELAY_S, SweepConfig, SweepModel
+
+from .errors import FitNotConverged, ParameterNotIdentified, ResonanceNotInSweep
+from .model import ParameterReference, TimeDomainModel, device_to_theta, theta_to_device
+from .noise import RowNoiseWhitener
+from .result import FitResult
+from .solver import ResidualProblem, SolveOutput, covariance_from_jacobian, solve
+from .steady_state import estimate_start, fit_steady_state, steady_state_jacobian
+
+__all__ = [
+    "MAX_RELATIVE_STD_Q",
+    "TimeDomainFitter",
+    "TimeDomainProblem",
+    "fit_sweep",
+]
+
+MAX_RELATIVE_STD_Q = 0.01
+"""A fit whose Q has a relative standard deviation above this refuses to report."""
+
+MODELS = ("time-domain", "steady-state")
+
+
+class TimeDomainProblem(ResidualProblem):
+    """Whitened residual of the exact chain against the rows, per unit ADC $\\sigma$."""
+
+    model: TimeDomainModel
+    whitener: RowNoiseWhitener
+    data: Float[Array, "rows 2"]
+    ref: ParameterReference
+    theta0: Float[Array, " p"]
+    scale: Float[Array, " p"]
+
+    def residual_theta(self, theta):
+        device, offsets = theta_to_device(theta, self.ref)
+        model = self.model(device, offsets if theta.shape[0] > 4 else None)
+        return self.whitener.whiten(model - self.data).reshape(-1)
+
+
+class TimeDomainFitter(eqx.Module):
+    """Everything about a sweep configuration a time-domain fit reuses across recordings.
+
+    Build once per configuration (`TimeDomainFitter(config)`); `fit`, `fit_many` and the
+    CLI take it as an optional argument so a batch of recordings of the same shape
+    compiles once.
+    """
+
+    model: TimeDomainModel
+    whitener: RowNoiseWhitener
+
+    def __init__(self, config: SweepConfig, sweep_model: SweepModel | None = None):
+        self.model = TimeDomainModel(config, sweep_model)
+        self.whitener = RowNoiseWhitener.from_config(config)
+
+    @property
+    def config(self) -> SweepConfig:
+        return self.model.config
+
+    def problem(self, data, start: DriveMode, freq_hz, fit_offsets=False, offsets0=None):
+        """The `TimeDomainProblem` for `data` (rows, 2) starting at `start`."""
+        cfg = self.config
+        ts = cfg.sample_period_s
+        tau = float(np.clip(float(start.loop_delay_s), -0.5 * ts, MAX_LOOP_DELAY_S - 4 * ts))
+        start = DriveMode(start.f_hz, start.Q, tau, start.gain)
+        jac, ref, theta0 = steady_state_jacobian(
+            jnp.asarray(freq_hz), start, cfg, fit_offsets=fit_offsets
+        )
+        if fit_offsets and offsets0 is not None:
+            theta0 = theta0.at[4:6].set(jnp.asarray(offsets0))
+        # Nominal standard deviations for unit ADC noise, from the whitened steady-state
+        # Jacobian: they only set the solver's units (tolerance = 1e-3 of them).
+        wj = self.whitener.whiten(jac).reshape(-1, theta0.shape[0])
+        scale = 1.0 / jnp.sqrt(jnp.sum(wj**2, axis=0))
+        return TimeDomainProblem(
+            model=self.model,
+            whitener=self.whitener,
+            data=jnp.asarray(data),
+            ref=ref,
+            theta0=theta0,
+            scale=scale,
+        )
+
+
+@eqx.filter_jit
+def _solve_td(problem, max_steps):
+    return solve(problem, max_steps=max_steps)
+
+
+def _data_of(recording: SweepRecording):
+    return np.stack([np.asarray(recording.d_i), np.asarray(recording.d_q)], axis=-1)
+
+
+def _branch_shift(theta, ref: ParameterReference, ts: float) -> int:
+    """0 if $\\tau$ lies in $[-T_s/2, 1/f - T_s/2)$, else the number of periods to add."""
+    device, _ = theta_to_device(jnp.asarray(theta), ref)
+    f = float(device.f_hz)
+    cycles = f * (float(device.loop_delay_s) + 0.5 * ts)
+    return -math.floor(cycles)
+
+
+def _result_from(out: SolveOutput, problem: TimeDomainProblem, cfg, fit_offsets, **kw):
+    n_p = problem.theta0.shape[0]
+    cov, sigma = covariance_from_jacobian(out.jacobian, out.residual, n_p)
+    device, offsets = theta_to_device(jnp.asarray(out.theta), problem.ref)
+    model_rows = np.asarray(problem.model(device, offsets if fit_offsets else None))
+    raw = model_rows - np.asarray(problem.data)
+    return FitResult.from_theta(
+        model="time-domain",
+        theta=out.theta,
+        theta_cov=cov,
+        ref=problem.ref,
+        sample_rate_hz=cfg.sample_rate_hz,
+        fit_offsets=fit_offsets,
+        converged=bool(out.successful),
+        iterations=int(out.num_steps),
+        residual_rms=float(np.sqrt(np.mean(raw**2))),
+        noise_lsb=sigma,
+        **kw,
+    )
+
+
+def check_result(result: FitResult, recording: SweepRecording) -> FitResult:
+    """Refuse numbers a fit cannot stand behind (see the module docstring, step 5)."""
+    name = recording.name
+    if not result.converged:
+        raise FitNotConverged(
+            f"{name}: {result.model} fit did not converge in {result.iterations} steps "
+            f"(last f = {result.value('f_hz'):.6f} Hz, Q = {result.value('Q'):.6g})"
+        )
+    values_ok = np.all(np.isfinite(result.values)) and np.all(np.isfinite(result.covariance))
+    if not values_ok:
+        raise FitNotConverged(f"{name}: {result.model} fit produced non-finite values")
+    st = recording.config.stimulus
+    f = result.value("f_hz")
+    if not st.start_hz < f < st.stop_hz:
+        raise ResonanceNotInSweep(
+            f"{name}: fitted f = {f:.6f} Hz lies outside the sweep "
+            f"{st.start_hz:g}–{st.stop_hz:g} Hz: the resonance is not inside the sweep"
+        )
+    rel_q = result.std("Q") / result.value("Q")
+    if not rel_q <= MAX_RELATIVE_STD_Q:
+        raise ParameterNotIdentified(
+            f"{name}: Q = {result.value('Q'):.6g} ± {result.std('Q'):.3g} "
+            f"(relative std {rel_q:.3g} > {MAX_RELATIVE_STD_Q:g}): the recording does not "
+            f"identify Q (too short, too fast or too noisy for the ring-down)"
+        )
+    return result
+
+
+def fit_sweep(
+    recording: SweepRecording,
+    *,
+    model: str = "time-domain",
+    fit_offsets: bool = False,
+    fitter: TimeDomainFitter | None = None,
+    max_steps: int = 64,
+    check: bool = True,
+) -> FitResult:
+    """Fit $f$, $Q$, loop delay and gain (and optionally DC offsets) to a sweep recording.
+
+    **Arguments:**
+
+    - `recording`: a `SweepRecording` (`gyrojax.io.read_sweep`, `synthesize_sweep`).
+    - `model`: `"time-domain"` (the exact chain, honest uncertainty) or `"steady-state"`
+      (the Lorentzian baseline, kept for comparison).
+    - `fit_offsets`: also fit constant offsets of $D_I$ and $D_Q$.
+    - `fitter`: a prebuilt `TimeDomainFitter(recording.config)` to reuse across
+      recordings of the same configuration (no rebuild, no recompile).
+    - `max_steps`: most Levenberg–Marquardt steps.
+    - `check`: raise a `FitError` for results that cannot be trusted (default).
+
+    **Returns:** a `FitResult`.
+
+    **Raises:** `ResonanceNotInSweep`, `RecordingTooShort`, `FitNotConverged`,
+    `ParameterNotIdentified` (all `FitError`).
+    """
+    if model not in MODELS:
+        raise ValueError(f"model must be one of {MODELS}, got {model!r}")
+    t0 = time.perf_counter()
+    start = estimate_start(recording)
+    steady = fit_steady_state(recording, fit_offsets=fit_offsets, start=start)
+    if model == "steady-state":
+        return check_result(steady, recording) if check else steady
+    cfg = recording.config
+    if fitter is None:
+        fitter = TimeDomainFitter(cfg)
+    elif fitter.config != cfg:
+        raise ValueError(f"{recording.name}: fitter was built for another sweep configuration")
+    data = _data_of(recording)
+    problem = fitter.problem(
+        data, steady.device, recording.freq_hz, fit_offsets, steady.offsets if fit_offsets else None
+    )
+    out = jax.device_get(_solve_td(problem, max_steps))
+    shift = _branch_shift(out.theta, problem.ref, cfg.sample_period_s)
+    notes = ()
+    if bool(out.successful) and shift != 0:
+        device, offsets = theta_to_device(jnp.asarray(out.theta), problem.ref)
+        f = float(device.f_hz)
+        moved = DriveMode(f, device.Q, float(device.loop_delay_s) + shift / f, device.gain)
+        alt_problem = fitter.problem(
+            data, moved, recording.freq_hz, fit_offsets, offsets if fit_offsets else None
+        )
+        alt = jax.device_get(_solve_td(alt_problem, max_steps))
+        loss = float(np.sum(np.asarray(out.residual) ** 2))
+        alt_loss = float(np.sum(np.asarray(alt.residual) ** 2))
+        if bool(alt.successful) and alt_loss <= loss:
+            out, problem = alt, alt_problem
+            notes = (f"delay moved by {shift:+d}/f onto the branch [-Ts/2, 1/f - Ts/2)",)
+    result = _result_from(
+        out,
+        problem,
+        cfg,
+        fit_offsets,
+        start=steady.device,
+        input=recording.name,
+        wall_s=time.perf_counter() - t0,
+        notes=notes,
+    )
+    return check_result(result, recording) if check else result
+
+
+def theta_of(result: FitResult, ref: ParameterReference, fit_offsets=False) -> Array:
+    """The parameter vector of a result around `ref` (for restarting or comparing fits)."""
+    return device_to_theta(result.device, ref, result.offsets if fit_offsets else None)

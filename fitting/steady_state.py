@@ -1,0 +1,235 @@
+r"""Where a fit starts, read off the data, and the steady-state (Lorentzian) baseline fit.
+
+**Starting point** (`estimate_start`), from the recording alone:
+
+1. $|D| = \mathrm{hypot}(D_I, D_Q)$; its peak row gives $f_0$ (the DDS frequency there)
+   and the peak height $|D|_\max$.
+2. The half-power points (where $|D|$ crosses $|D|_\max/\sqrt2$ on each side,
+   interpolated in frequency) give the bandwidth $\Delta f$ and $Q_0 = f_0/\Delta f$.
+3. The phase at the peak, $\varphi_\mathrm{all} = \mathrm{atan2}(D_Q, D_I)$, is
+   $\varphi_l + \varphi_e - \varphi_0$ with $\varphi_l = -90^\circ$ at resonance
+   (Eqs. 18–21), so $\varphi_e = \varphi_\mathrm{all} + 90^\circ + \varphi_0$, taken in
+   $(-360^\circ, 0]$: the delay branch is $\tau \in [-T_s/2, 1/f_0 - T_s/2)$ (a sweep
+   cannot tell $\tau$ from $\tau + 1/f$; for $f \le 30$ kHz at $f_s = 200$ kHz this
+   branch holds every delay up to 30 µs).
+4. The gain from the peak height, $|D|_\max = \tfrac12 a g Q/(2\pi f)^2$ (DESIGN Sec. 5).
+
+The recording is refused (`ResonanceNotInSweep`) when the peak sits at either end of the
+sweep or $|D|$ never drops below half power before it, and (`RecordingTooShort`) when
+$|D|$ has not fallen below half power after it by the end of the recording.
+
+**Baseline** (`fit_steady_state`): the steady-state response of `fitting.model` fitted to
+every row by unweighted least squares (what a `curve_fit`/lmfit user writes). It ignores
+the sweep's transient, so on a chirp it is biased (the resonance is crossed before the
+response builds up, and it rings on after); its standard deviations assume independent
+rows and are not honest. It is kept for comparison and as the time-domain fit's start.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from gyrojax.io import SweepRecording
+from gyrojax.params import DriveMode, loop_delay_from_phase
+from gyrojax.sweep import SweepConfig
+
+from .errors import FitNotConverged, RecordingTooShort, ResonanceNotInSweep
+from .model import ParameterReference, device_to_theta, steady_state_response, theta_to_device
+from .result import FitResult
+from .solver import ResidualProblem, covariance_from_jacobian, solve
+
+__all__ = [
+    "StartEstimate",
+    "SteadyStateProblem",
+    "estimate_start",
+    "fit_steady_state",
+    "steady_state_jacobian",
+]
+
+EDGE_FRACTION = 0.01
+"""A peak within this fraction of the rows from either end is 'at the edge'."""
+
+
+@dataclass(frozen=True)
+class StartEstimate:
+    """The data-derived starting point and the features it was read from."""
+
+    device: DriveMode
+    peak_row: int
+    peak_lsb: float
+    half_power_hz: tuple[float, float]
+    phase_at_peak_deg: float
+
+
+def _crossing(freq, mag, i_in, i_out, level):
+    """Frequency where |D| crosses `level` between rows i_in (above) and i_out (below)."""
+    a, b = mag[i_in], mag[i_out]
+    w = (a - level) / (a - b) if a != b else 0.5
+    return float(freq[i_in] + w * (freq[i_out] - freq[i_in]))
+
+
+def estimate_start(recording: SweepRecording) -> StartEstimate:
+    """Starting `DriveMode` from the peak, half-power width and phase of the data.
+
+    **Raises:** `ResonanceNotInSweep`, `RecordingTooShort` (see the module docstring).
+    """
+    cfg = recording.config
+    name = recording.name
+    d_i = np.asarray(recording.d_i, dtype=np.float64)
+    d_q = np.asarray(recording.d_q, dtype=np.float64)
+    freq = np.asarray(recording.freq_hz, dtype=np.float64)
+    mag = np.hypot(d_i, d_q)
+    n = mag.size
+    if n < 16:
+        raise RecordingTooShort(f"{name}: only {n} rows; a fit needs a sweep across the peak")
+    i_pk = int(np.argmax(mag))
+    peak = float(mag[i_pk])
+    st = cfg.stimulus
+    edge = max(1, int(EDGE_FRACTION * n))
+    if i_pk < edge or i_pk >= n - edge:
+        raise ResonanceNotInSweep(
+            f"{name}: the largest |D| ({peak:.4g} LSB) is at row {i_pk} of {n} "
+            f"({freq[i_pk]:.6f} Hz), at the edge of the sweep {st.start_hz:g}–{st.stop_hz:g} Hz: "
+            f"the resonance is not inside the sweep"
+        )
+    half = peak / math.sqrt(2.0)
+    below_before = np.nonzero(mag[:i_pk] < half)[0]
+    if below_before.size == 0:
+        raise ResonanceNotInSweep(
+            f"{name}: |D| never falls below half power (|D|max/√2 = {half:.4g} LSB) before "
+            f"its peak at {freq[i_pk]:.6f} Hz: the sweep starts inside the resonance"
+        )
+    below_after = np.nonzero(mag[i_pk:] < half)[0]
+    if below_after.size == 0:
+        raise RecordingTooShort(
+            f"{name}: |D| is still above half power ({half:.4g} LSB) at the end of the "
+            f"recording ({recording.time_s[-1]:.4g} s): the response has not rung down, so "
+            f"the sweep is too short or too fast to identify Q"
+        )
+    i_lo = int(below_before[-1])
+    i_hi = i_pk + int(below_after[0])
+    f_lo = _crossing(freq, mag, i_lo + 1, i_lo, half)
+    f_hi = _crossing(freq, mag, i_hi - 1, i_hi, half)
+    f0 = float(freq[i_pk])
+    # A stepped sweep may put both crossings inside one step; the step bounds the width.
+    df = np.diff(freq)
+    min_step = float(np.min(df[df > 0])) if np.any(df > 0) else 0.0
+    bandwidth = max(f_hi - f_lo, min_step, 1e-9 * f0)
+    q0 = f0 / bandwidth
+    fs = cfg.sample_rate_hz
+    phase_all = math.degrees(math.atan2(d_q[i_pk], d_i[i_pk]))
+    phi_e = (phase_all + 90.0 + cfg.demod_phase_deg) % 360.0 - 360.0  # in [-360, 0)
+    if phi_e <= -360.0 + 1e-12:
+        phi_e += 360.0
+    tau0 = loop_delay_from_phase(phi_e, f0, fs)
+    amp = st.amplitude
+    zoh = abs(np.sinc(f0 / fs))
+    gain0 = 2.0 * peak * (2.0 * math.pi * f0) ** 2 / (amp * q0 * zoh)
+    return StartEstimate(
+        device=DriveMode(f0, q0, tau0, gain0),
+        peak_row=i_pk,
+        peak_lsb=peak,
+        half_power_hz=(f_lo, f_hi),
+        phase_at_peak_deg=phase_all,
+    )
+
+
+class SteadyStateProblem(ResidualProblem):
+    """Unweighted residual of the steady-state model against every row, LSB."""
+
+    config: SweepConfig = eqx.field(static=True)
+    freq_hz: Float[Array, " rows"]
+    data: Float[Array, "rows 2"]
+    ref: ParameterReference
+    theta0: Float[Array, " p"]
+    scale: Float[Array, " p"]
+
+    def residual_theta(self, theta):
+        device, offsets = theta_to_device(theta, self.ref)
+        model = steady_state_response(self.freq_hz, device, self.config)
+        if theta.shape[0] > 4:
+            model = model + offsets
+        return (model - self.data).reshape(-1)
+
+
+def steady_state_jacobian(freq_hz, device: DriveMode, config: SweepConfig, fit_offsets=False):
+    r"""$\partial[D_I, D_Q]/\partial\theta$ of the steady-state model, shape (rows, 2, p)."""
+    ref = ParameterReference.of(device)
+    theta = device_to_theta(device, ref, jnp.zeros(2) if fit_offsets else None)
+
+    def fn(t):
+        dev, off = theta_to_device(t, ref)
+        m = steady_state_response(freq_hz, dev, config)
+        return m + off if fit_offsets else m
+
+    return jax.jacfwd(fn)(theta), ref, theta
+
+
+@eqx.filter_jit
+def _solve_steady(problem):
+    return solve(problem, max_steps=200)
+
+
+def fit_steady_state(
+    recording: SweepRecording,
+    *,
+    fit_offsets: bool = False,
+    start: StartEstimate | None = None,
+) -> FitResult:
+    """The steady-state (Lorentzian with delay) baseline fit of every row.
+
+    **Arguments:**
+
+    - `recording`: a `SweepRecording` (`gyrojax.io.read_sweep` or synthetic).
+    - `fit_offsets`: also fit DC offsets of $D_I$, $D_Q$.
+    - `start`: a precomputed `estimate_start(recording)`.
+
+    **Returns:** a `FitResult` (`model="steady-state"`); its standard deviations assume
+    independent rows.
+
+    **Raises:** the errors of `estimate_start`; `FitNotConverged`.
+    """
+    t0 = time.perf_counter()
+    start = estimate_start(recording) if start is None else start
+    cfg = recording.config
+    freq = jnp.asarray(recording.freq_hz)
+    data = jnp.stack([jnp.asarray(recording.d_i), jnp.asarray(recording.d_q)], axis=-1)
+    jac, ref, theta0 = steady_state_jacobian(freq, start.device, cfg, fit_offsets)
+    J = np.asarray(jac).reshape(-1, theta0.shape[0])
+    scale = 1.0 / np.sqrt(np.sum(J**2, axis=0))  # residual of 1 LSB in the rows' 2-norm
+    problem = SteadyStateProblem(
+        config=cfg, freq_hz=freq, data=data, ref=ref, theta0=theta0, scale=jnp.asarray(scale)
+    )
+    out = jax.device_get(_solve_steady(problem))
+    if not bool(out.successful):
+        raise FitNotConverged(
+            f"{recording.name}: steady-state fit did not converge in {int(out.num_steps)} steps"
+        )
+    cov, sigma_row = covariance_from_jacobian(out.jacobian, out.residual)
+    return FitResult.from_theta(
+        model="steady-state",
+        theta=out.theta,
+        theta_cov=cov,
+        ref=ref,
+        sample_rate_hz=cfg.sample_rate_hz,
+        fit_offsets=fit_offsets,
+        converged=True,
+        iterations=int(out.num_steps),
+        residual_rms=float(np.sqrt(np.mean(np.asarray(out.residual) ** 2))),
+        noise_lsb=None,
+        start=start.device,
+        input=recording.name,
+        wall_s=time.perf_counter() - t0,
+        notes=(
+            "steady-state model: ignores the sweep transient and the LPF dynamics; "
+            "std assumes independent rows",
+        ),
+    )

@@ -1,0 +1,443 @@
+r"""Named closed-loop scenarios and the paper-calibrated default instrument.
+
+The device is Table 1 of the paper. What the paper does not state (couplings, converter
+gains, noise, temperature coefficients) is chosen here so that the simulated gyro lands
+near the paper's measured figures (DESIGN Sec. 9); each value says why next to it.
+Derived numbers are computed from the paper's figures by the closed forms of
+`gyrojax.analytic` (Eq. 17 with the lock phase of Eqs. 6–9 and the compensator fixed
+point of Eqs. 25–30), so changing a target changes the value consistently.
+
+Scenarios (`SCENARIOS`, `build_scenario`):
+
+- `paper`: zero rate at 25 °C for 60 s, the compensator switched on at 20 s (Fig. 13,
+  Fig. 16); delay drift on when noise is on.
+- `rate-steps`: rate steps 0 → +10 → −10 → +100 → −100 → 0 °/s, 5 s each after a 5 s
+  start.
+- `scale-factor`: the paper's scale-factor table, ±0.1 … ±200 °/s, 2 s per rate
+  (Fig. 15), compensated from the start.
+- `temperature`: a −20 → 40 °C ramp (Fig. 18), compressed to the run's duration.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from . import _x64  # noqa: F401
+from .analytic import compensator_fixed_point_deg, locked_drive_frequency_for_delay_hz
+from .loop import (
+    DEG,
+    Electronics,
+    Environment,
+    LoopConfig,
+    LoopParams,
+    NoiseParams,
+    Thermal,
+    design_controller,
+)
+from .params import (
+    PAPER_AX_M,
+    PAPER_FX_HZ,
+    PAPER_FY_HZ,
+    PAPER_MASS_KG,
+    PAPER_PHASE_DELAY_DEG,
+    PAPER_QX,
+    PAPER_QY,
+    Resonator,
+    loop_delay_from_phase,
+    phase_delay_deg,
+)
+
+DPS_TO_RAD = np.pi / 180.0
+
+# --- the paper's figures the defaults are calibrated to (DESIGN Sec. 9) ---------------
+PAPER_ZRO_RAW_DPS = -0.71
+PAPER_ZRO_COMPENSATED_DPS = -0.21
+PAPER_ZRO_TEMPCO_RAW_DPS_PER_C = -0.009
+PAPER_ZRO_TEMPCO_COMPENSATED_DPS_PER_C = -0.003
+PAPER_COMP_PHASE_SPAN_DEG = 0.78  # from -20 to 40 °C
+PAPER_ARW_DPH_RTHZ = 0.77
+PAPER_SCALE_FACTOR_CODE_PER_DPS = 6537.0  # compensated
+PAPER_REFERENCE_OFFSET_HZ = 80.0
+REFERENCE_TEMPERATURE_C = 25.0
+
+# --- converters (not in the paper; chosen, see each) --------------------------------
+ADC_BITS = 16
+ADC_GAIN_X_LSB_PER_M = 2.0 ** (ADC_BITS - 2) / PAPER_AX_M
+"""5 µm of drive motion is half the 16-bit range (16384 LSB): headroom for startup."""
+ADC_GAIN_Y_LSB_PER_M = 10.0 * ADC_GAIN_X_LSB_PER_M
+"""The sense pick-off has 10× the gain: its LSB (3.1e-11 m) lies below the pick-off
+noise per sample (4.5e-11 m rms at 200 kHz), so the held-at-zero sense channel is
+dithered and the ADC's rounding adds only 3.6 % to the rate noise power."""
+DAC_GAIN_X = 3.0
+"""Drive force per unit mass per code (m/s²). Holding 5 µm at Q = 8130 takes
+$\omega_x^2A_x/Q_x$ = 0.287 m/s², i.e. 0.096 code; the 0.5-code drive limit is 5.2× that,
+so from rest the amplitude reaches 5 µm in $\approx (2Q_x/\omega_x)\ln(5.2/4.2)$ = 0.16 s.
+The reference tone's 0.5 code at 80 Hz above resonance moves the mass by 68 nm
+(1.4 % of the drive motion), which the compensator resolves to ~1e-4° (`design_controller`)."""
+REFERENCE_AMPLITUDE = 0.5
+DRIVE_LIMIT = 0.5
+
+
+def paper_dac_gain_y(sample_rate_hz: float) -> float:
+    r"""Sense DAC gain that makes the compensated scale factor the paper's 6537 code/(°/s).
+
+    $|V_\Omega| = 2A_x\omega_x\Omega/(k_{dac,y}\,\mathrm{sinc}(f_x/f_s))$ at
+    $\varphi_x^* = -90^\circ$ (Eq. 17).
+    """
+    return (
+        2.0
+        * PAPER_AX_M
+        * 2.0
+        * np.pi
+        * PAPER_FX_HZ
+        * DPS_TO_RAD
+        / (PAPER_SCALE_FACTOR_CODE_PER_DPS * np.sinc(PAPER_FX_HZ / sample_rate_hz))
+    )
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Couplings and temperature coefficients derived from the paper's figures."""
+
+    kxy: float  # rad²/s², quadrature stiffness per unit mass (kxy = kyx)
+    dxy: float  # rad/s, nonproportional damping per unit mass (dxy = dyx)
+    kxy_per_c: float
+    dxy_per_c: float
+    loop_delay_s_per_c: float
+    lock_phase_raw_deg: float  # δ = φx* + 90° uncompensated
+    lock_phase_compensated_deg: float
+
+
+def paper_calibration(sample_rate_hz: float = 200_000.0) -> Calibration:
+    r"""Solve Eq. 17 for the couplings that give the paper's ZRO before and after.
+
+    At the lock the resonator runs at $\varphi_x^* = -90^\circ + \delta$ with
+    $\delta = \varphi_0 - \varphi_e(f_d)$ (PLL, Eq. 6), and with $V_\Omega$ divided by the
+    nominal scale factor $-2A_x\omega_x/k_{dac}$ the zero-rate output is (Eq. 17, sense
+    coupling $k = k_{yx}$, $d = d_{yx}$)
+
+    $\mathrm{ZRO} = \dfrac{k\sin\delta + d\,\omega_d\cos\delta}{2\omega_x}$.
+
+    Uncompensated $\delta_{raw} = -\varphi_e(f_d) = 5.56^\circ$; compensated
+    $\delta_c = \varphi_e(f_r) + \varepsilon - \varphi_e(f_d) = +0.024^\circ$
+    (`analytic.compensator_fixed_point_deg`). ZRO $-0.71$ and $-0.21$ °/s give
+    $k = -3.87\times10^3$ rad²/s² (quadrature ≈ −5.1 °/s equivalent) and
+    $d = -7.33\times10^{-3}$ rad/s (the in-phase error the compensator cannot remove).
+
+    Temperature: the compensation phase moves 0.78° from −20 to 40 °C, so
+    $d\tau/dT$ = 0.78°/(60 °C · 360° · $f_r$) = 10.3 ps/°C. The compensated ZRO slope
+    (−0.003 °/s/°C) is $d'/2$; the raw slope (−0.009 °/s/°C) adds
+    $(k'\sin\delta + k\cos\delta\,\delta')/2\omega$ with $\delta' = 360^\circ f_d\tau'$,
+    which fixes $k'$.
+    """
+    fs = sample_rate_hz
+    tau = float(loop_delay_from_phase(PAPER_PHASE_DELAY_DEG, PAPER_FX_HZ, fs))
+    fd = float(locked_drive_frequency_for_delay_hz(PAPER_FX_HZ, PAPER_QX, tau, fs))
+    phi_e_fd = float(phase_delay_deg(fd, tau, fs))
+    phi0 = float(
+        compensator_fixed_point_deg(fd, PAPER_REFERENCE_OFFSET_HZ, PAPER_FX_HZ, PAPER_QX, tau, fs)
+    )
+    d_raw = -phi_e_fd * DEG
+    d_comp = (phi0 - phi_e_fd) * DEG
+    wx = 2.0 * np.pi * PAPER_FX_HZ
+    wd = 2.0 * np.pi * fd
+    M = np.array(
+        [
+            [np.sin(d_raw) / (2 * wx), wd * np.cos(d_raw) / (2 * wx)],
+            [np.sin(d_comp) / (2 * wx), wd * np.cos(d_comp) / (2 * wx)],
+        ]
+    )
+    zro = np.array([PAPER_ZRO_RAW_DPS, PAPER_ZRO_COMPENSATED_DPS]) * DPS_TO_RAD
+    k, d = np.linalg.solve(M, zro)
+
+    fr = PAPER_FX_HZ + PAPER_REFERENCE_OFFSET_HZ
+    tau_per_c = PAPER_COMP_PHASE_SPAN_DEG / (60.0 * 360.0 * fr)
+    s_c = PAPER_ZRO_TEMPCO_COMPENSATED_DPS_PER_C * DPS_TO_RAD
+    s_r = PAPER_ZRO_TEMPCO_RAW_DPS_PER_C * DPS_TO_RAD
+    d_per_c = 2.0 * s_c * wx / wd
+    delta_per_c = 360.0 * fd * tau_per_c * DEG
+    k_per_c = (
+        2.0 * wx * s_r - k * np.cos(d_raw) * delta_per_c - d_per_c * wd * np.cos(d_raw)
+    ) / np.sin(d_raw)
+    return Calibration(
+        kxy=float(k),
+        dxy=float(d),
+        kxy_per_c=float(k_per_c),
+        dxy_per_c=float(d_per_c),
+        loop_delay_s_per_c=float(tau_per_c),
+        lock_phase_raw_deg=float(d_raw / DEG),
+        lock_phase_compensated_deg=float(d_comp / DEG),
+    )
+
+
+def paper_pickoff_density_m_rthz(sample_rate_hz: float = 200_000.0) -> float:
+    r"""Sense pick-off noise density that puts the ARW at the paper's 0.77 °/h/√Hz.
+
+    Under FTR the in-phase part of the sense pick-off noise $e_n$ is fed back as force
+    through the quasi-static sense gain $1/(\omega_y^2-\omega_x^2)$, so the rate noise
+    has $N = e_n(\omega_y^2-\omega_x^2)/(2A_x\omega_x)$ (°/h/√Hz = σ_Allan(1 s) in °/h).
+    The target $N$ gives $e_n$ = 0.146 pm/√Hz in total, from which the ADC's rounding
+    ($q/\sqrt{6f_s}$ = 0.028 pm/√Hz) and the thermomechanical force noise (0.0197 °/h/√Hz,
+    negligible) are removed.
+    """
+    wx = 2.0 * np.pi * PAPER_FX_HZ
+    wy = 2.0 * np.pi * PAPER_FY_HZ
+    n_rad = PAPER_ARW_DPH_RTHZ * DPS_TO_RAD / 3600.0
+    e_total = n_rad * 2.0 * PAPER_AX_M * wx / (wy**2 - wx**2)
+    q = 1.0 / ADC_GAIN_Y_LSB_PER_M
+    e_q = q / np.sqrt(6.0 * sample_rate_hz)
+    return float(np.sqrt(e_total**2 - e_q**2))
+
+
+# Temperature coefficients of the resonator (typical silicon, not from the paper).
+FX_TEMPCO_PPM_PER_C = -30.0
+"""Silicon's Young's modulus falls ≈ 60 ppm/°C, so the frequency ≈ −30 ppm/°C."""
+QX_TEMPCO_PER_C = -0.003
+"""Q falls with temperature (thermoelastic and gas damping); −0.3 %/°C."""
+DELAY_DRIFT_S = 58e-12
+"""Gauss–Markov drift of τ: 58 ps rms (0.072° at f_x) makes the uncompensated bias
+stability ≈ 23 °/h through the quadrature leakage (dZRO/dδ = −325 °/h per degree)."""
+DELAY_DRIFT_TIME_S = 300.0
+
+
+def paper_resonator(cal: Calibration | None = None) -> Resonator:
+    """Table 1 with the calibrated symmetric couplings."""
+    cal = paper_calibration() if cal is None else cal
+    return Resonator(
+        fx_hz=PAPER_FX_HZ,
+        fy_hz=PAPER_FY_HZ,
+        Qx=PAPER_QX,
+        Qy=PAPER_QY,
+        kxy=cal.kxy,
+        kyx=cal.kxy,
+        dxy=cal.dxy,
+        dyx=cal.dxy,
+        mass_kg=PAPER_MASS_KG,
+    )
+
+
+def paper_electronics(
+    sample_rate_hz: float = 200_000.0, phase_delay_deg_at_fx: float = PAPER_PHASE_DELAY_DEG
+) -> Electronics:
+    """Converters above and the loop delay giving `phase_delay_deg_at_fx` at $f_x$."""
+    return Electronics(
+        loop_delay_s=float(loop_delay_from_phase(phase_delay_deg_at_fx, PAPER_FX_HZ, sample_rate_hz)),
+        carrier_phase_deg=0.0,
+        adc_gain_x=ADC_GAIN_X_LSB_PER_M,
+        adc_gain_y=ADC_GAIN_Y_LSB_PER_M,
+        dac_gain_x=DAC_GAIN_X,
+        dac_gain_y=paper_dac_gain_y(sample_rate_hz),
+    )
+
+
+def constant_environment(rate_dps: float = 0.0, temperature_c: float = REFERENCE_TEMPERATURE_C):
+    return Environment(
+        rate_times_s=np.array([0.0]),
+        rate_dps=np.array([float(rate_dps)]),
+        temperature_times_s=np.array([0.0]),
+        temperature_c=np.array([float(temperature_c)]),
+    )
+
+
+def paper_thermal(cal: Calibration | None = None) -> Thermal:
+    cal = paper_calibration() if cal is None else cal
+    return Thermal(
+        reference_c=REFERENCE_TEMPERATURE_C,
+        fx_hz_per_c=FX_TEMPCO_PPM_PER_C * 1e-6 * PAPER_FX_HZ,
+        qx_rel_per_c=QX_TEMPCO_PER_C,
+        kxy_per_c=cal.kxy_per_c,
+        dxy_per_c=cal.dxy_per_c,
+        loop_delay_s_per_c=cal.loop_delay_s_per_c,
+    )
+
+
+def paper_noise(sample_rate_hz: float = 200_000.0) -> NoiseParams:
+    e_n = paper_pickoff_density_m_rthz(sample_rate_hz)
+    return NoiseParams(
+        thermomechanical=1.0,
+        pickoff_x_m_rthz=e_n,
+        pickoff_y_m_rthz=e_n,
+        delay_drift_s=DELAY_DRIFT_S,
+        delay_drift_time_s=DELAY_DRIFT_TIME_S,
+    )
+
+
+def paper_params(
+    config: LoopConfig,
+    *,
+    environment: Environment | None = None,
+    resonator: Resonator | None = None,
+    electronics: Electronics | None = None,
+    design: dict | None = None,
+) -> LoopParams:
+    """The paper-calibrated instrument for `config`, loops designed by `design_controller`.
+
+    **Arguments:**
+
+    - `config`: the static configuration (sample rate, LPFs).
+    - `environment`: rate/temperature tables (default: 0 °/s at 25 °C).
+    - `resonator`, `electronics`: replace the calibrated device or converters.
+    - `design`: keyword arguments for `design_controller` (bandwidths, switch-on times).
+    """
+    fs = config.sample_rate_hz
+    cal = paper_calibration(fs)
+    res = paper_resonator(cal) if resonator is None else resonator
+    el = paper_electronics(fs) if electronics is None else electronics
+    ctl = design_controller(res, el, config, **(design or {})).controller
+    return LoopParams(
+        resonator=res,
+        electronics=el,
+        controller=ctl,
+        environment=constant_environment() if environment is None else environment,
+        thermal=paper_thermal(cal),
+        noise=paper_noise(fs),
+    )
+
+
+# --- named scenarios -------------------------------------------------------------------
+
+SCALE_FACTOR_RATES_DPS = (0.1, 0.2, 0.5, 1, 2, 5, 10, 20, 50, 100, 200)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A named run: its static `config`, its `params`, and one line saying what it is."""
+
+    name: str
+    config: LoopConfig
+    params: LoopParams
+    description: str
+
+
+def _table(times, values):
+    return np.asarray(times, float), np.asarray(values, float)
+
+
+def build_scenario(
+    name: str = "paper",
+    *,
+    duration_s: float | None = None,
+    noise: bool = True,
+    compensation: bool = True,
+    sample_rate_hz: float = 200_000.0,
+) -> Scenario:
+    """Build a scenario of `SCENARIOS` by name.
+
+    **Arguments:**
+
+    - `name`: one of `SCENARIOS`.
+    - `duration_s`: simulated time (default per scenario).
+    - `noise`: noise on (force, pick-off, ADC rounding is always on, delay drift).
+    - `compensation`: reference tone and φ0 integrator on.
+    - `sample_rate_hz`: controller rate.
+    """
+    if name not in SCENARIOS:
+        raise KeyError(f"unknown scenario {name!r}; choose one of {', '.join(SCENARIOS)}")
+    return SCENARIOS[name](duration_s, noise, compensation, sample_rate_hz)
+
+
+def _paper(duration_s, noise, compensation, fs):
+    config = LoopConfig(
+        sample_rate_hz=fs,
+        duration_s=60.0 if duration_s is None else duration_s,
+        noise=noise,
+        compensation=compensation,
+        time_varying_plant=noise,  # the delay drift needs the per-row plant
+    )
+    return Scenario(
+        "paper",
+        config,
+        paper_params(config),
+        "zero rate at 25 degC, compensator on at 20 s (paper Fig. 13 and Fig. 16)",
+    )
+
+
+def _rate_steps(duration_s, noise, compensation, fs):
+    times, rates = _table([0, 5, 10, 15, 20, 25], [0, 10, -10, 100, -100, 0])
+    config = LoopConfig(
+        sample_rate_hz=fs,
+        duration_s=30.0 if duration_s is None else duration_s,
+        noise=noise,
+        compensation=compensation,
+    )
+    env = constant_environment()
+    env = Environment(times, rates, env.temperature_times_s, env.temperature_c)
+    design = {"compensation_on_s": 2.0, "compensator_time_constant_s": 0.5}
+    params = paper_params(config, environment=env, design=design)
+    return Scenario("rate-steps", config, params, "rate steps 0, +-10, +-100 deg/s, 5 s each")
+
+
+def _scale_factor(duration_s, noise, compensation, fs):
+    dwell = 2.0
+    rates = [0.0] + [s * r for r in SCALE_FACTOR_RATES_DPS for s in (1, -1)]
+    start = 6.0  # drive lock + compensator settling before the first rate
+    times = [0.0] + [start + i * dwell for i in range(len(rates) - 1)]
+    total = times[-1] + dwell
+    config = LoopConfig(
+        sample_rate_hz=fs,
+        duration_s=total if duration_s is None else duration_s,
+        noise=noise,
+        compensation=compensation,
+    )
+    env = constant_environment()
+    env = Environment(
+        np.asarray(times), np.asarray(rates), env.temperature_times_s, env.temperature_c
+    )
+    design = {"compensation_on_s": 1.0, "compensator_time_constant_s": 0.5}
+    params = paper_params(config, environment=env, design=design)
+    return Scenario(
+        "scale-factor", config, params, "paper scale-factor table +-0.1..+-200 deg/s, 2 s each"
+    )
+
+
+def _temperature(duration_s, noise, compensation, fs):
+    duration = 120.0 if duration_s is None else duration_s
+    config = LoopConfig(
+        sample_rate_hz=fs,
+        duration_s=duration,
+        noise=noise,
+        compensation=compensation,
+        time_varying_plant=True,
+    )
+    start = min(10.0, 0.2 * duration)
+    env = Environment(
+        np.array([0.0]),
+        np.array([0.0]),
+        np.array([0.0, start, duration]),
+        np.array([-20.0, -20.0, 40.0]),
+    )
+    design = {"compensation_on_s": 2.0, "compensator_time_constant_s": 2.5}
+    fx_start = PAPER_FX_HZ + FX_TEMPCO_PPM_PER_C * 1e-6 * PAPER_FX_HZ * (-45.0)
+    params = paper_params(config, environment=env, design=design)
+    # The PLL starts where the cold resonator is (a gyro would look it up in its table).
+    params = eqx.tree_at(lambda p: p.controller.f_center_hz, params, jnp.asarray(fx_start))
+    return Scenario("temperature", config, params, "temperature ramp -20 -> 40 degC (Fig. 18)")
+
+
+SCENARIOS = {
+    "paper": _paper,
+    "rate-steps": _rate_steps,
+    "scale-factor": _scale_factor,
+    "temperature": _temperature,
+}
+"""Scenario builders by name: `(duration_s, noise, compensation, sample_rate_hz) -> Scenario`."""
+
+__all__ = [
+    "Calibration",
+    "SCENARIOS",
+    "Scenario",
+    "build_scenario",
+    "constant_environment",
+    "paper_calibration",
+    "paper_electronics",
+    "paper_noise",
+    "paper_params",
+    "paper_pickoff_density_m_rthz",
+    "paper_resonator",
+    "paper_thermal",
+    "DEG",
+]
