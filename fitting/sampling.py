@@ -55,8 +55,13 @@ class ChainDiagnostics:
         }
 
 
-def open_backend(path, n_walkers: int, n_dim: int, fresh: bool) -> emcee.backends.HDFBackend:
-    """HDF5 chain store; keeps an existing chain of the same shape unless `fresh`."""
+def open_backend(path, n_walkers: int, n_dim: int, fresh: bool) -> emcee.backends.Backend:
+    """HDF5 chain store (in memory if `path` is None); keeps an existing chain of the same
+    shape unless `fresh`."""
+    if path is None:
+        backend = emcee.backends.Backend()
+        backend.reset(n_walkers, n_dim)
+        return backend
     backend = emcee.backends.HDFBackend(str(path), name="gyrojax")
     if fresh or not Path(path).exists() or backend.iteration == 0:
         backend.reset(n_walkers, n_dim)

@@ -33,11 +33,50 @@ from jaxtyping import Array, Float
 import gyrojax  # noqa: F401  (float64)
 
 
+class Expansion(NamedTuple):
+    """Residual, Jacobian and second derivatives of a residual function at one point."""
+
+    theta_hat: Float[Array, " p"]
+    r0: Float[Array, " m"]
+    J: Float[Array, "m p"]
+    H: Float[Array, "m p p"]
+
+    def predict(self, theta) -> Float[Array, " m"]:
+        d = jnp.asarray(theta) - self.theta_hat
+        return self.r0 + self.J @ d + 0.5 * jnp.einsum("mij,i,j->m", self.H, d, d)
+
+
+def expand_residual(residual_fn: Callable[[Array], Array], theta_hat) -> Expansion:
+    r"""`Expansion` of `residual_fn` at `theta_hat`, all in forward mode.
+
+    $H$ is built one direction at a time ($\partial J/\partial\theta_i$ by a `jvp` of
+    `jacfwd`), so memory is that of one Jacobian evaluation, not of $p^2$ tangents; the
+    residual has ~1e4–1e5 entries and the chain millions of steps, so reverse mode is
+    never used.
+    """
+    theta_hat = jnp.asarray(theta_hat, dtype=jnp.float64)
+    jac = jax.jacfwd(residual_fn)
+
+    @jax.jit
+    def value_and_jac(th):
+        return residual_fn(th), jac(th)
+
+    @jax.jit
+    def jac_derivative(th, v):
+        return jax.jvp(jac, (th,), (v,))[1]
+
+    r0, J = value_and_jac(theta_hat)
+    eye = jnp.eye(theta_hat.shape[0], dtype=theta_hat.dtype)
+    H = jnp.stack([jac_derivative(theta_hat, e) for e in eye], axis=-1)  # H[m, j, i]
+    H = 0.5 * (H + jnp.swapaxes(H, 1, 2))  # symmetric up to round-off; make it exact
+    return Expansion(theta_hat, r0, J, H)
+
+
 class QuadraticSurrogate(eqx.Module):
     """Sum of squares of a residual vector, exact to second order in the parameters.
 
-    Build with `QuadraticSurrogate.expand(residual_fn, theta_hat)`; call
-    `sum_squares(theta)` (jittable, vmappable).
+    Build with `QuadraticSurrogate.expand(residual_fn, theta_hat)` (or
+    `from_expansion`); `sum_squares(theta)` is jittable and vmappable.
     """
 
     theta_hat: Float[Array, " p"]
@@ -49,25 +88,10 @@ class QuadraticSurrogate(eqx.Module):
     n_residuals: int = eqx.field(static=True)
 
     @classmethod
-    def expand(
-        cls, residual_fn: Callable[[Array], Array], theta_hat, second_order: bool = True
-    ) -> QuadraticSurrogate:
-        """Expand `residual_fn` (theta -> whitened residual vector) about `theta_hat`.
-
-        Derivatives are forward mode (`jax.jacfwd`, twice for $H$): the residual has
-        ~1e4–1e5 entries and the chain millions of steps, so reverse mode is never used.
-        """
-        theta_hat = jnp.asarray(theta_hat, dtype=jnp.float64)
-        r0 = residual_fn(theta_hat)
-        J = jax.jacfwd(residual_fn)(theta_hat)
-        p = theta_hat.shape[0]
-        if second_order:
-            H = jax.jacfwd(jax.jacfwd(residual_fn))(theta_hat)
-            H = 0.5 * (H + jnp.swapaxes(H, 1, 2))  # symmetric to round-off; make it exact
-        else:
-            H = jnp.zeros((r0.shape[0], p, p))
+    def from_expansion(cls, e: Expansion) -> QuadraticSurrogate:
+        r0, J, H = e.r0, e.J, e.H
         return cls(
-            theta_hat=theta_hat,
+            theta_hat=e.theta_hat,
             s0=r0 @ r0,
             a=J.T @ r0,
             B=J.T @ J + jnp.einsum("m,mij->ij", r0, H),
@@ -75,6 +99,11 @@ class QuadraticSurrogate(eqx.Module):
             D=jnp.einsum("mij,mkl->ijkl", H, H),
             n_residuals=int(r0.shape[0]),
         )
+
+    @classmethod
+    def expand(cls, residual_fn: Callable[[Array], Array], theta_hat) -> QuadraticSurrogate:
+        """Expand `residual_fn` (theta -> whitened residual vector) about `theta_hat`."""
+        return cls.from_expansion(expand_residual(residual_fn, theta_hat))
 
     def sum_squares(self, theta) -> Float[Array, ""]:
         d = jnp.asarray(theta) - self.theta_hat
@@ -93,29 +122,26 @@ class SurrogateCheck(NamedTuple):
 
 
 def check_surrogate(
-    surrogate: QuadraticSurrogate,
+    expansion: Expansion,
     residual_fn: Callable[[Array], Array],
     thetas,
     sigma: float,
 ) -> SurrogateCheck:
-    r"""Compare the surrogate with the exact chain at `thetas` (e.g. posterior draws).
+    r"""Compare the second-order model with the exact chain at `thetas` (posterior draws).
 
-    Reports the largest log-likelihood error $|S_\text{sur}-S|/(2\sigma^2)$ in nats and the
-    largest residual error of the linear+quadratic prediction in units of the noise $\sigma$.
+    Reports the largest log-likelihood error $|S_\text{sur}-S|/(2\sigma^2)$ in nats and
+    the largest error of the predicted residual in units of the noise $\sigma$.
     """
-    thetas = np.atleast_2d(np.asarray(thetas))
+    surrogate = QuadraticSurrogate.from_expansion(expansion)
     exact = jax.jit(residual_fn)
-    J = jax.jacfwd(residual_fn)(surrogate.theta_hat)
-    H = jax.jacfwd(jax.jacfwd(residual_fn))(surrogate.theta_hat)
-    r0 = exact(surrogate.theta_hat)
     worst_nats = 0.0
     worst_sigma = 0.0
+    thetas = np.atleast_2d(np.asarray(thetas))
     for th in thetas:
         r = exact(jnp.asarray(th))
-        d = jnp.asarray(th) - surrogate.theta_hat
-        pred = r0 + J @ d + 0.5 * jnp.einsum("mij,i,j->m", H, d, d)
         s_exact = float(r @ r)
         s_sur = float(surrogate.sum_squares(th))
         worst_nats = max(worst_nats, abs(s_sur - s_exact) / (2.0 * sigma**2))
-        worst_sigma = max(worst_sigma, float(jnp.max(jnp.abs(pred - r))) / sigma)
+        err = float(jnp.max(jnp.abs(expansion.predict(th) - r)))
+        worst_sigma = max(worst_sigma, err / sigma)
     return SurrogateCheck(worst_nats, worst_sigma, len(thetas))

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fitting.sampling import diagnose, open_backend, run_ensemble, summarize
-from fitting.surrogate import QuadraticSurrogate, check_surrogate
+from fitting.surrogate import QuadraticSurrogate, check_surrogate, expand_residual
 
 
 def _quadratic_residual(rng, m=50, p=3):
@@ -42,7 +42,7 @@ def test_surrogate_error_is_third_order_for_a_smooth_residual(rng):
         for s in (1.0, 0.5)
     ]
     assert 6.0 < errs[0] / errs[1] < 10.0
-    check = check_surrogate(sur, f, [th0 + d], sigma=1.0)
+    check = check_surrogate(expand_residual(f, th0), f, [th0 + d], sigma=1.0)
     assert check.max_loglik_error_nats == pytest.approx(errs[0] / 2.0, rel=1e-9)
 
 

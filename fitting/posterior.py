@@ -1,0 +1,337 @@
+r"""Posterior of the resonator and the loop phase delay from one sweep (emcee).
+
+Model: the recorded rows are the exact chain (`fitting.model.TimeDomainModel`) plus ADC
+noise of unknown level $\sigma$ passed through the mixers, the LPF and the decimation;
+`fitting.noise.RowNoiseWhitener` makes the likelihood exact,
+$\log p(D\mid\theta,\sigma) = -M\log\sigma - S(\theta)/2\sigma^2 + \text{const}$, with
+$S$ the sum of squared whitened residuals (per unit $\sigma$) and $M$ their number.
+
+Speed: $S$ is evaluated by `fitting.surrogate.QuadraticSurrogate`, the second-order
+expansion of the exact whitened residual about the least-squares solution (an exact
+quartic in $\theta$, $O(p^4)$ flops per walker instead of millions of controller
+steps). Every posterior checks it against the exact chain at posterior draws and
+reports the largest log-likelihood error in nats (`surrogate_check` in the JSON); a
+check above `MAX_SURROGATE_ERROR_NATS` is an error, never a silent number.
+
+Priors (flat in the sampling coordinates, bounded, all physically meaningful):
+
+- $f$ uniform on the swept band: the resonance is inside the sweep;
+- $Q$ log-uniform on [10, 1e7]: any MEMS resonator, scale-free;
+- $\tau$ uniform on [0, 100 µs): a causal transport delay no longer than the delay line
+  of `gyrojax.sweep` (the electronics of a 1–30 kHz gyro add a few µs);
+- gain log-uniform within a factor 1000 of the least-squares value (scale-free; the data
+  pin it to 1e-6 relative, so the bounds never bind);
+- DC offsets (when fitted) uniform within ± the largest $|D|$;
+- $\sigma$ log-uniform on [1e-3, 1e4] LSB (Jeffreys, scale-free).
+
+Chain length: 50 integrated autocorrelation times (emcee's own estimator) are required;
+`steps=None` extends the chain until that holds (up to `max_steps`), a fixed `steps`
+that falls short is reported as not converged.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gyrojax.io import SweepRecording
+from gyrojax.sweep import MAX_LOOP_DELAY_S
+
+from .least_squares import TimeDomainFitter, TimeDomainProblem, fit_sweep
+from .model import DERIVED_NAMES, ParameterReference, derived_parameters, device_to_theta
+from .result import FitResult
+from .sampling import ChainDiagnostics, diagnose, open_backend, run_ensemble, summarize
+from .surrogate import (
+    QuadraticSurrogate,
+    SurrogateCheck,
+    check_surrogate,
+    expand_residual,
+)
+
+__all__ = ["POSTERIOR_FORMAT", "PosteriorResult", "SweepPosterior", "sweep_posterior"]
+
+POSTERIOR_FORMAT = "gyrojax-posterior/1"
+MAX_SURROGATE_ERROR_NATS = 0.1
+"""Largest log-likelihood error of the fast model at posterior draws that is accepted."""
+MIN_AUTOCORR_TIMES = 50.0
+Q_BOUNDS = (10.0, 1e7)
+SIGMA_BOUNDS_LSB = (1e-3, 1e4)
+GAIN_FACTOR = 1e3
+
+REPORTED = ("f_hz", "Q", "loop_delay_s", "gain", "phase_delay_deg", "noise_lsb")
+
+
+class SweepPosterior:
+    """Log-posterior of one sweep in sampling coordinates $x = [\\theta, \\log\\sigma]$.
+
+    $\\theta$ is the O(1) parameter vector of `fitting.model` about the least-squares
+    solution (`ref`), so $\\hat\\theta$ is (0, 0, τ̂ µs, 0[, offsets]).
+
+    **Arguments:**
+
+    - `recording`: the sweep.
+    - `fit`: its time-domain least-squares `FitResult` (from `fit_sweep`).
+    - `fitter`: the `TimeDomainFitter` of its configuration (reused if given).
+    """
+
+    def __init__(self, recording: SweepRecording, fit: FitResult, fitter=None):
+        cfg = recording.config
+        self.recording = recording
+        self.fit = fit
+        self.fitter = TimeDomainFitter(cfg) if fitter is None else fitter
+        self.fit_offsets = "offset_i" in fit.names
+        self.ref = ParameterReference.of(fit.device)
+        self.theta_hat = device_to_theta(
+            fit.device, self.ref, fit.offsets if self.fit_offsets else None
+        )
+        p = self.theta_hat.shape[0]
+        data = np.stack([recording.d_i, recording.d_q], axis=-1)
+        self.problem = TimeDomainProblem(
+            model=self.fitter.model,
+            whitener=self.fitter.whitener,
+            data=jnp.asarray(data),
+            ref=self.ref,
+            theta0=self.theta_hat,
+            scale=jnp.ones(p),
+        )
+        st = cfg.stimulus
+        f_ref = float(self.ref.f_hz)
+        q_ref = float(self.ref.Q)
+        dmax = float(np.max(np.abs(data)))
+        lower = [st.start_hz - f_ref, math.log(Q_BOUNDS[0] / q_ref), 0.0, -math.log(GAIN_FACTOR)]
+        upper = [
+            st.stop_hz - f_ref,
+            math.log(Q_BOUNDS[1] / q_ref),
+            (MAX_LOOP_DELAY_S - 2.0 * cfg.sample_period_s) * 1e6,
+            math.log(GAIN_FACTOR),
+        ]
+        if self.fit_offsets:
+            lower += [-dmax, -dmax]
+            upper += [dmax, dmax]
+        lower.append(math.log(SIGMA_BOUNDS_LSB[0]))
+        upper.append(math.log(SIGMA_BOUNDS_LSB[1]))
+        self.lower = np.asarray(lower)
+        self.upper = np.asarray(upper)
+        self.names = tuple(
+            ["df_hz", "log_q", "tau_us", "log_gain"]
+            + (["offset_i", "offset_q"] if self.fit_offsets else [])
+            + ["log_sigma"]
+        )
+        self.expansion = None
+        self.surrogate: QuadraticSurrogate | None = None
+
+    @property
+    def n_dim(self) -> int:
+        return self.lower.shape[0]
+
+    def residual(self, theta):
+        """Exact whitened residual (per unit σ) at $\\theta$: the carrier-rate chain."""
+        return self.problem.residual_theta(theta)
+
+    def build_surrogate(self) -> QuadraticSurrogate:
+        self.expansion = expand_residual(self.residual, self.theta_hat)
+        self.surrogate = QuadraticSurrogate.from_expansion(self.expansion)
+        return self.surrogate
+
+    def log_prob_fn(self):
+        """jit+vmap log-posterior over (walkers, dims), for emcee's `vectorize=True`."""
+        sur = self.surrogate if self.surrogate is not None else self.build_surrogate()
+        lo = jnp.asarray(self.lower)
+        hi = jnp.asarray(self.upper)
+        m = sur.n_residuals
+
+        def one(x):
+            theta, log_sigma = x[:-1], x[-1]
+            inside = jnp.all((x >= lo) & (x <= hi))
+            s = sur.sum_squares(theta)
+            ll = -m * log_sigma - 0.5 * s * jnp.exp(-2.0 * log_sigma)
+            return jnp.where(inside, ll, -jnp.inf)
+
+        return jax.jit(jax.vmap(one))
+
+    def initial_walkers(self, n_walkers: int, seed: int) -> np.ndarray:
+        """Walkers drawn from the Laplace approximation at the least-squares solution."""
+        sur = self.surrogate if self.surrogate is not None else self.build_surrogate()
+        m = sur.n_residuals
+        p = self.theta_hat.shape[0]
+        sigma2 = float(sur.s0) / (m - p)
+        cov = sigma2 * np.linalg.inv(np.asarray(sur.B))
+        rng = np.random.default_rng(seed)
+        theta = rng.multivariate_normal(np.asarray(self.theta_hat), cov, size=n_walkers)
+        log_sigma = 0.5 * math.log(sigma2) + rng.normal(size=n_walkers) / math.sqrt(2 * m)
+        x = np.concatenate([theta, log_sigma[:, None]], axis=1)
+        return np.clip(x, self.lower, self.upper)
+
+    def physical(self, x: np.ndarray) -> np.ndarray:
+        """Samples in sampling coordinates -> columns of `REPORTED` (+ offsets)."""
+        fs = self.recording.config.sample_rate_hz
+        p = self.theta_hat.shape[0]
+        theta = jnp.asarray(x[:, :p])
+        derived = np.asarray(jax.vmap(lambda t: derived_parameters(t, self.ref, fs))(theta))
+        cols = [derived[:, DERIVED_NAMES.index(n)] for n in REPORTED[:-1]]
+        cols.append(np.exp(x[:, -1]))
+        if self.fit_offsets:
+            cols += [derived[:, DERIVED_NAMES.index("offset_i")], derived[:, 6]]
+        return np.stack(cols, axis=1)
+
+    @property
+    def physical_names(self) -> tuple[str, ...]:
+        return REPORTED + (("offset_i", "offset_q") if self.fit_offsets else ())
+
+
+@dataclass
+class PosteriorResult:
+    """A sampled posterior: summaries, diagnostics, the surrogate check and the samples."""
+
+    names: tuple[str, ...]
+    samples: np.ndarray  # (n, len(names)) physical
+    summary: dict
+    diagnostics: ChainDiagnostics
+    surrogate_check: SurrogateCheck
+    fit: FitResult
+    input: str
+    wall_s: float
+    chain_path: str | None = None
+    truth: dict | None = None
+    notes: list = field(default_factory=list)
+
+    @property
+    def converged(self) -> bool:
+        return self.diagnostics.converged
+
+    def to_json(self) -> dict:
+        return {
+            "format": POSTERIOR_FORMAT,
+            "parameters": self.summary,
+            "converged": self.converged,
+            "diagnostics": self.diagnostics.to_json(
+                ["df_hz", "log_q", "tau_us", "log_gain"]
+                + (["offset_i", "offset_q"] if "offset_i" in self.names else [])
+                + ["log_sigma"]
+            ),
+            "acceptance_fraction": float(self.diagnostics.acceptance),
+            "autocorr_time_max": float(np.max(self.diagnostics.autocorr_time)),
+            "ess_min": float(np.min(self.diagnostics.ess)),
+            "surrogate_check": {
+                "max_loglik_error_nats": self.surrogate_check.max_loglik_error_nats,
+                "max_residual_error_sigma": self.surrogate_check.max_residual_error_sigma,
+                "points": self.surrogate_check.n_points,
+            },
+            "least_squares": self.fit.to_json()["parameters"],
+            "model": "time-domain (second-order expansion of the exact chain)",
+            "input": self.input,
+            "chain": self.chain_path,
+            "wall_s": self.wall_s,
+            "notes": list(self.notes),
+        }
+
+    def table(self) -> str:
+        head = f"{'parameter':<16} {'mean':>20} {'std':>11} {'q05':>20} {'q95':>20}"
+        if self.truth:
+            head += f" {'truth':>20} {'z':>7}"
+        lines = [head]
+        for n in self.names:
+            s = self.summary[n]
+            row = (
+                f"{n:<16} {s['mean']:>20.10g} {s['std']:>11.3g} "
+                f"{s['q05']:>20.10g} {s['q95']:>20.10g}"
+            )
+            if self.truth and n in self.truth:
+                t = float(self.truth[n])
+                z = (s["mean"] - t) / s["std"] if s["std"] > 0 else float("inf")
+                row += f" {t:>20.10g} {z:>7.2f}"
+            lines.append(row)
+        return "\n".join(lines)
+
+
+def _check_points(x: np.ndarray, n: int, rng) -> np.ndarray:
+    """The `n` draws farthest from the mean (Mahalanobis) plus random ones: the surrogate
+    must hold where the posterior reaches, not only near its centre."""
+    mu = x.mean(axis=0)
+    cov = np.cov(x.T)
+    z = np.einsum("ni,ij,nj->n", x - mu, np.linalg.pinv(cov), x - mu)
+    far = np.argsort(z)[-(n // 2) :]
+    rand = rng.choice(len(x), size=n - len(far), replace=False)
+    return x[np.concatenate([far, rand])]
+
+
+def sweep_posterior(
+    recording: SweepRecording,
+    *,
+    n_walkers: int = 32,
+    n_steps: int | None = None,
+    max_steps: int = 20_000,
+    seed: int = 0,
+    chain_path=None,
+    fresh: bool = False,
+    fit: FitResult | None = None,
+    fitter: TimeDomainFitter | None = None,
+    progress: bool = True,
+    check_points: int = 12,
+) -> PosteriorResult:
+    """Sample the posterior of f, Q, τ, gain (φe derived) and σ for one sweep.
+
+    **Arguments:**
+
+    - `recording`: the sweep (`gyrojax.io.read_sweep`).
+    - `n_walkers`: emcee walkers (≥ 2 × dims).
+    - `n_steps`: total chain length; `None` extends it until it spans 50 autocorrelation
+      times (at most `max_steps`).
+    - `seed`: seeds the initial walkers and emcee.
+    - `chain_path`: HDF5 file for the chain; an existing chain of the same shape is
+      resumed (unless `fresh`).
+    - `fit`, `fitter`: a least-squares result / fitter to reuse.
+
+    **Returns:** a `PosteriorResult`. **Raises:** `FitError` from the least-squares fit;
+    `RuntimeError` if the fast model disagrees with the exact chain.
+    """
+    t0 = time.perf_counter()
+    if fit is None:
+        fit = fit_sweep(recording, fitter=fitter)
+    post = SweepPosterior(recording, fit, fitter)
+    log_prob = post.log_prob_fn()
+    if n_walkers < 2 * post.n_dim:
+        raise ValueError(f"need at least {2 * post.n_dim} walkers for {post.n_dim} dims")
+    p0 = post.initial_walkers(n_walkers, seed)
+    backend = open_backend(chain_path, n_walkers, post.n_dim, fresh)
+    target = n_steps if n_steps is not None else min(2000, max_steps)
+    while True:
+        sampler = run_ensemble(log_prob, p0, target, seed, backend=backend, progress=progress)
+        diag, samples = diagnose(
+            sampler.get_chain(), float(np.mean(sampler.acceptance_fraction)), MIN_AUTOCORR_TIMES
+        )
+        if n_steps is not None or diag.converged or target >= max_steps:
+            break
+        # Extend to 10 % beyond 50 autocorrelation times (tau itself is re-estimated).
+        tau = float(np.max(diag.autocorr_time))
+        target = min(max_steps, max(target + 1, math.ceil(1.1 * MIN_AUTOCORR_TIMES * tau)))
+    rng = np.random.default_rng(seed + 7)
+    pts = _check_points(samples, min(check_points, len(samples)), rng)
+    sigma_hat = float(np.exp(np.median(samples[:, -1])))
+    check = check_surrogate(post.expansion, post.residual, pts[:, :-1], sigma_hat)
+    if check.max_loglik_error_nats > MAX_SURROGATE_ERROR_NATS:
+        raise RuntimeError(
+            f"{recording.name}: the fast likelihood differs from the exact chain by "
+            f"{check.max_loglik_error_nats:.3g} nats at posterior draws (limit "
+            f"{MAX_SURROGATE_ERROR_NATS}); the posterior is too wide for a second-order "
+            f"expansion"
+        )
+    phys = post.physical(samples)
+    names = post.physical_names
+    return PosteriorResult(
+        names=names,
+        samples=phys,
+        summary=summarize(phys, names),
+        diagnostics=diag,
+        surrogate_check=check,
+        fit=fit,
+        input=recording.name,
+        wall_s=time.perf_counter() - t0,
+        chain_path=None if chain_path is None else str(chain_path),
+        truth=recording.truth,
+    )
