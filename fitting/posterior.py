@@ -35,6 +35,7 @@ import math
 import time
 from dataclasses import dataclass, field
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -134,25 +135,17 @@ class SweepPosterior:
         return self.problem.residual_theta(theta)
 
     def build_surrogate(self) -> QuadraticSurrogate:
-        self.expansion = expand_residual(self.residual, self.theta_hat)
+        # A bound method of the (equinox) problem: compiled once per sweep configuration.
+        self.expansion = expand_residual(self.problem.residual_theta, self.theta_hat)
         self.surrogate = QuadraticSurrogate.from_expansion(self.expansion)
         return self.surrogate
 
     def log_prob_fn(self):
-        """jit+vmap log-posterior over (walkers, dims), for emcee's `vectorize=True`."""
+        """Log-posterior over (walkers, dims), one jitted vmapped call (emcee `vectorize`)."""
         sur = self.surrogate if self.surrogate is not None else self.build_surrogate()
         lo = jnp.asarray(self.lower)
         hi = jnp.asarray(self.upper)
-        m = sur.n_residuals
-
-        def one(x):
-            theta, log_sigma = x[:-1], x[-1]
-            inside = jnp.all((x >= lo) & (x <= hi))
-            s = sur.sum_squares(theta)
-            ll = -m * log_sigma - 0.5 * s * jnp.exp(-2.0 * log_sigma)
-            return jnp.where(inside, ll, -jnp.inf)
-
-        return jax.jit(jax.vmap(one))
+        return lambda x: _log_prob_batch(sur, lo, hi, jnp.asarray(x))
 
     def initial_walkers(self, n_walkers: int, seed: int) -> np.ndarray:
         """Walkers drawn from the Laplace approximation at the least-squares solution."""
@@ -182,6 +175,20 @@ class SweepPosterior:
     @property
     def physical_names(self) -> tuple[str, ...]:
         return REPORTED + (("offset_i", "offset_q") if self.fit_offsets else ())
+
+
+@eqx.filter_jit
+def _log_prob_batch(sur: QuadraticSurrogate, lo, hi, x):
+    m = sur.n_residuals
+
+    def one(x):
+        theta, log_sigma = x[:-1], x[-1]
+        inside = jnp.all((x >= lo) & (x <= hi))
+        s = sur.sum_squares(theta)
+        ll = -m * log_sigma - 0.5 * s * jnp.exp(-2.0 * log_sigma)
+        return jnp.where(inside, ll, -jnp.inf)
+
+    return jax.vmap(one)(x)
 
 
 @dataclass
@@ -313,7 +320,7 @@ def sweep_posterior(
     rng = np.random.default_rng(seed + 7)
     pts = _check_points(samples, min(check_points, len(samples)), rng)
     sigma_hat = float(np.exp(np.median(samples[:, -1])))
-    check = check_surrogate(post.expansion, post.residual, pts[:, :-1], sigma_hat)
+    check = check_surrogate(post.expansion, post.problem.residual_theta, pts[:, :-1], sigma_hat)
     if check.max_loglik_error_nats > MAX_SURROGATE_ERROR_NATS:
         raise RuntimeError(
             f"{recording.name}: the fast likelihood differs from the exact chain by "

@@ -46,28 +46,35 @@ class Expansion(NamedTuple):
         return self.r0 + self.J @ d + 0.5 * jnp.einsum("mij,i,j->m", self.H, d, d)
 
 
+@eqx.filter_jit
+def _value_and_jacobian(residual_fn, theta):
+    return residual_fn(theta), jax.jacfwd(residual_fn)(theta)
+
+
+@eqx.filter_jit
+def _jacobian_derivative(residual_fn, theta, v):
+    return jax.jvp(jax.jacfwd(residual_fn), (theta,), (v,))[1]
+
+
+@eqx.filter_jit
+def _value(residual_fn, theta):
+    return residual_fn(theta)
+
+
 def expand_residual(residual_fn: Callable[[Array], Array], theta_hat) -> Expansion:
     r"""`Expansion` of `residual_fn` at `theta_hat`, all in forward mode.
 
     $H$ is built one direction at a time ($\partial J/\partial\theta_i$ by a `jvp` of
     `jacfwd`), so memory is that of one Jacobian evaluation, not of $p^2$ tangents; the
     residual has ~1e4–1e5 entries and the chain millions of steps, so reverse mode is
-    never used.
+    never used. Pass a bound method of an equinox Module (e.g.
+    `problem.residual_theta`) and the compiled derivatives are reused across problems of
+    the same shapes.
     """
     theta_hat = jnp.asarray(theta_hat, dtype=jnp.float64)
-    jac = jax.jacfwd(residual_fn)
-
-    @jax.jit
-    def value_and_jac(th):
-        return residual_fn(th), jac(th)
-
-    @jax.jit
-    def jac_derivative(th, v):
-        return jax.jvp(jac, (th,), (v,))[1]
-
-    r0, J = value_and_jac(theta_hat)
+    r0, J = _value_and_jacobian(residual_fn, theta_hat)
     eye = jnp.eye(theta_hat.shape[0], dtype=theta_hat.dtype)
-    H = jnp.stack([jac_derivative(theta_hat, e) for e in eye], axis=-1)  # H[m, j, i]
+    H = jnp.stack([_jacobian_derivative(residual_fn, theta_hat, e) for e in eye], axis=-1)
     H = 0.5 * (H + jnp.swapaxes(H, 1, 2))  # symmetric up to round-off; make it exact
     return Expansion(theta_hat, r0, J, H)
 
@@ -133,12 +140,11 @@ def check_surrogate(
     the largest error of the predicted residual in units of the noise $\sigma$.
     """
     surrogate = QuadraticSurrogate.from_expansion(expansion)
-    exact = jax.jit(residual_fn)
     worst_nats = 0.0
     worst_sigma = 0.0
     thetas = np.atleast_2d(np.asarray(thetas))
     for th in thetas:
-        r = exact(jnp.asarray(th))
+        r = _value(residual_fn, jnp.asarray(th))
         s_exact = float(r @ r)
         s_sur = float(surrogate.sum_squares(th))
         worst_nats = max(worst_nats, abs(s_sur - s_exact) / (2.0 * sigma**2))
