@@ -15,6 +15,8 @@ import sys
 COMMAND_MODULES = (
     # "fitting.commands.fit", "fitting.commands.posterior", "fitting.commands.compare",
     # "gyrojax.commands.simulate": each is added here when its module exists.
+    "fitting.commands.fit",
+    "fitting.commands.posterior",
     "gyrojax.commands.simulate",
 )
 
