@@ -1,0 +1,245 @@
+r"""The online compensator held against the sweep posterior (DESIGN Sec. 1 item 3).
+
+The question: "my FPGA compensator says $\varphi_0 = X$; how sure am I of the true phase
+delay, and is the online estimate biased?"
+
+- **Online reading**: $\varphi_0$ from a `gyrojax-telemetry/1` log, its mean and std over
+  the settled window and the settling time after the integrator is switched on.
+- **Posterior**: $\varphi_e(f_d) = -360^\circ f_d(\tau + T_s/2)$ at the logged drive
+  frequency $f_d$, for every posterior draw of the sweep.
+- **Predicted systematic error of the P-F method**: the compensator nulls $D_{ref}$ (Eq.
+  27) at $\varphi_0 = \varphi_e(f_r) + \varepsilon$ (Eqs. 25, 29), not at
+  $\varphi_e(f_d)$ as Eq. 30 assumes. The bias is
+  $b = \varepsilon + [\varphi_e(f_r) - \varphi_e(f_d)]$: the resonator's residual phase at
+  $f_r = f_d + \Delta f_r$ (Eq. 28 takes it as $0^\circ$/$-180^\circ$; Eq. 5 gives
+  $\varepsilon = \varphi_r^* + 180^\circ$) plus the dispersion of the delay between $f_d$ and
+  $f_r$, $-360^\circ\Delta f_r(\tau + T_s/2)$. Evaluated per posterior draw, so it
+  carries the posterior's uncertainty. The bias-corrected online estimate is
+  $\varphi_0 - b$.
+- **Posterior predictive** (`predict_online_phase`): the closed-loop simulator run
+  `vmap`ped over posterior draws with the compensator configuration of the telemetry
+  sidecar, so loop interactions the formula leaves out (the reference tone leaking
+  through the drive-loop filters, the PLL's lock point) are predicted as well.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from gyrojax.analytic import compensator_residual_phase_deg
+from gyrojax.params import phase_delay_deg
+
+__all__ = [
+    "COMPARE_FORMAT",
+    "OnlineReading",
+    "PredictedBias",
+    "compare_online",
+    "online_reading",
+    "predicted_bias",
+]
+
+COMPARE_FORMAT = "gyrojax-compare/1"
+SETTLE_FRACTION = 0.02
+"""Settled: within this fraction of the compensator's total move of its final value ..."""
+SETTLE_NOISE_SIGMAS = 4.0
+"""... or within this many standard deviations of the settled trace, whichever is larger."""
+
+
+@dataclass(frozen=True)
+class OnlineReading:
+    """The compensator's $\\varphi_0$ from a telemetry log.
+
+    - `mean_deg`, `std_deg`: over the settled window (std of the trace itself: what a
+      reading at any one moment scatters by).
+    - `std_of_mean_deg`: std of the window mean (trace std over √ of the number of
+      independent samples, from the trace's autocorrelation).
+    - `settling_time_s`: from `switch_on_s` to the start of the settled window.
+    - `drive_freq_hz`: mean DDS drive frequency over the settled window.
+    """
+
+    mean_deg: float
+    std_deg: float
+    std_of_mean_deg: float
+    settled_from_s: float
+    settling_time_s: float
+    switch_on_s: float
+    drive_freq_hz: float
+    tolerance_deg: float
+    n_rows: int
+
+
+def _independent_samples(x: np.ndarray) -> float:
+    """Number of independent samples in `x` (integrated autocorrelation, Sokal window)."""
+    x = np.asarray(x, dtype=float) - np.mean(x)
+    n = len(x)
+    if n < 4 or not np.any(x):
+        return float(n)
+    f = np.fft.rfft(x, 2 * n)
+    acf = np.fft.irfft(f * np.conj(f))[:n]
+    acf /= acf[0]
+    tau = 1.0
+    for m in range(1, n):
+        tau += 2.0 * acf[m]
+        if m >= 5.0 * tau:
+            break
+    return float(n / max(tau, 1.0))
+
+
+def online_reading(time_s, comp_phase_deg, drive_freq_hz, switch_on_s: float) -> OnlineReading:
+    """Settled value and settling time of a compensator trace.
+
+    The final value is the median of the last quarter of the log; the trace is settled
+    from the first time after `switch_on_s` after which it stays within
+    max(2 % of its total move, 4 σ of the last quarter) of that value.
+
+    **Raises:** `ValueError` if the log ends before the compensator settles or was never
+    switched on.
+    """
+    t = np.asarray(time_s, dtype=float)
+    phi = np.asarray(comp_phase_deg, dtype=float)
+    fd = np.asarray(drive_freq_hz, dtype=float)
+    on = t >= switch_on_s
+    if not np.any(on):
+        raise ValueError(f"the log ends at {t[-1]:.3g} s, before the switch-on at {switch_on_s} s")
+    tail = phi[-max(4, len(phi) // 4) :]
+    final = float(np.median(tail))
+    start = float(phi[np.argmax(on)])
+    tol = max(SETTLE_FRACTION * abs(final - start), SETTLE_NOISE_SIGMAS * float(np.std(tail)))
+    tol = max(tol, 1e-9)
+    # A trace still drifting (a ramp, a slow loop) can look "settled" against a tolerance
+    # set by its own spread: compare the two halves of the last quarter.
+    h1, h2 = np.array_split(tail, 2)
+    sem = math.hypot(
+        np.std(h1) / math.sqrt(_independent_samples(h1)),
+        np.std(h2) / math.sqrt(_independent_samples(h2)),
+    )
+    drift = abs(float(np.mean(h2) - np.mean(h1)))
+    if drift > max(SETTLE_FRACTION * abs(final - start), 4.0 * sem):
+        raise ValueError(
+            f"the compensator phase has not settled by the end of the log: it still moves "
+            f"{drift:.3g} deg between the two halves of its last quarter"
+        )
+    outside = on & (np.abs(phi - final) > tol)
+    first = int(np.nonzero(outside)[0][-1]) + 1 if np.any(outside) else int(np.argmax(on))
+    if first >= len(phi) - 3:
+        raise ValueError("the compensator phase has not settled by the end of the log")
+    window = phi[first:]
+    n_ind = _independent_samples(window)
+    return OnlineReading(
+        mean_deg=float(np.mean(window)),
+        std_deg=float(np.std(window, ddof=1)),
+        std_of_mean_deg=float(np.std(window, ddof=1) / math.sqrt(n_ind)),
+        settled_from_s=float(t[first]),
+        settling_time_s=float(t[first] - switch_on_s),
+        switch_on_s=float(switch_on_s),
+        drive_freq_hz=float(np.mean(fd[first:])),
+        tolerance_deg=float(tol),
+        n_rows=int(len(window)),
+    )
+
+
+@dataclass(frozen=True)
+class PredictedBias:
+    """Per-draw decomposition of the P-F method's systematic error (degrees)."""
+
+    residual_phase_deg: np.ndarray  # epsilon
+    dispersion_deg: np.ndarray  # phi_e(f_r) - phi_e(f_d)
+
+    @property
+    def total_deg(self) -> np.ndarray:
+        return self.residual_phase_deg + self.dispersion_deg
+
+
+def predicted_bias(f_hz, Q, loop_delay_s, drive_freq_hz, reference_offset_hz, sample_rate_hz):
+    """`PredictedBias` for arrays of posterior draws of $f$, $Q$, $\\tau$ (Eqs. 5, 25–30)."""
+    f_hz, Q, tau = (np.asarray(a, dtype=float) for a in (f_hz, Q, loop_delay_s))
+    fd = float(drive_freq_hz)
+    eps = compensator_residual_phase_deg(fd, reference_offset_hz, f_hz, Q)
+    disp = phase_delay_deg(fd + reference_offset_hz, tau, sample_rate_hz) - phase_delay_deg(
+        fd, tau, sample_rate_hz
+    )
+    return PredictedBias(np.asarray(eps, dtype=float), np.asarray(disp, dtype=float))
+
+
+def _summary(x) -> dict:
+    x = np.asarray(x, dtype=float)
+    q05, q50, q95 = np.quantile(x, [0.05, 0.5, 0.95])
+    return {
+        "mean": float(np.mean(x)),
+        "std": float(np.std(x, ddof=1)),
+        "q05": float(q05),
+        "q50": float(q50),
+        "q95": float(q95),
+    }
+
+
+def compare_online(
+    posterior_samples: dict,
+    reading: OnlineReading,
+    reference_offset_hz: float,
+    sample_rate_hz: float,
+    predictive_deg=None,
+    truth: dict | None = None,
+) -> dict:
+    """The `gyrojax-compare/1` report from posterior draws and an online reading.
+
+    **Arguments:**
+
+    - `posterior_samples`: arrays of draws, keys `f_hz`, `Q`, `loop_delay_s`.
+    - `reading`: the `OnlineReading` of the telemetry log.
+    - `reference_offset_hz`, `sample_rate_hz`: of the compensator that made the log.
+    - `predictive_deg`: optional settled $\\varphi_0$ of closed-loop runs over posterior
+      draws (`predict_online_phase`).
+    - `truth`: the telemetry sidecar's `truth`, reported alongside when present.
+    """
+    f = np.asarray(posterior_samples["f_hz"])
+    q = np.asarray(posterior_samples["Q"])
+    tau = np.asarray(posterior_samples["loop_delay_s"])
+    fd = reading.drive_freq_hz
+    phi_fd = phase_delay_deg(fd, tau, sample_rate_hz)
+    bias = predicted_bias(f, q, tau, fd, reference_offset_hz, sample_rate_hz)
+    post = _summary(phi_fd)
+    b = _summary(bias.total_deg)
+    diff = reading.mean_deg - post["mean"]
+    # The online estimate's uncertainty is the scatter of a single reading (what the
+    # FPGA reports at any moment), combined with the posterior's.
+    s_raw = math.hypot(reading.std_deg, post["std"])
+    corrected = reading.mean_deg - b["mean"]
+    s_cor = math.sqrt(reading.std_deg**2 + post["std"] ** 2 + b["std"] ** 2)
+    out = {
+        "format": COMPARE_FORMAT,
+        "online": asdict(reading),
+        "posterior_phase_delay_at_drive_deg": post,
+        "difference_deg": float(diff),
+        "z_score": float(diff / s_raw) if s_raw > 0 else float("inf"),
+        "predicted_bias_deg": {
+            **b,
+            "residual_phase_deg": float(np.mean(bias.residual_phase_deg)),
+            "dispersion_deg": float(np.mean(bias.dispersion_deg)),
+            "reference_offset_hz": float(reference_offset_hz),
+        },
+        "bias_corrected_online_deg": float(corrected),
+        "corrected_difference_deg": float(corrected - post["mean"]),
+        "corrected_z_score": float((corrected - post["mean"]) / s_cor)
+        if s_cor > 0
+        else float("inf"),
+        "posterior_predictive": None,
+        "truth": truth,
+    }
+    if predictive_deg is not None:
+        pred = _summary(predictive_deg)
+        s_pred = math.hypot(pred["std"], reading.std_of_mean_deg)
+        out["posterior_predictive"] = {
+            **pred,
+            "draws": int(np.size(predictive_deg)),
+            "observed_deg": reading.mean_deg,
+            "observed_minus_predicted_deg": float(reading.mean_deg - pred["mean"]),
+            "z_score": float((reading.mean_deg - pred["mean"]) / s_pred)
+            if s_pred > 0
+            else float("inf"),
+            "formula_prediction_deg": float(post["mean"] + b["mean"]),
+        }
+    return out

@@ -1,0 +1,89 @@
+"""Online compensator vs posterior: settling detection and the P-F method's predicted bias."""
+
+import numpy as np
+import pytest
+
+from fitting.compare import compare_online, online_reading, predicted_bias
+from gyrojax.analytic import compensator_fixed_point_deg, compensator_residual_phase_deg
+from gyrojax.params import phase_delay_deg
+
+FS = 200_000.0
+
+
+def test_settling_of_a_first_order_approach():
+    # phi0(t) = final + (start - final) exp(-(t - t_on)/T): it stays within tol of its final
+    # value from t_on + T ln(|step|/tol); with 2 % of the step that is T ln 50.
+    t = np.arange(0, 60.0, 1e-3)
+    t_on, T, start, final = 20.0, 2.0, 0.0, -5.5
+    phi = np.where(t < t_on, start, final + (start - final) * np.exp(-(t - t_on) / T))
+    r = online_reading(t, phi, np.full_like(t, 3436.86), t_on)
+    assert r.tolerance_deg == pytest.approx(0.02 * 5.5, rel=1e-3)
+    # Row spacing 1 ms bounds the detection error.
+    assert r.settling_time_s == pytest.approx(T * np.log(50.0), abs=2e-3)
+    assert r.mean_deg == pytest.approx(final, abs=0.02 * 5.5)
+    assert r.drive_freq_hz == pytest.approx(3436.86)
+
+
+def test_noisy_trace_mean_std_and_independent_samples(rng):
+    # White noise on a settled value: mean within 4 std-of-mean, std recovered, and an
+    # AR(1) trace with correlation time c has ~n/(2c) independent samples.
+    t = np.arange(0, 40.0, 1e-3)
+    a = np.exp(-1 / 50.0)  # 50-row correlation
+    e = rng.normal(size=t.size) * 0.01
+    x = np.empty_like(e)
+    x[0] = e[0]
+    for i in range(1, len(x)):
+        x[i] = a * x[i - 1] + np.sqrt(1 - a * a) * e[i]
+    phi = -5.5 + x
+    r = online_reading(t, phi, np.full_like(t, 3436.9), 0.0)
+    assert r.std_deg == pytest.approx(0.01, rel=0.1)
+    n_ind = (r.std_deg / r.std_of_mean_deg) ** 2
+    # integrated autocorrelation time of AR(1): (1 + a)/(1 - a) ~ 99 rows
+    expected = r.n_rows / ((1 + a) / (1 - a))
+    assert n_ind == pytest.approx(expected, rel=0.35)
+    assert abs(r.mean_deg + 5.5) < 4 * r.std_of_mean_deg
+
+
+def test_unsettled_log_is_an_error():
+    t = np.arange(0, 10.0, 1e-3)
+    phi = -t  # still ramping at the end
+    with pytest.raises(ValueError, match="not settled"):
+        online_reading(t, phi, np.full_like(t, 3436.9), 1.0)
+
+
+def test_predicted_bias_is_the_compensator_fixed_point():
+    # phi_e(f_d) + bias must be exactly the analytic fixed point phi_e(f_r) + epsilon.
+    f, Q, tau, fd, dfr = 3436.88, 8129.82, 1.99374e-6, 3436.88, 80.0
+    b = predicted_bias([f], [Q], [tau], fd, dfr, FS)
+    fixed = compensator_fixed_point_deg(fd, dfr, f, Q, tau, FS)
+    assert phase_delay_deg(fd, tau, FS) + b.total_deg[0] == pytest.approx(fixed, abs=1e-12)
+    assert b.residual_phase_deg[0] == pytest.approx(
+        compensator_residual_phase_deg(fd, dfr, f, Q), abs=1e-12
+    )
+    # Paper numbers (analytic.py): epsilon = +0.153 deg, dispersion -0.129 deg.
+    assert b.residual_phase_deg[0] == pytest.approx(0.15317, abs=1e-4)
+    assert b.dispersion_deg[0] == pytest.approx(-360 * 80 * (tau + 0.5 / FS), rel=1e-12)
+
+
+def test_compare_report_z_scores(rng):
+    n = 4000
+    draws = {
+        "f_hz": 3436.88 + rng.normal(size=n) * 1e-8,
+        "Q": 8129.82 + rng.normal(size=n) * 5e-4,
+        "loop_delay_s": 1.99374e-6 + rng.normal(size=n) * 2e-12,
+    }
+    t = np.arange(0, 40.0, 1e-3)
+    fixed = compensator_fixed_point_deg(3436.88, 80.0, 3436.88, 8129.82, 1.99374e-6, FS)
+    phi = fixed + rng.normal(size=t.size) * 0.01
+    r = online_reading(t, phi, np.full_like(t, 3436.88), 0.0)
+    rep = compare_online(draws, r, 80.0, FS, predictive_deg=fixed + rng.normal(size=16) * 1e-3)
+    assert rep["format"] == "gyrojax-compare/1"
+    # An unbiased compensator reading sits at the fixed point: raw difference = predicted
+    # bias (+0.024 deg for Table 1), corrected difference ~ 0 within the reading's scatter.
+    assert rep["difference_deg"] == pytest.approx(rep["predicted_bias_deg"]["mean"], abs=1e-3)
+    assert abs(rep["corrected_z_score"]) < 0.5
+    # Table 1: epsilon - 360 deg * 80 Hz * (tau + Ts/2) = 0.15313 - 0.12942 = +0.0237 deg
+    expected = fixed - phase_delay_deg(3436.88, 1.99374e-6, FS)
+    assert rep["predicted_bias_deg"]["mean"] == pytest.approx(expected, abs=1e-6)
+    assert expected == pytest.approx(0.0237, abs=1e-4)
+    assert abs(rep["posterior_predictive"]["z_score"]) < 4
