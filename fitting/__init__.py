@@ -5,7 +5,9 @@ Public API (everything else is private to its module):
 - `fit_sweep(recording, model=..., fit_offsets=..., fitter=...) -> FitResult`
 - `fit_steady_state(recording) -> FitResult` (the Lorentzian baseline)
 - `fit_many(recordings, ...) -> list[FitResult]` (one `vmap`ped solve)
-- `estimate_start(recording) -> StartEstimate`
+- `estimate_start(recording) -> StartEstimate`, `fit_envelope(recording, start)` (the
+  coarse transient-aware stage)
+- `plot_fit(recording, result, path)`
 - `TimeDomainFitter(config)`, `TimeDomainModel(config)`, `RowNoiseWhitener.from_config`
 - errors: `FitError`, `ResonanceNotInSweep`, `RecordingTooShort`, `FitNotConverged`,
   `ParameterNotIdentified`
@@ -13,6 +15,9 @@ Public API (everything else is private to its module):
 
 from gyrojax import _x64  # noqa: F401
 
+from .batch import fit_many as fit_many
+from .envelope import EnvelopeModel as EnvelopeModel
+from .envelope import fit_envelope as fit_envelope
 from .errors import FitError as FitError
 from .errors import FitNotConverged as FitNotConverged
 from .errors import ParameterNotIdentified as ParameterNotIdentified
@@ -24,6 +29,7 @@ from .model import PARAMETER_NAMES as PARAMETER_NAMES
 from .model import TimeDomainModel as TimeDomainModel
 from .model import steady_state_response as steady_state_response
 from .noise import RowNoiseWhitener as RowNoiseWhitener
+from .plots import plot_fit as plot_fit
 from .result import FitResult as FitResult
 from .steady_state import StartEstimate as StartEstimate
 from .steady_state import estimate_start as estimate_start

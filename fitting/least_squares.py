@@ -13,10 +13,13 @@ Pipeline of `fit_sweep(..., model="time-domain")`:
 
 1. `estimate_start`: peak, half-power width and phase of $|D|$ (fails loudly when the
    resonance is not inside the sweep or the response has not rung down).
-2. `fit_steady_state`: the Lorentzian-with-delay fit of every row, a robust coarse
-   refinement (cheap: no scan over controller steps). Its result starts step 3.
+2. `fit_envelope`: the row-rate complex-envelope model (ring-up, ring-down and LPF lag
+   included; `fitting.envelope`), a grid and a variable-projection refinement over
+   $(f_0, \log Q)$. It lands within ~1e-4 of the bandwidth of the optimum, also on
+   sweeps that cross the resonance much faster than it rings down, where the
+   steady-state model is useless as a start.
 3. Levenberg–Marquardt on the whitened time-domain residual, solver coordinates in
-   units of the steady-state model's nominal standard deviations.
+   units of nominal standard deviations (from the steady-state model's Jacobian).
 4. Delay branch: a sweep sees $\tau$ modulo $1/f$. If the fit lands outside the
    reported branch $[-T_s/2, 1/f - T_s/2)$ (its start can be pushed across the wrap
    by the chirp's phase lag), it is refitted once from $\tau \pm 1/f$ and the better
@@ -38,8 +41,9 @@ from jaxtyping import Array, Float
 
 from gyrojax.io import SweepRecording
 from gyrojax.params import DriveMode
-from gyrojax.sweep import MAX_LOOP_DELAY_S, SweepConfig, SweepModel
+from gyrojax.sweep import SweepConfig, SweepModel
 
+from .envelope import fit_envelope
 from .errors import FitNotConverged, ParameterNotIdentified, ResonanceNotInSweep
 from .model import ParameterReference, TimeDomainModel, device_to_theta, theta_to_device
 from .noise import RowNoiseWhitener
@@ -58,6 +62,11 @@ MAX_RELATIVE_STD_Q = 0.01
 """A fit whose Q has a relative standard deviation above this refuses to report."""
 
 MODELS = ("time-domain", "steady-state")
+
+SOLVER_UNIT = 30.0
+r"""One solver unit in nominal standard deviations. Levenberg–Marquardt starts with damping
+$\lambda = 1$ in solver units, i.e. ~1e-3 of $J^\top J$: nearly Gauss–Newton. Measured on
+the 20 s chirp from the steady-state start: 10 steps at 1, 7 at 10, 6 at 30 and 100."""
 
 
 class TimeDomainProblem(ResidualProblem):
@@ -99,7 +108,8 @@ class TimeDomainFitter(eqx.Module):
         """The `TimeDomainProblem` for `data` (rows, 2) starting at `start`."""
         cfg = self.config
         ts = cfg.sample_period_s
-        tau = float(np.clip(float(start.loop_delay_s), -0.5 * ts, MAX_LOOP_DELAY_S - 4 * ts))
+        tau_max = self.model.max_loop_delay_s - ts
+        tau = float(np.clip(float(start.loop_delay_s), -0.5 * ts, tau_max))
         start = DriveMode(start.f_hz, start.Q, tau, start.gain)
         jac, ref, theta0 = steady_state_jacobian(
             jnp.asarray(freq_hz), start, cfg, fit_offsets=fit_offsets
@@ -109,7 +119,7 @@ class TimeDomainFitter(eqx.Module):
         # Nominal standard deviations for unit ADC noise, from the whitened steady-state
         # Jacobian: they only set the solver's units (tolerance = 1e-3 of them).
         wj = self.whitener.whiten(jac).reshape(-1, theta0.shape[0])
-        scale = 1.0 / jnp.sqrt(jnp.sum(wj**2, axis=0))
+        scale = SOLVER_UNIT / jnp.sqrt(jnp.sum(wj**2, axis=0))
         return TimeDomainProblem(
             model=self.model,
             whitener=self.whitener,
@@ -140,9 +150,7 @@ def _branch_shift(theta, ref: ParameterReference, ts: float) -> int:
 def _result_from(out: SolveOutput, problem: TimeDomainProblem, cfg, fit_offsets, **kw):
     n_p = problem.theta0.shape[0]
     cov, sigma = covariance_from_jacobian(out.jacobian, out.residual, n_p)
-    device, offsets = theta_to_device(jnp.asarray(out.theta), problem.ref)
-    model_rows = np.asarray(problem.model(device, offsets if fit_offsets else None))
-    raw = model_rows - np.asarray(problem.data)
+    raw = problem.whitener.color(np.asarray(out.residual).reshape(-1, 2))
     return FitResult.from_theta(
         model="time-domain",
         theta=out.theta,
@@ -154,6 +162,8 @@ def _result_from(out: SolveOutput, problem: TimeDomainProblem, cfg, fit_offsets,
         iterations=int(out.num_steps),
         residual_rms=float(np.sqrt(np.mean(raw**2))),
         noise_lsb=sigma,
+        residual_rows=raw,
+        final_step_sigma=float(out.final_step_sigma),
         **kw,
     )
 
@@ -166,9 +176,13 @@ def check_result(result: FitResult, recording: SweepRecording) -> FitResult:
             f"{name}: {result.model} fit did not converge in {result.iterations} steps "
             f"(last f = {result.value('f_hz'):.6f} Hz, Q = {result.value('Q'):.6g})"
         )
-    values_ok = np.all(np.isfinite(result.values)) and np.all(np.isfinite(result.covariance))
-    if not values_ok:
+    if not np.all(np.isfinite(result.values)):
         raise FitNotConverged(f"{name}: {result.model} fit produced non-finite values")
+    if not np.all(np.isfinite(result.covariance)):
+        raise ParameterNotIdentified(
+            f"{name}: {result.model} fit has a singular Jacobian: the recording does not "
+            f"identify all of {', '.join(result.names)}"
+        )
     st = recording.config.stimulus
     f = result.value("f_hz")
     if not st.start_hz < f < st.stop_hz:
@@ -217,18 +231,17 @@ def fit_sweep(
         raise ValueError(f"model must be one of {MODELS}, got {model!r}")
     t0 = time.perf_counter()
     start = estimate_start(recording)
-    steady = fit_steady_state(recording, fit_offsets=fit_offsets, start=start)
     if model == "steady-state":
+        steady = fit_steady_state(recording, fit_offsets=fit_offsets, start=start)
         return check_result(steady, recording) if check else steady
     cfg = recording.config
     if fitter is None:
         fitter = TimeDomainFitter(cfg)
     elif fitter.config != cfg:
         raise ValueError(f"{recording.name}: fitter was built for another sweep configuration")
+    coarse = fit_envelope(recording, start).device
     data = _data_of(recording)
-    problem = fitter.problem(
-        data, steady.device, recording.freq_hz, fit_offsets, steady.offsets if fit_offsets else None
-    )
+    problem = fitter.problem(data, coarse, recording.freq_hz, fit_offsets)
     out = jax.device_get(_solve_td(problem, max_steps))
     shift = _branch_shift(out.theta, problem.ref, cfg.sample_period_s)
     notes = ()
@@ -250,7 +263,7 @@ def fit_sweep(
         problem,
         cfg,
         fit_offsets,
-        start=steady.device,
+        start=coarse,
         input=recording.name,
         wall_s=time.perf_counter() - t0,
         notes=notes,

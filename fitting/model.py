@@ -27,7 +27,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from gyrojax.params import DriveMode, phase_delay_deg
-from gyrojax.sweep import MAX_LOOP_DELAY_S, SweepConfig, SweepModel
+from gyrojax.sweep import SweepConfig, SweepModel
 
 __all__ = [
     "PARAMETER_NAMES",
@@ -47,7 +47,10 @@ DERIVED_NAMES = ("f_hz", "Q", "loop_delay_s", "gain", "phase_delay_deg", "offset
 
 
 class ParameterReference(eqx.Module):
-    """Centre of the O(1) parameter vector: $f_\\mathrm{ref}$, $Q_\\mathrm{ref}$, $g_\\mathrm{ref}$."""
+    r"""Centre of the O(1) parameter vector: $f_\mathrm{ref}$, $Q_\mathrm{ref}$, $g_\mathrm{ref}$.
+
+    The starting estimate; $\theta = 0$ there apart from the delay.
+    """
 
     f_hz: Float[Array, ""] = eqx.field(converter=jnp.asarray)
     Q: Float[Array, ""] = eqx.field(converter=jnp.asarray)
@@ -107,8 +110,9 @@ class TimeDomainModel(eqx.Module):
     Wraps a `SweepModel` whose drive code is advanced by one sample and evaluates it at
     $\tau + T_s$: identical arithmetic, but delays down to $-T_s$ are representable
     (`SweepModel` clips the whole-sample delay at 0), so a loop without delay sits in
-    the interior of the parameter space. Outside $(-T_s, \tau_\max - 2T_s)$ the output
-    is NaN, which the least-squares solver rejects as a failed step.
+    the interior of the parameter space. Outside $(-T_s, \tau_\max)$ (`max_loop_delay_s`,
+    at least `gyrojax.sweep.MAX_LOOP_DELAY_S`) the output is NaN, which the least-squares
+    solver rejects as a failed step.
 
     **Arguments:**
 
@@ -117,6 +121,7 @@ class TimeDomainModel(eqx.Module):
 
     sweep: SweepModel
     sample_period_s: float = eqx.field(static=True)
+    max_loop_delay_s: float = eqx.field(static=True)
 
     def __init__(self, config: SweepConfig, sweep_model: SweepModel | None = None):
         sweep = SweepModel(config) if sweep_model is None else sweep_model
@@ -126,6 +131,8 @@ class TimeDomainModel(eqx.Module):
         advanced = jnp.concatenate([sweep.drive_code[1:], last])
         self.sweep = eqx.tree_at(lambda m: m.drive_code, sweep, advanced)
         self.sample_period_s = config.sample_period_s
+        # SweepModel clips the whole-sample delay at delay_line_length - 2.
+        self.max_loop_delay_s = (config.delay_line_length - 2) * config.sample_period_s
 
     @property
     def config(self) -> SweepConfig:
@@ -134,7 +141,7 @@ class TimeDomainModel(eqx.Module):
     def __call__(self, device: DriveMode, offsets=None) -> Float[Array, "rows 2"]:
         ts = self.sample_period_s
         tau = device.loop_delay_s
-        valid = (tau > -ts) & (tau < MAX_LOOP_DELAY_S - 2.0 * ts)
+        valid = (tau > -ts) & (tau < self.max_loop_delay_s)
         shifted = DriveMode(device.f_hz, device.Q, jnp.clip(tau, -ts, None) + ts, device.gain)
         d_i, d_q = self.sweep(shifted)
         d = jnp.stack([d_i, d_q], axis=-1)

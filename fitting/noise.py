@@ -25,7 +25,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.linalg
 from jaxtyping import Array, Float
 
 from gyrojax.dsp import block_filter
@@ -37,13 +36,26 @@ _CONVERGED_RTOL = 1e-14
 """Gain change (relative) below which the Kalman recursion is treated as stationary."""
 
 
+def _stationary_covariance(A, Q):
+    """$P = \\sum_k A^k Q A^{k\\top}$ by doubling (Smith), robust for ill-conditioned $A$."""
+    P = Q.copy()
+    Ak = A.copy()
+    for _ in range(64):
+        P_next = P + Ak @ P @ Ak.T
+        Ak = Ak @ Ak
+        if np.max(np.abs(P_next - P)) <= 1e-17 * np.max(np.abs(P_next)):
+            return P_next
+        P = P_next
+    raise ValueError("LPF block filter is not stable (stationary covariance diverges)")
+
+
 def _state_space(config: SweepConfig):
     """Block filter of `config` in a balanced basis, and its noise covariances per unit σ²."""
     bf = block_filter(config.lowpass.sos(), config.decimation)
     A, c, k, M = bf.A_L, bf.c_last, bf.k, bf.M
     # The transposed-direct-form registers are badly scaled (entries ~1e2 that cancel);
     # express the state in the basis that makes its stationary covariance the identity.
-    P = scipy.linalg.solve_discrete_lyapunov(A, 0.5 * M.T @ M)
+    P = _stationary_covariance(A, 0.5 * M.T @ M)
     L = np.linalg.cholesky(0.5 * (P + P.T))
     Linv = np.linalg.inv(L)
     A = Linv @ A @ L
@@ -70,9 +82,11 @@ def _kalman_gains(A, c, k, M, rows: int):
         P = A @ P @ A.T + Q - s * np.outer(K, K)
         P = 0.5 * (P + P.T)
         n += 1
-        if n > 1 and np.max(np.abs(gains[n - 1] - gains[n - 2])) <= _CONVERGED_RTOL * np.max(
-            np.abs(K)
-        ) and abs(var[n - 1] - var[n - 2]) <= _CONVERGED_RTOL * s:
+        if (
+            n > 1
+            and np.max(np.abs(gains[n - 1] - gains[n - 2])) <= _CONVERGED_RTOL * np.max(np.abs(K))
+            and abs(var[n - 1] - var[n - 2]) <= _CONVERGED_RTOL * s
+        ):
             gains[n:] = K
             var[n:] = s
             break
@@ -147,6 +161,26 @@ class RowNoiseWhitener(eqx.Module):
         q0 = jnp.zeros((self.A.shape[0], flat.shape[1]), flat.dtype)
         _, out = jax.lax.scan(step, q0, (flat, self.gains, self.inv_std))
         return out.reshape(r.shape[0], *tail)
+
+    def color(self, white_rows) -> np.ndarray:
+        r"""Inverse of `whiten` (numpy): residual rows whose innovations are `white_rows`.
+
+        $r_n = \sqrt{s_n}\,w_n + c\cdot\hat q_n$, $\hat q_{n+1} = A\hat q_n + K_n\sqrt{s_n}\,w_n$.
+        Recovers the raw residual from a whitened one without evaluating the model again.
+        """
+        w = np.asarray(white_rows, dtype=np.float64)
+        flat = w.reshape(w.shape[0], -1)
+        A = np.asarray(self.A)
+        c = np.asarray(self.c)
+        K = np.asarray(self.gains)
+        std = 1.0 / np.asarray(self.inv_std)
+        q = np.zeros((A.shape[0], flat.shape[1]))
+        out = np.empty_like(flat)
+        for n in range(flat.shape[0]):
+            e = std[n] * flat[n]
+            out[n] = e + c @ q
+            q = A @ q + np.outer(K[n], e)
+        return out.reshape(w.shape)
 
     def log_likelihood(
         self, residual_rows: Float[Array, "rows ..."], sigma_lsb

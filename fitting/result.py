@@ -46,7 +46,8 @@ def derived_covariance(theta, theta_cov, ref: ParameterReference, sample_rate_hz
 
     values = np.asarray(fn(theta))
     G = np.asarray(jax.jacfwd(fn)(theta))
-    return values, G @ np.asarray(theta_cov) @ G.T
+    with np.errstate(invalid="ignore", over="ignore"):  # a failed fit may carry inf/NaN
+        return values, G @ np.asarray(theta_cov) @ G.T
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,10 @@ class FitResult:
     - `device`: the fitted `DriveMode`; `offsets`: fitted DC offsets (zeros if not fitted).
     - `start`: the starting `DriveMode` the solver was given.
     - `input`: where the data came from; `wall_s`: fit time.
+    - `notes`: remarks on how the result was obtained.
+    - `residual_rows`: model − data per row, shape (rows, 2) (for plots).
+    - `final_step_sigma`: the last Gauss–Newton step, in standard deviations (how far
+      from the optimum the solver's previous point was; `None` for scipy's fits).
     """
 
     model: str
@@ -82,6 +87,8 @@ class FitResult:
     input: str = "<memory>"
     wall_s: float = float("nan")
     notes: tuple[str, ...] = field(default_factory=tuple)
+    residual_rows: np.ndarray | None = field(default=None, repr=False, compare=False)
+    final_step_sigma: float | None = None
 
     @classmethod
     def from_theta(
@@ -142,6 +149,7 @@ class FitResult:
                 "names": list(self.names),
                 "matrix": [[float(v) for v in row] for row in self.covariance],
             },
+            "final_step_sigma": self.final_step_sigma,
             "wall_s": float(self.wall_s),
             "notes": list(self.notes),
         }

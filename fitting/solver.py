@@ -2,26 +2,33 @@ r"""The least-squares machinery shared by every fit: problem, solver, Jacobian, 
 
 A `ResidualProblem` maps the solver's coordinates $y$ to a residual vector through
 $\theta = \theta_0 + s\odot y$, where $\theta$ is the O(1) parameter vector of
-`fitting.model` and $s$ is a per-parameter scale (an a-priori standard deviation), so
-that one unit of $y$ is one nominal standard deviation and tolerances mean fractions of
-it.
+`fitting.model` and $s$ a per-parameter scale (a multiple of a nominal standard
+deviation), so that the solver works on a well-scaled problem.
 
-The solver is optimistix's Levenberg–Marquardt with forward-mode derivatives. Two
-details make it suit a residual computed from millions of controller steps:
+The solver is optimistix's Levenberg–Marquardt with forward-mode derivatives, then one
+Gauss–Newton step. Three details make it suit a residual computed from millions of
+controller steps:
 
 - **One forward pass per Jacobian.** optimistix linearises the residual (`jac="fwd"`
   runs `jax.linearize` and materialises the Jacobian column by column). The residual
   here carries a custom JVP that computes the full Jacobian in one `jax.jacfwd` pass
   (all tangents at once, primal shared), so linearisation stores only the small
   (rows × p) Jacobian instead of every intermediate of the scan. Measured on the
-  20 s chirp: 0.6 s per Jacobian against 1.6 s for `linearize` + `vmap`.
-- **Termination on the parameter step only.** optimistix stops when both the step in
-  $y$ and the change of every residual are below tolerance. The residual of a 4 M-step
-  model carries round-off of ~1e-4 of the noise per row (whitening amplifies the
-  model's 1e-12 relative round-off), so a residual test would never pass at a tolerance
-  that means anything; the norm below therefore measures parameter steps and treats
-  residual changes as converged. With $y$ in units of standard deviations, `atol=1e-3`
-  stops once a step moves no parameter by more than 0.1 % of its standard deviation.
+  20 s chirp: 0.5 s per Jacobian against 1.6 s for `linearize` + `vmap`.
+- **Statistical termination.** The whitened residual of a 4 M-step model carries
+  round-off of ~1e-4 of the noise per row (whitening amplifies the model's ~1e-12
+  relative round-off), so near the optimum the loss jitters by ~0.1 (of ~2e5) between
+  nearby points: residual-change tests never pass, and a trust region's accept/reject
+  decision becomes a coin toss once the predicted reduction falls below that jitter.
+  `LevenbergMarquardt` below therefore also stops when the Gauss–Newton step from the
+  last accepted point is shorter than `atol` standard deviations in the Mahalanobis
+  metric, $\lVert J\delta\rVert/\hat\sigma$ (which bounds every marginal).
+- **Final Gauss–Newton step.** From there (within 0.1 σ, where the model is linear far
+  beyond the noise) one undamped Gauss–Newton step is taken without a loss comparison
+  and without another evaluation: it lands at the round-off floor (a test re-evaluates
+  the returned point and finds ~1e-3 σ left). The Jacobian of the last accepted point
+  gives the covariance. `SolveOutput.final_step_sigma` reports the length of that
+  final step.
 """
 
 from __future__ import annotations
@@ -40,8 +47,9 @@ from jaxtyping import Array, Float, Int
 
 __all__ = ["ResidualProblem", "SolveOutput", "covariance_from_jacobian", "solve"]
 
-DEFAULT_ATOL = 1e-3
-"""Stop when no parameter moves by more than this many (nominal) standard deviations."""
+DEFAULT_ATOL = 0.1
+"""Levenberg–Marquardt stops when the Gauss–Newton step is shorter than this, in standard
+deviations (Mahalanobis); the final Gauss–Newton step then takes the rest."""
 
 
 class ResidualProblem(eqx.Module):
@@ -86,62 +94,60 @@ def _solver_fn(y, problem):
     return _residual(y, problem)
 
 
-class _ParameterStepNorm(eqx.Module):
-    """Max-norm of a parameter step; residual-sized vectors count as converged (see above)."""
-
-    n_params: int = eqx.field(static=True)
-
-    def __call__(self, x):
-        leaves = jax.tree_util.tree_leaves(x)
-        if sum(leaf.size for leaf in leaves) == self.n_params:
-            return optx.max_norm(x)
-        return jnp.zeros(())
-
-
 def _quiet(**kwargs):
     del kwargs
 
 
 class LevenbergMarquardt(optx.AbstractGaussNewton):
-    """optimistix's Levenberg–Marquardt (damped Newton descent, classical trust region),
-    terminating on the parameter step alone.
+    r"""optimistix's Levenberg–Marquardt that also stops when the Gauss–Newton step is short.
 
-    Assembled from optimistix's parts like `optx.LevenbergMarquardt`; the only change is
-    `terminate`: with residual changes ignored, the first step (which compares $y_0$ with
-    itself) would stop at once, so at least two accepted steps are required.
+    Assembled from optimistix's parts exactly like `optx.LevenbergMarquardt` (damped
+    Newton descent, classical trust region, Cauchy termination). Its `terminate` adds
+    one test: at the last accepted point, the undamped Gauss–Newton step
+    $\delta = -J^+ r$ is shorter than `atol` standard deviations,
+    $\lVert J\delta\rVert < $ `atol` $\cdot\hat\sigma$. That is convergence in the
+    statistical sense, and it does not depend on whether the next trial is accepted,
+    which near the optimum is decided by the model's round-off (see the module
+    docstring).
 
     **Arguments:**
 
-    - `atol`: largest parameter step, in solver units, that counts as converged.
-    - `n_params`: length of the parameter vector (tells steps from residuals).
+    - `atol`: tolerance on the Gauss–Newton step, in standard deviations (it also serves
+      optimistix's own Cauchy test on the step in solver units).
     """
 
     rtol: float
     atol: float
-    norm: _ParameterStepNorm
+    norm: Callable
     descent: optx.DampedNewtonDescent
     search: optx.ClassicalTrustRegion
     verbose: Callable[..., None]
 
-    def __init__(self, atol: float, n_params: int):
+    def __init__(self, atol: float):
         self.rtol = 0.0
         self.atol = atol
-        self.norm = _ParameterStepNorm(n_params)
+        self.norm = optx.max_norm
         self.descent = optx.DampedNewtonDescent(linear_solver=lx.QR())
         self.search = optx.ClassicalTrustRegion()
         self.verbose = _quiet
 
     def terminate(self, fn, y, args, options, state, tags):
         done, result = super().terminate(fn, y, args, options, state, tags)
-        return done & (state.num_accepted_steps >= 2), result
+        _, length = _gauss_newton_step(state.f_info.jac.as_matrix(), state.f_info.residual)
+        # Before the first acceptance f_info holds zeros (a zero Jacobian, a zero step).
+        small = (length < self.atol) & (state.num_accepted_steps >= 1)
+        return done | small, result
 
 
 class SolveOutput(NamedTuple):
     """What `solve` returns (arrays; batched along a leading axis under `vmap`).
 
     - `y`: solution in solver coordinates; `theta`: the parameter vector.
-    - `successful`: optimistix reported success; `num_steps`: solver steps taken.
+    - `successful`: optimistix reported success and the final step is short;
+      `num_steps`: Levenberg–Marquardt steps taken (each evaluates one Jacobian).
     - `residual`, `jacobian`: residual vector and $\\partial r/\\partial\\theta$ at the solution.
+    - `final_step_sigma`: length of the final Gauss–Newton step, in standard deviations
+      (Mahalanobis).
     """
 
     y: Float[Array, " p"]
@@ -150,22 +156,32 @@ class SolveOutput(NamedTuple):
     num_steps: Int[Array, ""]
     residual: Float[Array, " n"]
     jacobian: Float[Array, "n p"]
+    final_step_sigma: Float[Array, ""]
+
+
+def _gauss_newton_step(jac, residual):
+    """Undamped step $-J^+r$ and its length $\\lVert J\\delta\\rVert/\\hat\\sigma$ in std units."""
+    step = -jnp.linalg.lstsq(jac, residual)[0]
+    sigma = jnp.sqrt(jnp.sum(residual**2) / residual.size)
+    return step, jnp.sqrt(jnp.sum((jac @ step) ** 2)) / sigma
 
 
 def solve(problem: ResidualProblem, *, max_steps: int = 64, atol: float = DEFAULT_ATOL):
-    r"""Levenberg–Marquardt on `problem` from $y = 0$ (jit-compatible, `vmap`-able).
+    r"""Levenberg–Marquardt on `problem` from $y = 0$, then one Gauss–Newton step.
+
+    jit-compatible and `vmap`-able (a batch runs until its last member stops).
 
     **Arguments:**
 
     - `problem`: a `ResidualProblem`.
-    - `max_steps`: most solver steps (accepted or rejected) before giving up.
-    - `atol`: step tolerance in nominal standard deviations.
+    - `max_steps`: most Levenberg–Marquardt steps (accepted or rejected).
+    - `atol`: Levenberg–Marquardt's Gauss–Newton-step tolerance, in standard deviations.
 
     **Returns:** a `SolveOutput`. Failure is a value (`successful` false), never an
     exception, so a batch of fits runs to the end.
     """
     n = problem.theta0.shape[0]
-    solver = LevenbergMarquardt(atol, n)
+    solver = LevenbergMarquardt(atol)
     y0 = jnp.zeros(n, problem.theta0.dtype)
     sol = optx.least_squares(
         _solver_fn,
@@ -178,13 +194,21 @@ def solve(problem: ResidualProblem, *, max_steps: int = 64, atol: float = DEFAUL
     )
     f_info = sol.state.f_info
     jac_y = f_info.jac.as_matrix()
+    step, length = _gauss_newton_step(jac_y, f_info.residual)
+    # The final step is within `atol` standard deviations, where the model is linear to
+    # far better than the noise: its residual is the linear prediction r + J·δ (exact to
+    # second order in δ) and the Jacobian is the one at the last accepted point.
+    y = sol.value + step
+    r = f_info.residual + jac_y @ step
+    ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(r)) & (length < atol)
     return SolveOutput(
-        y=sol.value,
-        theta=problem.theta(sol.value),
-        successful=sol.result == optx.RESULTS.successful,
+        y=y,
+        theta=problem.theta(y),
+        successful=ok,
         num_steps=sol.stats["num_steps"],
-        residual=f_info.residual,
+        residual=r,
         jacobian=jac_y / problem.scale,
+        final_step_sigma=length,
     )
 
 
@@ -196,7 +220,8 @@ def covariance_from_jacobian(jacobian, residual, n_params: int | None = None):
     r"""Gauss–Newton covariance $\hat\sigma^2 (J^\top J)^{-1}$, $\hat\sigma^2 = r^\top r/(N-p)$.
 
     Exact for a linear Gaussian model whose residuals are independent with a common
-    variance, which is what whitening makes of the recording's rows.
+    variance, which is what whitening makes of the recording's rows. A rank-deficient
+    Jacobian gives an infinite covariance, a non-finite one NaN (the checks refuse both).
 
     **Returns:** `(covariance, sigma_hat)`.
     """
@@ -205,6 +230,11 @@ def covariance_from_jacobian(jacobian, residual, n_params: int | None = None):
     p = J.shape[1] if n_params is None else n_params
     sigma2 = float(r @ r) / (r.size - p)
     # Solve through the QR factor rather than inverting J^T J (squares the condition).
+    if not (np.all(np.isfinite(J)) and np.isfinite(sigma2)):
+        return np.full((J.shape[1], J.shape[1]), np.nan), float("nan")
     _, R = np.linalg.qr(J)
+    d = np.abs(np.diag(R))
+    if d.min() <= 1e-13 * d.max():  # rank-deficient: some combination is not identified
+        return np.full((J.shape[1], J.shape[1]), np.inf), float(np.sqrt(sigma2))
     Rinv = np.linalg.solve(R, np.eye(R.shape[0]))
     return sigma2 * Rinv @ Rinv.T, float(np.sqrt(sigma2))

@@ -35,7 +35,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+import scipy.optimize
 
 from gyrojax.io import SweepRecording
 from gyrojax.params import DriveMode, loop_delay_from_phase
@@ -44,11 +44,10 @@ from gyrojax.sweep import SweepConfig
 from .errors import FitNotConverged, RecordingTooShort, ResonanceNotInSweep
 from .model import ParameterReference, device_to_theta, steady_state_response, theta_to_device
 from .result import FitResult
-from .solver import ResidualProblem, covariance_from_jacobian, solve
+from .solver import covariance_from_jacobian
 
 __all__ = [
     "StartEstimate",
-    "SteadyStateProblem",
     "estimate_start",
     "fit_steady_state",
     "steady_state_jacobian",
@@ -94,11 +93,18 @@ def estimate_start(recording: SweepRecording) -> StartEstimate:
     peak = float(mag[i_pk])
     st = cfg.stimulus
     edge = max(1, int(EDGE_FRACTION * n))
-    if i_pk < edge or i_pk >= n - edge:
+    if i_pk < edge:
         raise ResonanceNotInSweep(
             f"{name}: the largest |D| ({peak:.4g} LSB) is at row {i_pk} of {n} "
-            f"({freq[i_pk]:.6f} Hz), at the edge of the sweep {st.start_hz:g}–{st.stop_hz:g} Hz: "
-            f"the resonance is not inside the sweep"
+            f"({freq[i_pk]:.6f} Hz), at the start of the sweep {st.start_hz:g}–{st.stop_hz:g} "
+            f"Hz: the resonance is not inside the sweep"
+        )
+    if i_pk >= n - edge:
+        raise ResonanceNotInSweep(
+            f"{name}: the largest |D| ({peak:.4g} LSB) is at row {i_pk} of {n} "
+            f"({freq[i_pk]:.6f} Hz), at the end of the sweep {st.start_hz:g}–{st.stop_hz:g} Hz: "
+            f"either the resonance lies above the sweep, or the sweep is too fast for the "
+            f"resonator to ring up before the recording ends"
         )
     half = peak / math.sqrt(2.0)
     below_before = np.nonzero(mag[:i_pk] < half)[0]
@@ -142,40 +148,36 @@ def estimate_start(recording: SweepRecording) -> StartEstimate:
     )
 
 
-class SteadyStateProblem(ResidualProblem):
-    """Unweighted residual of the steady-state model against every row, LSB."""
-
-    config: SweepConfig = eqx.field(static=True)
-    freq_hz: Float[Array, " rows"]
-    data: Float[Array, "rows 2"]
-    ref: ParameterReference
-    theta0: Float[Array, " p"]
-    scale: Float[Array, " p"]
-
-    def residual_theta(self, theta):
-        device, offsets = theta_to_device(theta, self.ref)
-        model = steady_state_response(self.freq_hz, device, self.config)
-        if theta.shape[0] > 4:
-            model = model + offsets
-        return (model - self.data).reshape(-1)
-
-
 def steady_state_jacobian(freq_hz, device: DriveMode, config: SweepConfig, fit_offsets=False):
-    r"""$\partial[D_I, D_Q]/\partial\theta$ of the steady-state model, shape (rows, 2, p)."""
+    r"""$\partial[D_I, D_Q]/\partial\theta$ of the steady-state model at `device`, (rows, 2, p).
+
+    **Returns:** `(jacobian, ref, theta)`, $\theta$ around `ref = device`.
+    """
     ref = ParameterReference.of(device)
     theta = device_to_theta(device, ref, jnp.zeros(2) if fit_offsets else None)
+    jac = _steady_jacobian(jnp.asarray(freq_hz), theta, ref, config)
+    return jac, ref, theta
 
-    def fn(t):
-        dev, off = theta_to_device(t, ref)
-        m = steady_state_response(freq_hz, dev, config)
-        return m + off if fit_offsets else m
 
-    return jax.jacfwd(fn)(theta), ref, theta
+def _steady_rows(freq_hz, theta, ref, config):
+    device, offsets = theta_to_device(theta, ref)
+    rows = steady_state_response(freq_hz, device, config)
+    return rows + offsets if theta.shape[0] > 4 else rows
 
 
 @eqx.filter_jit
-def _solve_steady(problem):
-    return solve(problem, max_steps=200)
+def _steady_jacobian(freq_hz, theta, ref, config):
+    return jax.jacfwd(_steady_rows, argnums=1)(freq_hz, theta, ref, config)
+
+
+@eqx.filter_jit
+def _steady_residual_and_jacobian(theta, freq_hz, data, ref, config):
+    def resid(t):
+        r = (_steady_rows(freq_hz, t, ref, config) - data).reshape(-1)
+        return r, r
+
+    jac, r = jax.jacfwd(resid, has_aux=True)(theta)
+    return r, jac
 
 
 def fit_steady_state(
@@ -186,6 +188,11 @@ def fit_steady_state(
 ) -> FitResult:
     """The steady-state (Lorentzian with delay) baseline fit of every row.
 
+    Unweighted least squares by `scipy.optimize.least_squares` (Levenberg–Marquardt,
+    MINPACK) with the exact Jacobian by forward-mode autodiff of a jitted model; the
+    model is cheap (one complex number per row), so this is the quick coarse stage of
+    the time-domain fit as well as the baseline.
+
     **Arguments:**
 
     - `recording`: a `SweepRecording` (`gyrojax.io.read_sweep` or synthetic).
@@ -193,7 +200,8 @@ def fit_steady_state(
     - `start`: a precomputed `estimate_start(recording)`.
 
     **Returns:** a `FitResult` (`model="steady-state"`); its standard deviations assume
-    independent rows.
+    independent rows with the residual's RMS as their noise, which the model's bias and
+    the LPF-correlated noise both violate.
 
     **Raises:** the errors of `estimate_start`; `FitNotConverged`.
     """
@@ -202,32 +210,50 @@ def fit_steady_state(
     cfg = recording.config
     freq = jnp.asarray(recording.freq_hz)
     data = jnp.stack([jnp.asarray(recording.d_i), jnp.asarray(recording.d_q)], axis=-1)
-    jac, ref, theta0 = steady_state_jacobian(freq, start.device, cfg, fit_offsets)
-    J = np.asarray(jac).reshape(-1, theta0.shape[0])
-    scale = 1.0 / np.sqrt(np.sum(J**2, axis=0))  # residual of 1 LSB in the rows' 2-norm
-    problem = SteadyStateProblem(
-        config=cfg, freq_hz=freq, data=data, ref=ref, theta0=theta0, scale=jnp.asarray(scale)
+    ref = ParameterReference.of(start.device)
+    theta0 = np.asarray(device_to_theta(start.device, ref, jnp.zeros(2) if fit_offsets else None))
+
+    def fun(theta):
+        r, _ = _steady_residual_and_jacobian(jnp.asarray(theta), freq, data, ref, cfg)
+        return np.asarray(r)
+
+    def jac(theta):
+        _, j = _steady_residual_and_jacobian(jnp.asarray(theta), freq, data, ref, cfg)
+        return np.asarray(j)
+
+    # x_scale="jac": MINPACK's own column scaling; tolerances far below any std.
+    sol = scipy.optimize.least_squares(
+        fun,
+        theta0,
+        jac=jac,
+        method="lm",
+        x_scale="jac",
+        xtol=1e-12,
+        ftol=1e-12,
+        gtol=1e-12,
+        max_nfev=400,
     )
-    out = jax.device_get(_solve_steady(problem))
-    if not bool(out.successful):
+    if not sol.success or not np.all(np.isfinite(sol.x)):
         raise FitNotConverged(
-            f"{recording.name}: steady-state fit did not converge in {int(out.num_steps)} steps"
+            f"{recording.name}: steady-state fit did not converge ({sol.message}, "
+            f"{sol.nfev} evaluations)"
         )
-    cov, sigma_row = covariance_from_jacobian(out.jacobian, out.residual)
+    cov, _ = covariance_from_jacobian(sol.jac, sol.fun)
     return FitResult.from_theta(
         model="steady-state",
-        theta=out.theta,
+        theta=sol.x,
         theta_cov=cov,
         ref=ref,
         sample_rate_hz=cfg.sample_rate_hz,
         fit_offsets=fit_offsets,
         converged=True,
-        iterations=int(out.num_steps),
-        residual_rms=float(np.sqrt(np.mean(np.asarray(out.residual) ** 2))),
+        iterations=int(sol.nfev),
+        residual_rms=float(np.sqrt(np.mean(sol.fun**2))),
         noise_lsb=None,
         start=start.device,
         input=recording.name,
         wall_s=time.perf_counter() - t0,
+        residual_rows=sol.fun.reshape(-1, 2),
         notes=(
             "steady-state model: ignores the sweep transient and the LPF dynamics; "
             "std assumes independent rows",

@@ -42,7 +42,7 @@ import scipy.signal
 from jaxtyping import Array, Float
 
 from . import _x64  # noqa: F401
-from .dsp import LowPass, sos_init, sos_step
+from .dsp import LowPass, block_filter
 from .noise import (
     gauss_markov_coefficients,
     pickoff_sigma,
@@ -55,7 +55,7 @@ from .plant import discretize_rate_expansion, resonator_matrices, split_delay
 TWO_PI = 2.0 * np.pi
 DEG = np.pi / 180.0
 LOCK_FRACTION = 0.01
-UNROLL = 1
+_EXP = {}
 """The PLL's phase detector counts only above this fraction of the amplitude setpoint."""
 
 # Telemetry channels (DESIGN Sec. 4), in CSV column order. Units in `TELEMETRY_UNITS`.
@@ -239,6 +239,23 @@ class LoopParams(eqx.Module):
     noise: NoiseParams
 
 
+def with_drive_mode(params: LoopParams, f_hz=None, Q=None, loop_delay_s=None) -> LoopParams:
+    """`params` with the drive mode replaced (e.g. by posterior draws); `None` keeps a value.
+
+    Array leaves stay arrays, so `jax.vmap(lambda f, q, t: run_closed_loop(with_drive_mode(
+    params, f, q, t), config, key))` over draws compiles once.
+    """
+    r, el = params.resonator, params.electronics
+    res = eqx.tree_at(
+        lambda r: (r.fx_hz, r.Qx),
+        r,
+        (r.fx_hz if f_hz is None else _f64(f_hz), r.Qx if Q is None else _f64(Q)),
+    )
+    if loop_delay_s is not None:
+        el = eqx.tree_at(lambda e: e.loop_delay_s, el, _f64(loop_delay_s))
+    return eqx.tree_at(lambda p: (p.resonator, p.electronics), params, (res, el))
+
+
 # --- static configuration ---------------------------------------------------------
 
 
@@ -251,6 +268,11 @@ class LoopConfig:
     - `sample_rate_hz`: controller rate $f_s$.
     - `duration_s`: simulated time; `n_rows` = ⌊round(duration·fs)/decimation⌋.
     - `decimation`: controller steps per telemetry row (200 → 1 kHz at 200 kHz).
+    - `control_decimation`: $M$, controller steps per loop update. Demodulation, LPFs,
+      DDS and DAC run every step; the loop registers ($f$, $a_d$, $V_\Omega$, $V_Q$,
+      $\varphi_0$) are updated from the LPF outputs of every $M$-th step and take
+      effect from the next step (a registered pipeline, as in an FPGA; 1 = every step).
+      Default 20 (10 kHz loop rate, 500× the fastest loop's crossover).
     - `demod_lpf_order`, `demod_lpf_cutoff_hz`: the Butterworth LPF of the four drive
       and sense demodulator channels (default 4th order, 20 Hz; see `design_controller`
       for why not 2nd order).
@@ -261,7 +283,7 @@ class LoopConfig:
     - `compensation`: inject the reference tone and run the $\varphi_0$ integrator;
       `False` holds $\varphi_0$ at `demod_phase_deg` and injects nothing.
     - `time_varying_plant`: re-discretise the plant every row from $T(t)$ and the delay
-      drift (about 20 µs per row on a CPU core).
+      drift, every `plant_update_rows` rows (about 20 µs per update on a CPU core).
     - `rate_interpolation`: "hold" or "linear" (see `Environment`).
     - `max_loop_delay_s`: longest $\tau$ the delay line holds (sets its length).
     """
@@ -269,6 +291,7 @@ class LoopConfig:
     sample_rate_hz: float = 200_000.0
     duration_s: float = 60.0
     decimation: int = 200
+    control_decimation: int = 20
     demod_lpf_order: int = 4
     demod_lpf_cutoff_hz: float = 20.0
     reference_lpf_order: int = 6
@@ -277,6 +300,7 @@ class LoopConfig:
     noise: bool = True
     compensation: bool = True
     time_varying_plant: bool = False
+    plant_update_rows: int = 10
     rate_interpolation: str = "hold"
     max_loop_delay_s: float = 20e-6
     extra: dict = field(default_factory=dict, compare=False, hash=False, repr=False)
@@ -286,6 +310,13 @@ class LoopConfig:
             raise ValueError(f"sample_rate_hz must be > 0, got {self.sample_rate_hz}")
         if self.decimation < 1:
             raise ValueError(f"decimation must be >= 1, got {self.decimation}")
+        if self.control_decimation < 1 or self.decimation % self.control_decimation:
+            raise ValueError(
+                f"control_decimation must divide decimation ({self.decimation}), "
+                f"got {self.control_decimation}"
+            )
+        if self.plant_update_rows < 1:
+            raise ValueError(f"plant_update_rows must be >= 1, got {self.plant_update_rows}")
         if not self.duration_s > 0:
             raise ValueError(f"duration_s must be > 0, got {self.duration_s}")
         if self.rate_interpolation not in ("hold", "linear"):
@@ -326,6 +357,15 @@ class LoopConfig:
     def delay_taps(self) -> int:
         """Length $L$ of the delay line: codes $u_k \\ldots u_{k-L+1}$ of both DACs."""
         return int(math.ceil(self.max_loop_delay_s * self.sample_rate_hz)) + 2
+
+    @property
+    def rows_per_group(self) -> int:
+        """Rows per plant discretisation (1 unless `time_varying_plant`)."""
+        return self.plant_update_rows if self.time_varying_plant else 1
+
+    @property
+    def n_groups(self) -> int:
+        return -(-self.n_rows // self.rows_per_group)
 
     @property
     def time_s(self) -> np.ndarray:
@@ -372,22 +412,23 @@ class LoopState(NamedTuple):
     """The scan carry: a few small arrays (XLA pays per carry leaf).
 
     - `plant`: resonator state $[x,\\dot x,y,\\dot y]$.
-    - `dac`: delay line of forces per unit mass, newest first, $(f_x,f_y)$ pairs.
+    - `dac`: the delay line, forces per unit mass $(f_x, f_y)$ of the last $L-1$ steps,
+      oldest first.
     - `dds`: $[\\theta, \\theta_r]$ in cycles.
-    - `lpf`: DF2T registers of the four demodulator channels $(x_I, x_Q, y_I, y_Q)$.
-    - `lpf_ref`: DF2T registers of the compensator channel.
+    - `lpf`: registers of the five LPFs $(x_I, x_Q, y_I, y_Q, \\mathrm{ref})$, the DF2T
+      registers of `gyrojax.dsp.sos_state_space`, zero-padded to a common order.
     - `integ`: integrators $[\\Delta f, a_d, V_\\Omega, V_Q, \\varphi_0]$.
-    - `out`: the last step's $[f, a_d, V_\\Omega, V_Q, \\varphi_0, D_I, D_Q, D_{ref}]$.
-    - `drift`: Gauss–Markov delay drift (s), per row.
+    - `reg`: controller registers $[f, a_d, V_\\Omega, V_Q, \\varphi_0]$ (held for a
+      control block) and the last LPF outputs $[D_I, D_Q, D_{ref}]$.
+    - `drift`: Gauss–Markov delay drift (s).
     """
 
     plant: Array
     dac: Array
     dds: Array
     lpf: Array
-    lpf_ref: Array
     integ: Array
-    out: Array
+    reg: Array
     drift: Array
 
 
@@ -419,33 +460,81 @@ def effective_loop_delay_s(params: LoopParams, config: LoopConfig, temperature_c
 
 
 class _Plant(NamedTuple):
-    """$s_{k+1} = (A_d + \\Omega\\,dA_d)s_k + (G + \\Omega\\,dG)\\,\\mathrm{dac}_k$."""
+    """One step $s_{k+1} = (A_d + \\Omega\\,dA_d)s_k + \\sum_t (G_t + \\Omega\\,dG_t)f_{k-t}$."""
 
     Ad: Array  # (4, 4)
     dAd: Array
-    G: Array  # (4, 2L) acting on the delay line
+    G: Array  # (L, 4, 2): tap t acts on the force of step k - t
     dG: Array
 
 
 def _plant(res: Resonator, tau, config: LoopConfig) -> _Plant:
-    r"""Delayed-ZOH plant with the delay-line taps: $\Gamma_0$ at tap $d$, $\Gamma_1$ at $d+1$."""
+    r"""Delayed-ZOH plant with delay-line taps: $\Gamma_0$ at tap $d$, $\Gamma_1$ at $d+1$."""
     A0, A_rate, B = resonator_matrices(res)
     d, alpha = split_delay(tau, config.sample_rate_hz)
     taps = config.delay_taps
     d = jnp.clip(d, 0, taps - 2)
     plant, deriv = discretize_rate_expansion(A0, A_rate, B, config.sample_period_s, alpha)
     j = jnp.arange(taps)
-    on0 = (j == d).astype(jnp.float64)[None, :, None]
-    on1 = (j == d + 1).astype(jnp.float64)[None, :, None]
-
-    def taps_of(g0, g1):
-        return (g0[:, None, :] * on0 + g1[:, None, :] * on1).reshape(4, 2 * taps)
-
+    on0 = (j == d).astype(jnp.float64)[:, None, None]
+    on1 = (j == d + 1).astype(jnp.float64)[:, None, None]
     return _Plant(
         plant.Ad,
         deriv.dAd,
-        taps_of(plant.gamma0, plant.gamma1),
-        taps_of(deriv.dgamma0, deriv.dgamma1),
+        plant.gamma0[None] * on0 + plant.gamma1[None] * on1,
+        deriv.dgamma0[None] * on0 + deriv.dgamma1[None] * on1,
+    )
+
+
+class _BlockKernels(NamedTuple):
+    r"""The plant over one control block of $M$ steps, as matrices on the block's forces.
+
+    With $F$ the forces $f_{-L+1}\ldots f_{M-1}$ (delay line, then the block),
+    flattened to $(f_{x}, f_{y})$ pairs: positions $p = P s_0 + K F$ (rows
+    $(x_0, y_0, x_1, \ldots)$, the state at the start of each step) and
+    $s_M = A_d^M s_0 + S F$: the same numbers as $M$ single steps.
+    """
+
+    free: Array  # (2M, 4)         rows C A^j
+    forced: Array  # (2M, 2(M+L-1))
+    A_M: Array  # (4, 4)
+    state: Array  # (4, 2(M+L-1))
+
+
+def _kernel_indices(M: int, L: int):
+    """Static gathers building `_BlockKernels` from $A^nG_t$ (numpy index arrays + masks)."""
+    j = np.arange(M)[:, None, None]
+    m = np.arange(M + L - 1)[None, :, None]
+    t = np.arange(L)[None, None, :]
+    # p_j gets A^n G_t f_{i-t} from steps i < j with n = j-1-i, i.e. F index m = i-t+L-1.
+    n = j + L - 2 - m - t
+    valid = (n >= 0) & (n <= j - 1)
+    forced = (np.clip(n, 0, M - 1), np.broadcast_to(t, n.shape), valid.astype(np.float64))
+    mm = np.arange(M + L - 1)[:, None]
+    tt = np.arange(L)[None, :]
+    n2 = M + L - 2 - mm - tt  # s_M gets A^{M-1-i} G_t f_{i-t}
+    valid2 = (n2 >= 0) & (n2 <= M - 1)
+    state = (np.clip(n2, 0, M - 1), np.broadcast_to(tt, n2.shape), valid2.astype(np.float64))
+    return forced, state
+
+
+def _block_kernels(Ad, G, M: int, L: int) -> _BlockKernels:
+    """`_BlockKernels` of the one-step plant `(Ad, G)`: about 50 µs on a CPU core."""
+
+    def power(P, _):
+        return Ad @ P, P
+
+    A_M, powers = jax.lax.scan(power, jnp.eye(4), None, length=M)  # powers[n] = Ad^n
+    PG = jnp.einsum("nab,tbc->ntac", powers, G)  # (M, L, 4, 2): A^n G_t
+    (fn, ft, fv), (sn, st, sv) = _kernel_indices(M, L)
+    forced = jnp.sum(PG[fn, ft][..., ::2, :] * fv[..., None, None], axis=2)  # (M, M+L-1, 2, 2)
+    state = jnp.sum(PG[sn, st] * sv[..., None, None], axis=1)  # (M+L-1, 4, 2)
+    nf = M + L - 1
+    return _BlockKernels(
+        powers[:, ::2, :].reshape(2 * M, 4),
+        jnp.transpose(forced, (0, 2, 1, 3)).reshape(2 * M, 2 * nf),
+        A_M,
+        jnp.transpose(state, (1, 0, 2)).reshape(4, 2 * nf),
     )
 
 
@@ -466,40 +555,75 @@ def _temperature_c(env: Environment, t):
 
 # --- the loop ------------------------------------------------------------------------
 
-# Carrier angles, one `sin` call: [sin(θ+φ0), cos(θ+φ0), sin(θ+c), cos(θ+c),
-# cos(θr+φ0), sin(θr+c)] with c the carrier phase trim.
-_ANGLE_PHASE = np.array([0, 0, 0, 0, 1, 1])  # which DDS phase
-_ANGLE_PHI0 = np.array([1.0, 1.0, 0.0, 0.0, 1.0, 0.0])  # which get φ0
-_ANGLE_TRIM = np.array([0.0, 0.0, 1.0, 1.0, 0.0, 1.0])  # which get the carrier trim
-_ANGLE_QUARTER = np.array([0.0, 0.5, 0.0, 0.5, 0.5, 0.0]) * np.pi  # cos = sin(· + π/2)
+
+def _small_angle_cos_sin(x):
+    r"""$\cos x$, $\sin x$ from their Taylor series to $x^{12}$, $x^{13}$.
+
+    Truncation error below $|x|^{14}/14! < 3\times10^{-15}$ for $|x| < 0.6$.
+    """
+    x2 = x * x
+    c = 1 - x2 / 2 * (1 - x2 / 12 * (1 - x2 / 30 * (1 - x2 / 56 * (1 - x2 / 90 * (1 - x2 / 132)))))
+    s = x * (
+        1 - x2 / 6 * (1 - x2 / 20 * (1 - x2 / 42 * (1 - x2 / 72 * (1 - x2 / 110 * (1 - x2 / 156)))))
+    )
+    return c, s
+
+
+class _StackedFilters(NamedTuple):
+    """Block-filter matrices of the five LPF channels, zero-padded to a common order."""
+
+    A: Array  # (5, n, n)  A^M
+    c: Array  # (5, n)     output row at the block's last step
+    k: Array  # (5, M)     direct feed of the block's inputs to that output
+    MT: Array  # (5, n, M)  inputs -> state at the block end
+
+
+def _stacked_filters(config: LoopConfig, M: int) -> _StackedFilters:
+    parts = [block_filter(lp.sos(), M) for lp in (config.demod_lowpass, config.reference_lowpass)]
+    n = max(bf.A_L.shape[0] for bf in parts)
+
+    def pad(bf):
+        q = bf.A_L.shape[0]
+        A = np.zeros((n, n))
+        A[:q, :q] = bf.A_L
+        c = np.zeros(n)
+        c[:q] = bf.c_last
+        MT = np.zeros((n, M))
+        MT[:q] = bf.M.T
+        return A, c, bf.k, MT
+
+    demod, ref = pad(parts[0]), pad(parts[1])
+    return _StackedFilters(
+        *(jnp.asarray(np.stack([d] * 4 + [r])) for d, r in zip(demod, ref, strict=True))
+    )
 
 
 def initial_state(params: LoopParams, config: LoopConfig) -> LoopState:
     """Everything at rest: resonator still, filters empty, DDS at phase 0, $\\varphi_0$ set."""
-    sos = config.demod_lowpass.sos()
-    sos_r = config.reference_lowpass.sos()
+    n = 2 * max(config.demod_lowpass.sos().shape[0], config.reference_lowpass.sos().shape[0])
     phi0 = params.controller.demod_phase_deg * DEG
     integ = jnp.zeros(5).at[4].set(phi0)
-    out = jnp.zeros(8).at[0].set(params.controller.f_center_hz).at[4].set(phi0)
+    reg = jnp.zeros(8).at[0].set(params.controller.f_center_hz).at[4].set(phi0)
     return LoopState(
         plant=jnp.zeros(4),
-        dac=jnp.zeros(2 * config.delay_taps),
+        dac=jnp.zeros((config.delay_taps - 1, 2)),
         dds=jnp.zeros(2),
-        lpf=sos_init(sos, (4,)),
-        lpf_ref=sos_init(sos_r),
+        lpf=jnp.zeros((5, n)),
         integ=integ,
-        out=out,
+        reg=reg,
         drift=jnp.zeros(()),
     )
 
 
-def _row_runner(params: LoopParams, config: LoopConfig, key):
-    """Build `row(state, n) -> (state, telemetry_row)` for global row index `n`."""
+def _group_runner(params: LoopParams, config: LoopConfig, key):
+    """Build `group(state, g) -> (state, telemetry)` for `rows_per_group` rows."""
     fs = config.sample_rate_hz
     ts = config.sample_period_s
     dec = config.decimation
-    sos = jnp.asarray(config.demod_lowpass.sos())
-    sos_r = jnp.asarray(config.reference_lowpass.sos())
+    M = config.control_decimation
+    L = config.delay_taps
+    rows_per_group = config.rows_per_group
+    filt = _stacked_filters(config, M)
     ctl, el = params.controller, params.electronics
     env, nz = params.environment, params.noise
 
@@ -508,16 +632,21 @@ def _row_runner(params: LoopParams, config: LoopConfig, key):
     if config.adc_bits is not None:
         full = 2.0 ** (config.adc_bits - 1)
     trim = el.carrier_phase_deg * DEG
-    angle_const = jnp.asarray(_ANGLE_QUARTER) + trim * jnp.asarray(_ANGLE_TRIM)
-    phi0_mask = jnp.asarray(_ANGLE_PHI0)
     inf = jnp.inf
-    # Integrator/output limits [Δf, a_d, V_Ω, V_Q, φ0].
+    # Integrator/register limits [Δf, a_d, V_Ω, V_Q, φ0].
     lo = jnp.stack([-ctl.pll_range_hz, 0.0, -inf, -inf, -jnp.pi])
     hi = jnp.stack([ctl.pll_range_hz, ctl.drive_limit, inf, inf, jnp.pi])
     kp = jnp.stack([ctl.pll_kp, ctl.agc_kp, ctl.ftr_kp, ctl.ftr_kp, 0.0])
-    ki_ts = jnp.stack([ctl.pll_ki, ctl.agc_ki, ctl.ftr_ki, ctl.ftr_ki, ctl.comp_ki]) * ts
-    dds_offset = jnp.stack([0.0, ctl.reference_offset_hz])
+    ki_t = jnp.stack([ctl.pll_ki, ctl.agc_ki, ctl.ftr_ki, ctl.ftr_ki, ctl.comp_ki]) * (M * ts)
     lock_level = LOCK_FRACTION * ctl.amplitude_ref
+    # Carrier tables: e^{i j 2π f_c Ts} for the drive and e^{i j 2π (f_c + Δf_r) Ts} for
+    # the reference DDS, j < M; a block at f = f_c + Δf rotates them by e^{i j 2πΔf Ts}
+    # (a short series, |j 2πΔf Ts| < 0.013 for the ±20 Hz PLL range at M = 20).
+    j = jnp.arange(M, dtype=jnp.float64)
+    w_c = TWO_PI * ts * jnp.stack([ctl.f_center_hz, ctl.f_center_hz + ctl.reference_offset_hz])
+    tab_cos = jnp.cos(j[None, :] * w_c[:, None])  # (2, M)
+    tab_sin = jnp.sin(j[None, :] * w_c[:, None])
+    four = np.array([0, 0, 1, 1])
 
     temperature0 = _temperature_c(env, 0.0)
     if not config.time_varying_plant:
@@ -526,28 +655,83 @@ def _row_runner(params: LoopParams, config: LoopConfig, key):
         plant0 = _plant(res0, tau0, config)
     if config.noise:
         drift_rho, drift_kick = gauss_markov_coefficients(
-            nz.delay_drift_s, nz.delay_drift_time_s, dec * ts
+            nz.delay_drift_s, nz.delay_drift_time_s, rows_per_group * dec * ts
         )
+        key_rows, key_drift = jax.random.split(key)
 
-    def row(state: LoopState, n):
+    def kernels(plant: _Plant, omega):
+        return _block_kernels(plant.Ad + omega * plant.dAd, plant.G + omega * plant.dG, M, L)
+
+    def block(st: LoopState, xs):
+        """M controller steps with the registers held, then one controller update."""
+        kern, ref_amp, comp_gate, nk = xs
+        f, a_d, v_rate, v_quad, phi0 = (st.reg[i] for i in range(5))
+        # Carriers: sin/cos of [θ+φ0, θ+c, θr+φ0, θr+c] + j·2πf Ts, c the carrier trim.
+        rc, rs = _small_angle_cos_sin(j * (TWO_PI * ts * (f - ctl.f_center_hz)))
+        e_cos = tab_cos * rc - tab_sin * rs  # (2, M): cos(j 2π f Ts), drive and reference
+        e_sin = tab_sin * rc + tab_cos * rs
+        start = TWO_PI * st.dds[four] + jnp.stack([phi0, trim, phi0, trim])
+        sc = jnp.sin(jnp.concatenate([start, start + 0.5 * jnp.pi]))
+        s0, c0 = sc[:4, None], sc[4:, None]
+        S = s0 * e_cos[four] + c0 * e_sin[four]  # (4, M)
+        C = c0 * e_cos[four] - s0 * e_sin[four]
+        # Materialise once: XLA would otherwise recompute them inside every consumer.
+        S, C = jax.lax.optimization_barrier((S, C))
+        code_x = a_d * S[1] + ref_amp * S[3]
+        code_y = -(v_rate * S[1] + v_quad * C[1])
+        force = jnp.stack([code_x, code_y], axis=1) * dac_gain  # (M, 2)
+        if nk is not None:
+            force = force + nk[:, :2]
+        F = jnp.concatenate([st.dac, force], axis=0)  # (M+L-1, 2)
+        Ff = F.reshape(-1)
+        pos = (kern.free @ st.plant + kern.forced @ Ff).reshape(M, 2)
+        s_next = kern.A_M @ st.plant + kern.state @ Ff
+        meas = pos * adc_gain
+        if nk is not None:
+            meas = meas + nk[:, 2:]
+        if config.adc_bits is not None:
+            meas = jnp.clip(jnp.round(meas), -full, full - 1.0)
+        meas = jax.lax.optimization_barrier(meas.T)  # (2, M)
+        mix = jnp.stack(
+            [meas[0] * S[0], meas[0] * C[0], meas[1] * S[0], meas[1] * C[0], meas[0] * C[2]]
+        )  # (5, M): x_I, x_Q, y_I, y_Q, ref
+        # Small contractions as multiply + reduce (fused loops on XLA's CPU backend).
+        if _EXP.get("lpf_einsum"):
+            dem = jnp.einsum("cn,cn->c", st.lpf, filt.c) + jnp.einsum("cm,cm->c", mix, filt.k)
+            lpf = jnp.einsum("cnm,cm->cn", filt.A, st.lpf) + jnp.einsum("cnj,cj->cn", filt.MT, mix)
+        else:
+            dem = jnp.sum(st.lpf * filt.c, axis=1) + jnp.sum(mix * filt.k, axis=1)
+            lpf = jnp.sum(st.lpf[:, None, :] * filt.A, axis=2) + jnp.sum(
+                mix[:, None, :] * filt.MT, axis=2
+            )
+        # Controllers, one vector PI update for all five loops.
+        amp = jnp.hypot(dem[0], dem[1])
+        # No phase before there is amplitude (a lock detector): atan2(0, -0) = π.
+        e_pll = jnp.where(amp > lock_level, jnp.arctan2(dem[0], -dem[1]), 0.0)
+        err = jnp.stack([e_pll, ctl.amplitude_ref - amp, dem[2], dem[3], -comp_gate * dem[4]])
+        # Conditional integration (anti-windup): hold an integrator whose register is
+        # saturated in the direction it would move.
+        step_i = ki_t * err
+        pre = kp * err + st.integ
+        held = ((pre >= hi) & (step_i > 0)) | ((pre <= lo) & (step_i < 0))
+        integ = jnp.clip(jnp.where(held, st.integ, st.integ + step_i), lo, hi)
+        u = jnp.clip(kp * err + integ, lo, hi)
+        reg = jnp.concatenate([ctl.f_center_hz + u[:1], u[1:], dem[np.array([0, 1, 4])]])
+        freqs = jnp.stack([f, f + ctl.reference_offset_hz])
+        dds = st.dds + (M * ts) * freqs
+        dds = dds - jnp.floor(dds)
+        return LoopState(s_next, F[M:], dds, lpf, integ, reg, st.drift), None
+
+    def row(carry, xs):
+        """One telemetry row: rate and switch-on gates at the row start, then dec/M blocks."""
+        st, plant, kern, omega_prev, tau, res, temperature = carry
+        n, key_steps = xs
         t0 = n * dec * ts
-        temperature = _temperature_c(env, t0)
         rate_dps = _rate_dps(env, config, t0)
         omega = rate_dps * DEG
-        if config.noise:
-            key_row = jax.random.fold_in(key, n)
-            key_steps, key_drift = jax.random.split(key_row)
-        drift = state.drift
-        if config.time_varying_plant:
-            if config.noise:
-                drift = drift_rho * drift + drift_kick * jax.random.normal(key_drift)
-            res = effective_resonator(params, temperature)
-            tau = effective_loop_delay_s(params, config, temperature, drift)
-            plant = _plant(res, tau, config)
-        else:
-            res, tau, plant = res0, tau0, plant0
-        Ad = plant.Ad + omega * plant.dAd
-        G = plant.G + omega * plant.dG
+        # The block kernels are rebuilt only when the rate changes (a real `cond` under
+        # `vmap` too, as long as the rate table is not batched).
+        kern = jax.lax.cond(omega != omega_prev, lambda: kernels(plant, omega), lambda: kern)
         if config.compensation:
             ref_amp = jnp.where(t0 >= ctl.reference_on_s, ctl.reference_amplitude, 0.0)
             comp_gate = jnp.where(t0 >= ctl.compensation_on_s, 1.0, 0.0)
@@ -556,85 +740,84 @@ def _row_runner(params: LoopParams, config: LoopConfig, key):
             comp_gate = jnp.zeros(())
         if config.noise:
             force_psd = nz.thermomechanical * thermomechanical_force_psd(res, temperature)
-            sigma = jnp.concatenate(
-                [
-                    white_sigma(force_psd, fs),
-                    adc_gain
-                    * jnp.stack(
-                        [pickoff_sigma(nz.pickoff_x_m_rthz, fs), pickoff_sigma(nz.pickoff_y_m_rthz, fs)]
-                    ),
-                ]
+            pick = jnp.stack(
+                [pickoff_sigma(nz.pickoff_x_m_rthz, fs), pickoff_sigma(nz.pickoff_y_m_rthz, fs)]
             )
-            noise = sigma * jax.random.normal(key_steps, (dec, 4))
+            sigma = jnp.concatenate([white_sigma(force_psd, fs), adc_gain * pick])
+            noise = (sigma * jax.random.normal(key_steps, (dec, 4))).reshape(dec // M, M, 4)
         else:
             noise = None
 
-        def step(st: LoopState, nk):
-            phi0 = st.integ[4]
-            meas = adc_gain * st.plant[::2]
-            if nk is not None:
-                meas = meas + nk[2:]
-            if config.adc_bits is not None:
-                meas = jnp.clip(jnp.round(meas), -full, full - 1.0)
-            ang = TWO_PI * st.dds[_ANGLE_PHASE] + phi0 * phi0_mask + angle_const
-            tr = jnp.sin(ang)
-            mix = meas[np.array([0, 0, 1, 1])] * tr[np.array([0, 1, 0, 1])]
-            lpf, dem = sos_step(st.lpf, mix, sos)
-            lpf_ref, d_ref = sos_step(st.lpf_ref, meas[0] * tr[4], sos_r)
-            amp = jnp.hypot(dem[0], dem[1])
-            # No phase before there is amplitude (a lock detector): atan2(0, -0) = π.
-            e_pll = jnp.where(amp > lock_level, jnp.arctan2(dem[0], -dem[1]), 0.0)
-            err = jnp.stack([e_pll, ctl.amplitude_ref - amp, dem[2], dem[3], -comp_gate * d_ref])
-            # Conditional integration (anti-windup): hold an integrator whose output is
-            # saturated in the direction it would move.
-            step_i = ki_ts * err
-            pre = kp * err + st.integ
-            held = ((pre >= hi) & (step_i > 0)) | ((pre <= lo) & (step_i < 0))
-            integ = jnp.clip(jnp.where(held, st.integ, st.integ + step_i), lo, hi)
-            u = jnp.clip(kp * err + integ, lo, hi)  # [Δf, a_d, V_Ω, V_Q, φ0]
-            f = ctl.f_center_hz + u[0]
-            code_x = u[1] * tr[2] + ref_amp * tr[5]
-            code_y = -(u[2] * tr[2] + u[3] * tr[3])
-            force = dac_gain * jnp.stack([code_x, code_y])
-            if nk is not None:
-                force = force + nk[:2]
-            dac = jnp.concatenate([force, st.dac[:-2]])
-            s = Ad @ st.plant + G @ dac
-            dds = st.dds + (f + dds_offset) * ts
-            dds = dds - jnp.floor(dds)
-            out = jnp.concatenate([jnp.stack([f]), u[1:], jnp.stack([dem[0], dem[1], d_ref])])
-            return LoopState(s, dac, dds, lpf, lpf_ref, integ, out, st.drift), None
+        def blk(s, nk):
+            return block(s, (kern, ref_amp, comp_gate, nk))
 
-        state = state._replace(drift=drift)
-        state, _ = jax.lax.scan(step, state, noise, length=dec, unroll=UNROLL)
-        o = state.out
-        f = o[0]
-        k_last = (n + 1) * dec - 1
+        st, _ = jax.lax.scan(blk, st, noise, length=dec // M)
+        r = st.reg
+        f = r[0]
         tel = Telemetry(
-            time_s=k_last * ts,
+            time_s=((n + 1) * dec - 1) * ts,
             drive_freq_hz=f,
-            comp_phase_deg=o[4] / DEG,
-            drive_amplitude=o[1],
-            amplitude=jnp.hypot(o[5], o[6]),
-            d_i=o[5],
-            d_q=o[6],
-            d_ref=o[7],
-            rate_out=o[2],
-            quad_out=o[3],
-            rate_dps=o[2] / ctl.rate_scale_factor,
+            comp_phase_deg=r[4] / DEG,
+            drive_amplitude=r[1],
+            amplitude=jnp.hypot(r[5], r[6]),
+            d_i=r[5],
+            d_q=r[6],
+            d_ref=r[7],
+            rate_out=r[2],
+            quad_out=r[3],
+            rate_dps=r[2] / ctl.rate_scale_factor,
             temperature_c=temperature,
             input_rate_dps=rate_dps,
             true_loop_delay_s=tau,
             true_phase_delay_deg=phase_delay_deg(f, tau, fs) + el.carrier_phase_deg,
         )
-        return state, tel
+        return (st, plant, kern, omega, tau, res, temperature), tel
 
-    return row
+    def group(carry, g):
+        """`rows_per_group` rows on one discretisation of the plant."""
+        st, kern, omega_prev = carry
+        rows = g * rows_per_group + jnp.arange(rows_per_group)
+        t0 = rows[0] * dec * ts
+        if config.noise:
+            keys = jax.vmap(lambda n: jax.random.fold_in(key_rows, n))(rows)
+        else:
+            keys = jnp.zeros((rows_per_group,))
+        if config.time_varying_plant:
+            temperature = _temperature_c(env, t0)
+            drift = st.drift
+            if config.noise:
+                kick = jax.random.normal(jax.random.fold_in(key_drift, g))
+                drift = drift_rho * drift + drift_kick * kick
+            res = effective_resonator(params, temperature)
+            tau = effective_loop_delay_s(params, config, temperature, drift)
+            plant = _plant(res, tau, config)
+            st = st._replace(drift=drift)
+            omega_prev = _rate_dps(env, config, t0) * DEG
+            kern = kernels(plant, omega_prev)
+        else:
+            temperature, res, tau, plant = temperature0, res0, tau0, plant0
+        carry = (st, plant, kern, omega_prev, tau, res, temperature)
+        (st, _, kern, omega_prev, *_), tel = jax.lax.scan(row, carry, (rows, keys))
+        return (st, kern, omega_prev), tel
+
+    def start(st: LoopState):
+        """The group carry at the start of a run: kernels at t = 0 for a fixed plant."""
+        omega0 = _rate_dps(env, config, 0.0) * DEG
+        if config.time_varying_plant:
+            res = effective_resonator(params, temperature0)
+            tau = effective_loop_delay_s(params, config, temperature0, st.drift)
+            kern = kernels(_plant(res, tau, config), omega0)
+        else:
+            kern = kernels(plant0, omega0)
+        return (st, kern, omega0)
+
+    return group, start, rows_per_group
 
 
-def _scan_rows(params, config, key, state, row0, n_rows):
-    row = _row_runner(params, config, key)
-    return jax.lax.scan(row, state, row0 + jnp.arange(n_rows))
+def _scan_rows(params, config, key, state, group0, n_groups):
+    group, start, rows_per_group = _group_runner(params, config, key)
+    (state, *_), tel = jax.lax.scan(group, start(state), group0 + jnp.arange(n_groups))
+    return state, jax.tree.map(lambda a: a.reshape(n_groups * rows_per_group), tel)
 
 
 def run_closed_loop(params: LoopParams, config: LoopConfig, key) -> Telemetry:
@@ -647,18 +830,17 @@ def run_closed_loop(params: LoopParams, config: LoopConfig, key) -> Telemetry:
     - `config`: the static `LoopConfig` (mark it static: `jax.jit(run_closed_loop,
       static_argnums=1)`, or use `run_closed_loop_jit`).
     - `key`: PRNG key of the noise (ignored when `config.noise` is False). Row $n$ uses
-      `fold_in(key, n)`, so the result does not depend on how the run is chunked.
+      `fold_in(key_rows, n)`, so the result does not depend on how the run is chunked.
 
     **Returns:** `Telemetry`, arrays of length `config.n_rows`.
     """
     state = initial_state(params, config)
-    _, tel = _scan_rows(params, config, key, state, 0, config.n_rows)
-    return tel
+    _, tel = _scan_rows(params, config, key, state, 0, config.n_groups)
+    return jax.tree.map(lambda a: a[: config.n_rows], tel)
 
 
 run_closed_loop_jit = jax.jit(run_closed_loop, static_argnums=1)
 """`run_closed_loop` under `jax.jit` with `config` static."""
-
 
 _chunk = jax.jit(_scan_rows, static_argnums=(1, 5))
 
@@ -668,41 +850,41 @@ def simulate_closed_loop(
     config: LoopConfig,
     key,
     *,
-    chunk_rows: int | None = None,
+    chunk_s: float = 1.0,
     progress: bool = False,
 ) -> Telemetry:
     """`run_closed_loop` in chunks on the host, with a tqdm progress bar; numpy output.
 
-    Bit-for-bit the same numbers as `run_closed_loop` (noise keys depend on the global
-    row index only). The last chunk is padded to the chunk length (one compilation) and
-    the padding rows are dropped.
+    The same numbers as `run_closed_loop` (noise keys depend on the global row index
+    only; tested). Chunks have equal length (one compilation); the rows past the end
+    of the run in the last chunk are simulated and dropped.
 
     **Arguments:**
 
     - `params`, `config`, `key`: as `run_closed_loop`.
-    - `chunk_rows`: rows per jitted call (default: about 1 s of simulated time).
-    - `progress`: show a tqdm bar (simulated seconds).
+    - `chunk_s`: simulated seconds per jitted call.
+    - `progress`: show a tqdm bar in simulated seconds.
 
     **Returns:** `Telemetry` of numpy arrays.
     """
     from tqdm.auto import tqdm
 
-    n = config.n_rows
-    if chunk_rows is None:
-        chunk_rows = max(1, int(round(config.output_rate_hz)))
-    chunk_rows = max(1, min(int(chunk_rows), n))
-    n_chunks = -(-n // chunk_rows)
+    row_s = config.decimation * config.sample_period_s
+    group_s = row_s * config.rows_per_group
+    per_chunk = max(1, min(int(round(chunk_s / group_s)), config.n_groups))
+    n_chunks = -(-config.n_groups // per_chunk)
     state = initial_state(params, config)
     parts = []
-    row_s = config.decimation * config.sample_period_s
-    with tqdm(
-        total=round(n * row_s, 6), unit="s", disable=not progress, desc="closed loop"
-    ) as bar:
+    total = config.n_rows * row_s
+    with tqdm(total=round(total, 6), unit="s", disable=not progress, desc="closed loop") as bar:
+        done = 0.0
         for c in range(n_chunks):
-            state, tel = _chunk(params, config, key, state, c * chunk_rows, chunk_rows)
+            state, tel = _chunk(params, config, key, state, c * per_chunk, per_chunk)
             parts.append(jax.tree.map(np.asarray, tel))
-            bar.update(round(chunk_rows * row_s if c < n_chunks - 1 else (n - c * chunk_rows) * row_s, 6))
-    return Telemetry(*(np.concatenate(col)[:n] for col in zip(*parts, strict=True)))
+            now = min(total, (c + 1) * per_chunk * group_s)
+            bar.update(round(now - done, 6))
+            done = now
+    return Telemetry(*(np.concatenate(col)[: config.n_rows] for col in zip(*parts, strict=True)))
 
 
 # --- loop design -----------------------------------------------------------------------
@@ -803,17 +985,19 @@ def design_controller(
 
     - **PLL**: the phase of $x$ against the DDS obeys $\dot\psi = -2\pi\Delta f -
       \sigma_x\psi$, so $e(s)/\Delta f(s) = 2\pi/(s+\sigma_x)$ (rad/Hz). PI
-      $k_p(1+\omega_i/s)$, $\omega_i = \omega_c/5$, crossover 2 Hz: phase margin 64°
-      (the 4th-order 20 Hz LPF costs 15° there), gain margin 18 dB.
+      $k_p(1+\omega_i/s)$, $\omega_i = \omega_c/5$, crossover 2 Hz: phase margin 70°,
+      gain margin 15 dB (the 4th-order 20 Hz LPF's phase sets both); the slowest
+      closed-loop pole is near $-\omega_c\omega_i/(\omega_c+\sigma_x)$ = −2.3 rad/s.
     - **AGC**: $\dot A = -\sigma_xA + \tfrac12g_xk_{dac,x}\,\mathrm{sinc}(f/f_s)\,a_d/(2\omega_x)$;
-      the same PI shape at 2 Hz, same margins. Drive limit 0.5 code leaves half the DAC
-      range to the reference tone; from rest the saturated drive reaches 5 µm in ≈45 ms.
+      the same PI shape at 2 Hz, same margins. The drive limit (0.5 code) leaves half the
+      DAC range to the reference tone.
     - **FTR**: in complex baseband the sense mode is a lightly damped pole at the mode
       split $\Delta \approx 2\pi\cdot20.3$ Hz ($\sigma_y$ = 8.6 rad/s). In-phase position
       feedback only acts as an electrostatic spring (it moves that pole, it does not damp
       it), so a proportional term buys no margin: the loops are integral ($k_p = 0$),
-      crossover 0.8 Hz. Closed-loop decay rate ≥ 4.6 rad/s and gain margin ≥ ×6.4
-      (16 dB) for mode splits of 10–50 Hz and loop rotations of ±20° (tested).
+      crossover 0.8 Hz. Closed-loop decay rate ≥ 4.5 rad/s for mode splits of 10–50 Hz
+      and loop rotations of ±20°, gain margin 16 dB at the Table 1 split and ≥ 6 dB over
+      that range (tested).
     - **Compensator**: near the fixed point $D_{ref} \approx
       \tfrac12g_xx_r(\varphi_0-\varphi_e(f_r)-\varepsilon)$ (Eq. 29) with $x_r$ the
       reference displacement; an integrator of gain $1/(T_c\tfrac12g_xx_r)$ makes a
@@ -869,13 +1053,15 @@ def design_controller(
     phi_e = float(phase_delay_deg(fx, float(electronics.loop_delay_s), fs)) + float(
         electronics.carrier_phase_deg
     )
-    poles = _ftr_baseband(
-        fx, fy, Qy, config.demod_lpf_order, config.demod_lpf_cutoff_hz, wi, phi_e
-    )
+    poles = _ftr_baseband(fx, fy, Qy, config.demod_lpf_order, config.demod_lpf_cutoff_hz, wi, phi_e)
     gm = 1.0
-    while gm < 100.0 and _ftr_baseband(
-        fx, fy, Qy, config.demod_lpf_order, config.demod_lpf_cutoff_hz, wi * gm, phi_e
-    ).real.max() < 0:
+    while (
+        gm < 100.0
+        and _ftr_baseband(
+            fx, fy, Qy, config.demod_lpf_order, config.demod_lpf_cutoff_hz, wi * gm, phi_e
+        ).real.max()
+        < 0
+    ):
         gm *= 1.01
     ftr_rep = {
         "crossover_hz": ftr_crossover_hz,

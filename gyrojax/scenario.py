@@ -38,6 +38,7 @@ from .loop import (
     Thermal,
     design_controller,
 )
+from .noise import thermomechanical_force_psd
 from .params import (
     PAPER_AX_M,
     PAPER_FX_HZ,
@@ -74,8 +75,8 @@ noise per sample (4.5e-11 m rms at 200 kHz), so the held-at-zero sense channel i
 dithered and the ADC's rounding adds only 3.6 % to the rate noise power."""
 DAC_GAIN_X = 3.0
 """Drive force per unit mass per code (m/s²). Holding 5 µm at Q = 8130 takes
-$\omega_x^2A_x/Q_x$ = 0.287 m/s², i.e. 0.096 code; the 0.5-code drive limit is 5.2× that,
-so from rest the amplitude reaches 5 µm in $\approx (2Q_x/\omega_x)\ln(5.2/4.2)$ = 0.16 s.
+$\\omega_x^2A_x/Q_x$ = 0.287 m/s², i.e. 0.096 code; the 0.5-code drive limit is 5.2× that,
+so from rest the amplitude reaches 5 µm in $\approx (2Q_x/\\omega_x)\\ln(5.2/4.2)$ = 0.16 s.
 The reference tone's 0.5 code at 80 Hz above resonance moves the mass by 68 nm
 (1.4 % of the drive motion), which the compensator resolves to ~1e-4° (`design_controller`)."""
 REFERENCE_AMPLITUDE = 0.5
@@ -174,23 +175,67 @@ def paper_calibration(sample_rate_hz: float = 200_000.0) -> Calibration:
     )
 
 
-def paper_pickoff_density_m_rthz(sample_rate_hz: float = 200_000.0) -> float:
-    r"""Sense pick-off noise density that puts the ARW at the paper's 0.77 °/h/√Hz.
+def predicted_arw_dph_rthz(params: LoopParams, config: LoopConfig) -> dict:
+    r"""Angle random walk of the FTR rate output, by source, in °/h/√Hz (σ_Allan(1 s)).
 
-    Under FTR the in-phase part of the sense pick-off noise $e_n$ is fed back as force
-    through the quasi-static sense gain $1/(\omega_y^2-\omega_x^2)$, so the rate noise
-    has $N = e_n(\omega_y^2-\omega_x^2)/(2A_x\omega_x)$ (°/h/√Hz = σ_Allan(1 s) in °/h).
-    The target $N$ gives $e_n$ = 0.146 pm/√Hz in total, from which the ADC's rounding
-    ($q/\sqrt{6f_s}$ = 0.028 pm/√Hz) and the thermomechanical force noise (0.0197 °/h/√Hz,
-    negligible) are removed.
+    Under FTR a sense-mode disturbance is fed back as force, and at low frequency the
+    in-phase force $F_I$ reads as a rate $F_I/(2A_x\omega_x)$; the in-phase part of a
+    white process of one-sided PSD $S$ has one-sided PSD $2S$, so the two-sided rate PSD
+    is $N^2 = S_F/(2A_x\omega_x)^2$ with $S_F$ the force-equivalent PSD:
+
+    - thermomechanical force noise: $S_F = 4k_BT\,\omega_y/(Q_ym)$;
+    - pick-off noise $e_n$ (m/√Hz), which the loop nulls, so the mass moves by it:
+      $S_F = e_n^2(\omega_y^2-\omega_x^2)^2$ (quasi-static sense gain);
+    - the ADC's rounding, white at $q^2/12$ per sample: $e_q = q/\sqrt{6f_s}$.
+
+    **Returns:** `{"thermomechanical", "pickoff", "quantisation", "total"}`.
     """
-    wx = 2.0 * np.pi * PAPER_FX_HZ
-    wy = 2.0 * np.pi * PAPER_FY_HZ
-    n_rad = PAPER_ARW_DPH_RTHZ * DPS_TO_RAD / 3600.0
-    e_total = n_rad * 2.0 * PAPER_AX_M * wx / (wy**2 - wx**2)
-    q = 1.0 / ADC_GAIN_Y_LSB_PER_M
-    e_q = q / np.sqrt(6.0 * sample_rate_hz)
-    return float(np.sqrt(e_total**2 - e_q**2))
+    res = params.resonator
+    wx = 2.0 * np.pi * float(res.fx_hz)
+    wy = 2.0 * np.pi * float(res.fy_hz)
+    x = 2.0 * float(params.controller.amplitude_ref) / float(params.electronics.adc_gain_x)
+    scale = 1.0 / (2.0 * x * wx) / DPS_TO_RAD * 3600.0
+    t_c = float(np.asarray(params.environment.temperature_c)[0])
+    s_th = float(params.noise.thermomechanical) * float(thermomechanical_force_psd(res, t_c)[1])
+    split = wy**2 - wx**2
+    e_n = float(params.noise.pickoff_y_m_rthz)
+    if config.adc_bits is None:
+        e_q = 0.0
+    else:
+        e_q = 1.0 / float(params.electronics.adc_gain_y) / np.sqrt(6.0 * config.sample_rate_hz)
+    parts = {
+        "thermomechanical": np.sqrt(s_th) * scale,
+        "pickoff": e_n * split * scale,
+        "quantisation": e_q * split * scale,
+    }
+    parts["total"] = float(np.sqrt(sum(v**2 for v in parts.values())))
+    return {k: float(v) for k, v in parts.items()}
+
+
+def paper_pickoff_density_m_rthz(sample_rate_hz: float = 200_000.0) -> float:
+    r"""Pick-off noise density that puts the ARW at the paper's 0.77 °/h/√Hz.
+
+    Table 1's sense mode alone is thermomechanically 0.62 °/h/√Hz at 25 °C
+    ($4k_BT\omega_y/Q_ym$ = 4.2e-13 (m/s²)²/Hz), the 16-bit sense ADC's rounding adds
+    0.15; the rest, 0.43 °/h/√Hz, is the pick-off front end: $e_n$ = 0.082 pm/√Hz
+    (`predicted_arw_dph_rthz`).
+    """
+    config = LoopConfig(sample_rate_hz=sample_rate_hz, adc_bits=ADC_BITS)
+    probe = _probe_params(config, pickoff=1e-12)
+    parts = predicted_arw_dph_rthz(probe, config)
+    rest = PAPER_ARW_DPH_RTHZ**2 - parts["thermomechanical"] ** 2 - parts["quantisation"] ** 2
+    return float(np.sqrt(rest) / parts["pickoff"] * 1e-12)
+
+
+def _probe_params(config, pickoff):
+    """Paper device with a given pick-off density, for the noise budget (no design)."""
+    cal = paper_calibration(config.sample_rate_hz)
+    el = paper_electronics(config.sample_rate_hz)
+    ctl = design_controller(paper_resonator(cal), el, config).controller
+    noise = NoiseParams(1.0, pickoff, pickoff, DELAY_DRIFT_S, DELAY_DRIFT_TIME_S)
+    return LoopParams(
+        paper_resonator(cal), el, ctl, constant_environment(), paper_thermal(cal), noise
+    )
 
 
 # Temperature coefficients of the resonator (typical silicon, not from the paper).
@@ -198,9 +243,12 @@ FX_TEMPCO_PPM_PER_C = -30.0
 """Silicon's Young's modulus falls ≈ 60 ppm/°C, so the frequency ≈ −30 ppm/°C."""
 QX_TEMPCO_PER_C = -0.003
 """Q falls with temperature (thermoelastic and gas damping); −0.3 %/°C."""
-DELAY_DRIFT_S = 58e-12
-"""Gauss–Markov drift of τ: 58 ps rms (0.072° at f_x) makes the uncompensated bias
-stability ≈ 23 °/h through the quadrature leakage (dZRO/dδ = −325 °/h per degree)."""
+DELAY_DRIFT_S = 58e-9
+"""Gauss–Markov drift of τ: 58 ns rms (0.072° of phase at f_x) makes the uncompensated
+bias stability ≈ 23 °/h through the quadrature leakage (dZRO/dδ = −325 °/h per degree
+of lock phase, Eq. 17 with the calibrated k); the compensator tracks it (T_c = 2.5 s
+against a 300 s correlation time). Runs start with zero drift, so five 20 s runs differ
+by ≈0.025° rms of φ0, as the paper's Fig. 13 (within 0.1°)."""
 DELAY_DRIFT_TIME_S = 300.0
 
 
@@ -225,7 +273,9 @@ def paper_electronics(
 ) -> Electronics:
     """Converters above and the loop delay giving `phase_delay_deg_at_fx` at $f_x$."""
     return Electronics(
-        loop_delay_s=float(loop_delay_from_phase(phase_delay_deg_at_fx, PAPER_FX_HZ, sample_rate_hz)),
+        loop_delay_s=float(
+            loop_delay_from_phase(phase_delay_deg_at_fx, PAPER_FX_HZ, sample_rate_hz)
+        ),
         carrier_phase_deg=0.0,
         adc_gain_x=ADC_GAIN_X_LSB_PER_M,
         adc_gain_y=ADC_GAIN_Y_LSB_PER_M,
@@ -425,19 +475,3 @@ SCENARIOS = {
     "temperature": _temperature,
 }
 """Scenario builders by name: `(duration_s, noise, compensation, sample_rate_hz) -> Scenario`."""
-
-__all__ = [
-    "Calibration",
-    "SCENARIOS",
-    "Scenario",
-    "build_scenario",
-    "constant_environment",
-    "paper_calibration",
-    "paper_electronics",
-    "paper_noise",
-    "paper_params",
-    "paper_pickoff_density_m_rthz",
-    "paper_resonator",
-    "paper_thermal",
-    "DEG",
-]

@@ -1,0 +1,329 @@
+"""Closed-loop step rate: `gyrojax.loop` (JAX, jit + scan) against numba, same model.
+
+The numba reference is the per-sample loop an FPGA engineer would write: every
+controller step it reads the ADC, evaluates the six carriers with `sin`/`cos`, mixes,
+runs the five Butterworth LPFs in transposed direct form II (`scipy.signal.sosfilt`'s
+recurrence), pushes the DAC forces through the delay line and the exact delayed-ZOH
+plant, and every `control_decimation` steps updates the PLL, AGC, FTR and compensator
+registers, which take effect from the next step: the model of `gyrojax.loop`, written
+independently (`tests/test_loop_reference.py` checks that the two agree).
+
+Usage::
+
+    python benchmarks/bench_closed_loop.py [--seconds S] [--batches 1,8,64] [--repeat N]
+
+Prints steps per second for numba (one trajectory; trajectories are independent, so
+its per-trajectory rate is the same at any batch size on one core), JAX single, and JAX
+`vmap` batches (per-trajectory and total), noise-free, plus JAX with noise on, and the
+ratios against numba measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import platform
+import time
+
+import numpy as np
+
+try:
+    import numba
+except ImportError:  # the benchmark still runs the JAX half
+    numba = None
+
+
+# --- the numba reference ------------------------------------------------------------
+
+
+def reference_inputs(params, config):
+    """Everything the numba loop needs, as numpy: plant taps, SOS, gains, limits."""
+    import jax.numpy as jnp
+
+    from gyrojax.loop import (
+        DEG,
+        LOCK_FRACTION,
+        _plant,
+        _rate_dps,
+        _temperature_c,
+        effective_loop_delay_s,
+        effective_resonator,
+    )
+
+    env = params.environment
+    t0 = _temperature_c(env, 0.0)
+    res = effective_resonator(params, t0)
+    tau = effective_loop_delay_s(params, config, t0, 0.0)
+    plant = _plant(res, tau, config)
+    omega = float(_rate_dps(env, config, 0.0)) * DEG
+    Ad = np.asarray(plant.Ad + omega * plant.dAd)
+    G = np.asarray(plant.G + omega * plant.dG)  # (L, 4, 2)
+    c, el = params.controller, params.electronics
+    f64 = lambda x: float(jnp.asarray(x))  # noqa: E731
+    sos = config.demod_lowpass.sos()
+    sos_r = config.reference_lowpass.sos()
+    scalars = np.array(
+        [
+            f64(el.adc_gain_x),
+            f64(el.adc_gain_y),
+            f64(el.dac_gain_x),
+            f64(el.dac_gain_y),
+            f64(el.carrier_phase_deg) * DEG,
+            f64(c.f_center_hz),
+            f64(c.pll_kp),
+            f64(c.pll_ki),
+            f64(c.pll_range_hz),
+            f64(c.amplitude_ref),
+            f64(c.agc_kp),
+            f64(c.agc_ki),
+            f64(c.drive_limit),
+            f64(c.ftr_kp),
+            f64(c.ftr_ki),
+            f64(c.reference_offset_hz),
+            f64(c.reference_amplitude) if config.compensation else 0.0,
+            f64(c.comp_ki) if config.compensation else 0.0,
+            f64(c.reference_on_s),
+            f64(c.compensation_on_s),
+            f64(c.demod_phase_deg) * DEG,
+            LOCK_FRACTION * f64(c.amplitude_ref),
+            float(2 ** (config.adc_bits - 1)) if config.adc_bits else 0.0,
+        ]
+    )
+    return Ad, G, sos, sos_r, scalars
+
+
+def _reference_loop(n_rows, dec, M, ts, Ad, G, sos, sos_r, p, out):
+    """Per-sample closed loop; writes [f, phi0, a_d, A, D_I, D_Q, D_ref, V_Ω, V_Q] rows."""
+    gx, gy, kx, ky, trim, fc = p[0], p[1], p[2], p[3], p[4], p[5]
+    pll_kp, pll_ki, pll_range, a_ref = p[6], p[7], p[8], p[9]
+    agc_kp, agc_ki, a_max, ftr_kp, ftr_ki = p[10], p[11], p[12], p[13], p[14]
+    dfr, a_r, comp_ki, t_ref, t_comp, phi0, lock, full = (
+        p[15],
+        p[16],
+        p[17],
+        p[18],
+        p[19],
+        p[20],
+        p[21],
+        p[22],
+    )
+    L = G.shape[0]
+    ns, nr = sos.shape[0], sos_r.shape[0]
+    s = np.zeros(4)
+    s_new = np.zeros(4)
+    hist = np.zeros((L, 2))  # hist[t] = force of step k - t
+    z = np.zeros((4, ns, 2))
+    zr = np.zeros((nr, 2))
+    v = np.zeros(4)
+    dem = np.zeros(4)
+    # registers and integrators [Δf, a_d, V_Ω, V_Q, φ0]
+    lo = np.array([-pll_range, 0.0, -np.inf, -np.inf, -np.pi])
+    hi = np.array([pll_range, a_max, np.inf, np.inf, np.pi])
+    kp = np.array([pll_kp, agc_kp, ftr_kp, ftr_kp, 0.0])
+    ki = np.array([pll_ki, agc_ki, ftr_ki, ftr_ki, comp_ki]) * (M * ts)
+    integ = np.zeros(5)
+    integ[4] = phi0
+    err = np.zeros(5)
+    u = np.zeros(5)
+    f, a_d, v_rate, v_quad = fc, 0.0, 0.0, 0.0
+    theta, theta_r = 0.0, 0.0
+    d_ref = 0.0
+    k = 0
+    for n in range(n_rows):
+        t_row = n * dec * ts
+        ref_amp = a_r if t_row >= t_ref else 0.0
+        gate = 1.0 if t_row >= t_comp else 0.0
+        for _ in range(dec):
+            xm = gx * s[0]
+            ym = gy * s[2]
+            if full > 0.0:
+                xm = min(max(np.round(xm), -full), full - 1.0)
+                ym = min(max(np.round(ym), -full), full - 1.0)
+            a = 2.0 * np.pi * theta
+            ar = 2.0 * np.pi * theta_r
+            s0, c0 = math.sin(a + phi0), math.cos(a + phi0)
+            s1, c1 = math.sin(a + trim), math.cos(a + trim)
+            cr0 = math.cos(ar + phi0)
+            sr1 = math.sin(ar + trim)
+            v[0], v[1], v[2], v[3] = xm * s0, xm * c0, ym * s0, ym * c0
+            vr = xm * cr0
+            for ch in range(4):
+                x = v[ch]
+                for i in range(ns):
+                    y = sos[i, 0] * x + z[ch, i, 0]
+                    z[ch, i, 0] = sos[i, 1] * x - sos[i, 4] * y + z[ch, i, 1]
+                    z[ch, i, 1] = sos[i, 2] * x - sos[i, 5] * y
+                    x = y
+                dem[ch] = x
+            x = vr
+            for i in range(nr):
+                y = sos_r[i, 0] * x + zr[i, 0]
+                zr[i, 0] = sos_r[i, 1] * x - sos_r[i, 4] * y + zr[i, 1]
+                zr[i, 1] = sos_r[i, 2] * x - sos_r[i, 5] * y
+                x = y
+            d_ref = x
+            # DAC forces of this step into the delay line, then the plant.
+            for t in range(L - 1, 0, -1):
+                hist[t, 0] = hist[t - 1, 0]
+                hist[t, 1] = hist[t - 1, 1]
+            hist[0, 0] = kx * (a_d * s1 + ref_amp * sr1)
+            hist[0, 1] = -ky * (v_rate * s1 + v_quad * c1)
+            for r in range(4):
+                acc = 0.0
+                for c in range(4):
+                    acc += Ad[r, c] * s[c]
+                for t in range(L):
+                    acc += G[t, r, 0] * hist[t, 0] + G[t, r, 1] * hist[t, 1]
+                s_new[r] = acc
+            for r in range(4):
+                s[r] = s_new[r]
+            theta += f * ts
+            theta -= math.floor(theta)
+            theta_r += (f + dfr) * ts
+            theta_r -= math.floor(theta_r)
+            k += 1
+            if k % M == 0:  # controller update from this step's LPF outputs
+                amp = math.hypot(dem[0], dem[1])
+                err[0] = math.atan2(dem[0], -dem[1]) if amp > lock else 0.0
+                err[1] = a_ref - amp
+                err[2] = dem[2]
+                err[3] = dem[3]
+                err[4] = -gate * d_ref
+                for i in range(5):
+                    step = ki[i] * err[i]
+                    pre = kp[i] * err[i] + integ[i]
+                    held = (pre >= hi[i] and step > 0) or (pre <= lo[i] and step < 0)
+                    if not held:
+                        integ[i] += step
+                    integ[i] = min(max(integ[i], lo[i]), hi[i])
+                    u[i] = min(max(kp[i] * err[i] + integ[i], lo[i]), hi[i])
+                f = fc + u[0]
+                a_d, v_rate, v_quad, phi0 = u[1], u[2], u[3], u[4]
+        out[n, 0] = f
+        out[n, 1] = phi0
+        out[n, 2] = a_d
+        out[n, 3] = math.hypot(dem[0], dem[1])
+        out[n, 4] = dem[0]
+        out[n, 5] = dem[1]
+        out[n, 6] = d_ref
+        out[n, 7] = v_rate
+        out[n, 8] = v_quad
+
+
+REFERENCE_COLUMNS = (
+    "drive_freq_hz",
+    "comp_phase_rad",
+    "drive_amplitude",
+    "amplitude",
+    "d_i",
+    "d_q",
+    "d_ref",
+    "rate_out",
+    "quad_out",
+)
+
+if numba is not None:
+    _reference_loop_nb = numba.njit(cache=False, fastmath=False)(_reference_loop)
+
+
+def run_reference(params, config, use_numba=True):
+    """The numba (or plain Python) closed loop; rows × `REFERENCE_COLUMNS`."""
+    Ad, G, sos, sos_r, scalars = reference_inputs(params, config)
+    out = np.zeros((config.n_rows, len(REFERENCE_COLUMNS)))
+    fn = _reference_loop_nb if (use_numba and numba is not None) else _reference_loop
+    fn(
+        config.n_rows,
+        config.decimation,
+        config.control_decimation,
+        config.sample_period_s,
+        Ad,
+        G,
+        sos,
+        sos_r,
+        scalars,
+        out,
+    )
+    return out
+
+
+# --- timing --------------------------------------------------------------------------
+
+
+def _best(fn, repeat):
+    best = math.inf
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=2.0, help="simulated time per run")
+    ap.add_argument("--batches", default="8,64", help="vmap batch sizes")
+    ap.add_argument("--repeat", type=int, default=3, help="best of N")
+    args = ap.parse_args(argv)
+
+    import jax
+
+    from gyrojax.loop import LoopConfig, run_closed_loop, with_drive_mode
+    from gyrojax.scenario import paper_params
+
+    cfg = LoopConfig(duration_s=args.seconds, noise=False, compensation=True)
+    params = paper_params(cfg)
+    steps = cfg.n_steps
+    rows = []
+    print(
+        f"# closed loop, {args.seconds:g} s at {cfg.sample_rate_hz:g} Hz = {steps} steps, "
+        f"M = {cfg.control_decimation}; jax {jax.__version__} on {jax.devices()[0].platform}, "
+        f"{platform.processor() or platform.machine()}"
+    )
+
+    if numba is not None:
+        run_reference(params, LoopConfig(duration_s=0.01, noise=False))  # compile
+        t = _best(lambda: run_reference(params, cfg), args.repeat)
+        numba_rate = steps / t
+        rows.append(("numba, 1 trajectory", numba_rate, numba_rate))
+    else:
+        numba_rate = math.nan
+
+    key = jax.random.PRNGKey(0)
+    single = jax.jit(run_closed_loop, static_argnums=1)
+    jax.block_until_ready(single(params, cfg, key))
+    t = _best(lambda: jax.block_until_ready(single(params, cfg, key)), args.repeat)
+    rows.append(("jax, 1 trajectory", steps / t, steps / t))
+
+    # Batches vary the device as a posterior-predictive check does: draws of (f_x, Q, τ),
+    # so every trajectory differs (a vmap over unused keys would be computed once).
+    rng = np.random.default_rng(0)
+    for b in [int(x) for x in args.batches.split(",") if x]:
+        draws = (
+            float(params.resonator.fx_hz) + 0.01 * rng.standard_normal(b),
+            float(params.resonator.Qx) * (1.0 + 0.01 * rng.standard_normal(b)),
+            float(params.electronics.loop_delay_s) * (1.0 + 0.01 * rng.standard_normal(b)),
+        )
+        fb = jax.jit(
+            jax.vmap(
+                lambda f, q, tau: run_closed_loop(with_drive_mode(params, f, q, tau), cfg, key)
+            )
+        )
+        jax.block_until_ready(fb(*draws))
+        t = _best(lambda fb=fb, d=draws: jax.block_until_ready(fb(*d)), args.repeat)
+        rows.append((f"jax, vmap batch {b} (f_x, Q, τ draws)", steps / t, b * steps / t))
+
+    noisy = cfg.with_(noise=True)
+    jax.block_until_ready(single(params, noisy, key))
+    t = _best(lambda: jax.block_until_ready(single(params, noisy, key)), args.repeat)
+    rows.append(("jax, 1 trajectory, noise on", steps / t, steps / t))
+
+    print("| run | steps/s per trajectory | total steps/s | vs numba |")
+    print("|---|---|---|---|")
+    for name, per, total in rows:
+        ratio = per / numba_rate if numba_rate == numba_rate else math.nan
+        print(f"| {name} | {per / 1e6:.2f} M | {total / 1e6:.2f} M | {ratio:.2f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

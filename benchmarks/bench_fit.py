@@ -1,0 +1,303 @@
+"""Benchmark of `gyrojax fit` against the alternatives, on the bundled 20 s chirp.
+
+Measured in one run, on this machine:
+
+1. `gyrojax fit` as CI runs it: a fresh process (imports, data loading, compilation
+   included), wall time.
+2. The time-domain fit in-process, cold (first call) and warm (compiled).
+3. The steady-state (Lorentzian) baseline fit.
+4. A careful scipy user's time-domain fit: the same chain written with
+   `scipy.signal.lfilter` (exact delayed-ZOH plant) and `scipy.signal.sosfilt` (LPF),
+   `scipy.optimize.least_squares` with 2-point finite differences, started from the
+   same steady-state fit, unweighted rows.
+5. `fit_many` batches of 1, 16 and 64 recordings of a short production-test sweep,
+   cost per recording, against a loop of `fit_sweep` calls.
+
+Usage: `python benchmarks/bench_fit.py [--out benchmarks/results/fit.md] [--quick]`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg
+import scipy.optimize
+import scipy.signal
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import jax  # noqa: E402
+
+import fitting  # noqa: E402
+from gyrojax.datasets import DEFAULT_SWEEP, bundled_path  # noqa: E402
+from gyrojax.io import atomic_write_text, read_sweep  # noqa: E402
+from gyrojax.params import DriveMode  # noqa: E402
+from gyrojax.stimulus import Chirp  # noqa: E402
+from gyrojax.sweep import SweepConfig, SweepModel  # noqa: E402
+from gyrojax.synthetic import synthesize_sweep  # noqa: E402
+
+NAMES = ("f_hz", "Q", "phase_delay_deg")
+
+
+def errors_in_sigma(result, truth):
+    return {n: (result.value(n) - truth[n], result.std(n)) for n in NAMES}
+
+
+def cli_cold_run():
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    t0 = time.perf_counter()
+    proc = subprocess.run(
+        [sys.executable, "-m", "gyrojax.cli", "fit"], capture_output=True, text=True, env=env
+    )
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"gyrojax fit failed:\n{proc.stdout}\n{proc.stderr}")
+    return wall
+
+
+# --- the careful scipy user's solution -----------------------------------------------
+
+
+class ScipyTimeDomainModel:
+    """The sweep chain with scipy: exact delayed-ZOH plant by `lfilter`, LPF by `sosfilt`.
+
+    Everything that does not depend on the parameters (DDS phase, references, drive
+    code, filter design) is computed once.
+    """
+
+    def __init__(self, config: SweepConfig):
+        fs = config.sample_rate_hz
+        n = config.n_rows * config.decimation
+        k = np.arange(n)
+        theta = 2.0 * np.pi * config.stimulus.phase_cycles(k, fs)
+        self.u = config.stimulus.amplitude * np.sin(theta)
+        phi0 = np.deg2rad(config.demod_phase_deg)
+        self.ref_sin = np.sin(theta + phi0)
+        self.ref_cos = np.cos(theta + phi0)
+        self.sos = config.lowpass.sos()
+        self.rows = config.row_steps
+        self.fs = fs
+
+    def plant(self, f_hz, Q, tau_s):
+        """lfilter coefficients of x_k = H(z) u_k for the delayed ZOH (modified z)."""
+        ts = 1.0 / self.fs
+        w = 2.0 * np.pi * f_hz
+        A = np.array([[0.0, 1.0], [-(w**2), -w / Q]])
+        B = np.array([[0.0], [1.0]])
+        t = tau_s / ts
+        d = int(np.floor(t))
+        alpha = t - d
+
+        def van_loan(tt):
+            M = np.zeros((3, 3))
+            M[:2, :2] = A
+            M[:2, 2:] = B
+            E = scipy.linalg.expm(M * tt)
+            return E[:2, :2], E[:2, 2]
+
+        Phi0, G0 = van_loan((1.0 - alpha) * ts)
+        Phi1, G1 = van_loan(alpha * ts)
+        Ad = Phi0 @ Phi1
+        g0, g1 = G0, Phi0 @ G1
+        b = np.zeros(d + 4)
+        for g, shift in ((g0, d), (g1, d + 1)):
+            b[shift + 1] += g[0]
+            b[shift + 2] += Ad[0, 1] * g[1] - Ad[1, 1] * g[0]
+        a = np.array([1.0, -np.trace(Ad), np.linalg.det(Ad)])
+        return b, a
+
+    def __call__(self, f_hz, Q, tau_s, gain):
+        b, a = self.plant(f_hz, Q, tau_s)
+        xm = gain * scipy.signal.lfilter(b, a, self.u)
+        d_i = scipy.signal.sosfilt(self.sos, xm * self.ref_sin)[self.rows]
+        d_q = scipy.signal.sosfilt(self.sos, xm * self.ref_cos)[self.rows]
+        return d_i, d_q
+
+
+def scipy_fit(recording, start: DriveMode):
+    model = ScipyTimeDomainModel(recording.config)
+    f0, q0, g0 = float(start.f_hz), float(start.Q), float(start.gain)
+    data = np.concatenate([recording.d_i, recording.d_q])
+
+    def params(x):
+        return f0 + x[0], q0 * np.exp(x[1]), x[2] * 1e-6, g0 * np.exp(x[3])
+
+    def resid(x):
+        return np.concatenate(model(*params(x))) - data
+
+    x0 = np.array([0.0, 0.0, float(start.loop_delay_s) * 1e6, 0.0])
+    sol = scipy.optimize.least_squares(resid, x0, method="trf", x_scale="jac", jac="2-point")
+    f, q, tau, g = params(sol.x)
+    fs = recording.config.sample_rate_hz
+    phi = -360.0 * f * (tau + 0.5 / fs)
+    # Its covariance, as such a user would compute it: independent rows.
+    J = sol.jac
+    s2 = float(sol.fun @ sol.fun) / (sol.fun.size - 4)
+    cov = s2 * np.linalg.inv(J.T @ J)
+    std_f = float(np.sqrt(cov[0, 0]))
+    return {"f_hz": f, "Q": q, "phase_delay_deg": phi, "nfev": sol.nfev, "std_f": std_f}
+
+
+# --- batches -----------------------------------------------------------------------
+
+
+def batch_benchmark(sizes):
+    """Production-test sweep: 0.5 s chirp ±40 Hz of Q ≈ 500 devices (100 k steps each)."""
+    config = SweepConfig(Chirp(3400.0, 3480.0, 0.5), adc_bits=20)
+    model = SweepModel(config)
+    fitter = fitting.TimeDomainFitter(config, model)
+    rng = np.random.default_rng(0)
+    n = max(sizes)
+    devices = [
+        DriveMode(
+            3440.0 + rng.uniform(-5, 5),
+            500.0 * np.exp(rng.uniform(-0.2, 0.2)),
+            rng.uniform(0.0, 10e-6),
+            1e10 * np.exp(rng.uniform(-0.2, 0.2)),
+        )
+        for _ in range(n)
+    ]
+    recs = [synthesize_sweep(d, config, 3.0, seed=i, model=model) for i, d in enumerate(devices)]
+    rows = []
+    fitting.fit_sweep(recs[0], fitter=fitter)  # compile the single fit
+    t0 = time.perf_counter()
+    loop = [fitting.fit_sweep(r, fitter=fitter) for r in recs[:16]]
+    per_loop = (time.perf_counter() - t0) / 16
+    for b in sizes:
+        t0 = time.perf_counter()
+        fitting.fit_many(recs[:b], fitter=fitter)
+        cold = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        res = fitting.fit_many(recs[:b], fitter=fitter)
+        warm = time.perf_counter() - t0
+        z = [
+            (r.value("phase_delay_deg") - rec.truth["phase_delay_deg"]) / r.std("phase_delay_deg")
+            for r, rec in zip(res, recs[:b], strict=True)
+        ]
+        rows.append((b, cold, warm, warm / b, float(np.max(np.abs(z)))))
+    del loop
+    return config, per_loop, rows
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "fit.md"))
+    parser.add_argument("--quick", action="store_true", help="skip the scipy fit and batch 64")
+    args = parser.parse_args(argv)
+
+    rec = read_sweep(bundled_path(DEFAULT_SWEEP))
+    truth = rec.truth
+    lines = []
+    print("1. gyrojax fit in a fresh process ...", flush=True)
+    cli_wall = cli_cold_run()
+
+    print("2. time-domain fit in-process ...", flush=True)
+    t0 = time.perf_counter()
+    td = fitting.fit_sweep(rec)
+    td_cold = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    td = fitting.fit_sweep(rec)
+    td_warm = time.perf_counter() - t0
+
+    print("3. steady-state fit ...", flush=True)
+    fitting.fit_steady_state(rec)
+    t0 = time.perf_counter()
+    ss = fitting.fit_steady_state(rec)
+    ss_wall = time.perf_counter() - t0
+
+    sp = None
+    if not args.quick:
+        print("4. scipy least_squares + lfilter/sosfilt ...", flush=True)
+        t0 = time.perf_counter()
+        start = fitting.fit_steady_state(rec).device
+        sp = scipy_fit(rec, start)
+        sp_wall = time.perf_counter() - t0
+
+    print("5. batches ...", flush=True)
+    sizes = (1, 16) if args.quick else (1, 16, 64)
+    bconfig, per_loop, brows = batch_benchmark(sizes)
+
+    def err_row(label, r, wall, note):
+        e = errors_in_sigma(r, truth)
+        ef, sf = e["f_hz"]
+        eq, sq = e["Q"]
+        ep, sp_ = e["phase_delay_deg"]
+        return (
+            f"| {label} | {wall:.2f} | {ef:+.2e} ({ef / sf:+.1f}σ) | {eq / truth['Q']:+.2e} "
+            f"({eq / sq:+.1f}σ) | {ep:+.2e} ({ep / sp_:+.1f}σ) | {note} |"
+        )
+
+    lines += [
+        "# Fit benchmark (`benchmarks/bench_fit.py`)",
+        "",
+        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs; "
+        f"jax {jax.__version__}, backend {jax.default_backend()}. Bundled recording "
+        f"`data/{DEFAULT_SWEEP}`: 20 s chirp, 4 M controller steps, 20 000 rows.",
+        "",
+        "## The 20 s chirp",
+        "",
+        "| method | wall (s) | f error (Hz) | Q error (rel.) | φe error (deg) | notes |",
+        "| --- | --- | --- | --- | --- | --- |",
+        f"| `gyrojax fit` (fresh process: import, load, compile, fit, print) | {cli_wall:.2f} "
+        f"| | | | CI's command |",
+        err_row(
+            "time-domain fit, first call (compile included)",
+            td,
+            td_cold,
+            f"{td.iterations} LM steps",
+        ),
+        err_row("time-domain fit, compiled", td, td_warm, "honest σ (whitened)"),
+        err_row("steady-state (Lorentzian) fit", ss, ss_wall, "σ assumes independent rows"),
+    ]
+    if sp is not None:
+        ef = sp["f_hz"] - truth["f_hz"]
+        eq = sp["Q"] / truth["Q"] - 1.0
+        ep = sp["phase_delay_deg"] - truth["phase_delay_deg"]
+        lines.append(
+            f"| scipy `least_squares` (2-point FD) on `lfilter`/`sosfilt` chain, from the "
+            f"steady-state fit | {sp_wall:.2f} | {ef:+.2e} ({ef / sp['std_f']:+.1f}σ naive) "
+            f"| {eq:+.2e} | {ep:+.2e} | {sp['nfev']} evaluations (+ FD columns) |"
+        )
+        lines += [
+            "",
+            f"Ratios: scipy / gyrojax-compiled = {sp_wall / td_warm:.1f}×, scipy / "
+            f"gyrojax-first-call = {sp_wall / td_cold:.1f}×, scipy / `gyrojax fit` fresh "
+            f"process = {sp_wall / cli_wall:.2f}×.",
+        ]
+    lines += [
+        "",
+        "Errors are against the sidecar's `truth`; (σ) is the error in the method's own "
+        "reported standard deviations. The steady-state error is the model's bias "
+        "(the resonator has not settled while the chirp crosses it).",
+        "",
+        "## Batches (`fit_many`, one vmapped solve)",
+        "",
+        f"Production-test sweep: {bconfig.stimulus.duration_s:g} s chirp "
+        f"{bconfig.stimulus.start_hz:g}–{bconfig.stimulus.stop_hz:g} Hz "
+        f"({bconfig.n_steps} steps, {bconfig.n_rows} rows), devices with f, Q, τ, gain drawn "
+        f"around 3440 Hz, Q 500. A loop of compiled `fit_sweep` calls costs "
+        f"{per_loop:.3f} s per recording.",
+        "",
+        "| batch | first call (s) | compiled (s) | per recording (s) | vs loop | max abs z (φe) |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for b, cold, warm, per, zmax in brows:
+        lines.append(
+            f"| {b} | {cold:.2f} | {warm:.2f} | {per:.3f} | {per / per_loop:.2f}× | {zmax:.2f} |"
+        )
+    text = "\n".join(lines) + "\n"
+    print(text)
+    atomic_write_text(args.out, text)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,116 @@
+"""`gyrojax fit`: identify f, Q, loop delay and gain from a sweep recording.
+
+Without a path it fits the bundled 20 s chirp (`gyrojax.datasets.DEFAULT_SWEEP`). It
+prints value ± std per parameter (and truth, error and error/std when the sidecar has
+`truth`); `--json` writes `gyrojax-fit/1` (DESIGN Sec. 5), `--plot` a PNG of data
+against model. A fit that cannot be trusted (no resonance in the sweep, a recording too
+short for the ring-down, no convergence, Q not identified) prints why and exits
+non-zero: 2 unreadable input, 3 no resonance, 4 too short, 5 not converged,
+6 not identified.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+EPILOG = """\
+exit codes: 0 ok, 2 unreadable recording or bad option, 3 resonance not inside the
+sweep, 4 recording too short to identify Q, 5 fit did not converge, 6 a parameter is
+not identified.
+
+The time-domain model is the exact signal chain (resonator transient, delayed
+zero-order hold, mixers, LPF, decimation) with the LPF-correlated row noise whitened
+exactly, so its standard deviations are honest. The steady-state model is the
+Lorentzian-with-delay baseline; on a chirp it is biased and its std assumes
+independent rows.
+"""
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "fit",
+        help="identify f, Q, loop delay and gain from a sweep recording",
+        description=(
+            "Fit the natural frequency, Q, loop delay and gain (and the phase delay "
+            "phi_e = -360 f (tau + Ts/2)) of the drive mode to a gyrojax-sweep/1 recording."
+        ),
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument(
+        "recording",
+        nargs="?",
+        metavar="RECORDING.csv",
+        help="sweep recording (STEM.csv with STEM.json beside it); default: the bundled 20 s chirp",
+    )
+    parser.add_argument("--json", metavar="OUT.json", help="write the gyrojax-fit/1 result")
+    parser.add_argument("--plot", metavar="OUT.png", help="plot data against the fitted model")
+    parser.add_argument(
+        "--model",
+        choices=("time-domain", "steady-state"),
+        default="time-domain",
+        help="exact time-domain chain (default) or the steady-state Lorentzian baseline",
+    )
+    parser.add_argument(
+        "--offsets", action="store_true", help="also fit constant offsets of D_I and D_Q"
+    )
+    parser.add_argument(
+        "--max-steps", type=int, default=64, help="most Levenberg-Marquardt steps (default 64)"
+    )
+    parser.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import fitting
+    from fitting.errors import FitError
+    from gyrojax.cli import CommandError
+    from gyrojax.io import RecordingError, read_sweep, write_json
+
+    t0 = time.perf_counter()
+    if args.recording is None:
+        from gyrojax.datasets import DEFAULT_SWEEP, bundled_path
+
+        try:
+            path = bundled_path(DEFAULT_SWEEP)
+        except FileNotFoundError as e:
+            raise CommandError(str(e), 2) from None
+    else:
+        path = args.recording
+    if args.max_steps < 1:
+        raise CommandError(f"--max-steps must be >= 1, got {args.max_steps}", 2)
+    try:
+        recording = read_sweep(path)
+    except RecordingError as e:
+        raise CommandError(str(e), 2) from None
+    cfg = recording.config
+    st = cfg.stimulus
+    print(
+        f"{recording.name}: {st.kind} {st.start_hz:g}–{st.stop_hz:g} Hz, {len(recording.d_i)} "
+        f"rows, fs {cfg.sample_rate_hz:g} Hz, decimation {cfg.decimation}, "
+        f"LPF {cfg.lpf_order}×{cfg.lpf_cutoff_hz:g} Hz"
+    )
+    try:
+        result = fitting.fit_sweep(
+            recording, model=args.model, fit_offsets=args.offsets, max_steps=args.max_steps
+        )
+    except FitError as e:
+        raise CommandError(f"fit failed ({type(e).__name__}): {e}", e.exit_code) from None
+    print(f"model: {result.model}; converged in {result.iterations} steps, {result.wall_s:.1f} s")
+    print(result.table(recording.truth))
+    line = f"residual rms {result.residual_rms:.4g} LSB"
+    if result.noise_lsb is not None:
+        line += f"; ADC noise inferred from the whitened residual {result.noise_lsb:.4g} LSB"
+    print(line)
+    for note in result.notes:
+        print(f"note: {note}")
+    if args.json:
+        write_json(args.json, result.to_json())
+        print(f"wrote {args.json}")
+    if args.plot:
+        from fitting.plots import plot_fit
+
+        plot_fit(recording, result, args.plot)
+        print(f"wrote {args.plot}")
+    print(f"total {time.perf_counter() - t0:.1f} s")
+    return 0

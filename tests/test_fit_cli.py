@@ -1,0 +1,83 @@
+"""`gyrojax fit`: the bundled default, `--json`, `--plot`, `--model`, and loud failures."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from gyrojax.cli import main
+from gyrojax.datasets import DEFAULT_SWEEP, bundled_path
+from gyrojax.io import read_sweep, write_sweep
+from gyrojax.params import DriveMode
+from gyrojax.stimulus import Chirp
+from gyrojax.sweep import SweepConfig
+from gyrojax.synthetic import synthesize_sweep
+
+
+def test_fit_help():
+    proc = subprocess.run(
+        [sys.executable, "-m", "gyrojax.cli", "fit", "--help"], capture_output=True, text=True
+    )
+    assert proc.returncode == 0
+    for word in ("--json", "--plot", "--model", "steady-state", "exit codes"):
+        assert word in proc.stdout
+
+
+def test_fit_default_recording_json_and_plot(tmp_path, capsys):
+    out_json = tmp_path / "fit.json"
+    out_png = tmp_path / "fit.png"
+    code = main(["fit", "--json", str(out_json), "--plot", str(out_png)])
+    text = capsys.readouterr().out
+    assert code == 0
+    assert DEFAULT_SWEEP in text and "err/std" in text and "phase_delay_deg" in text
+    result = json.loads(out_json.read_text())
+    assert result["format"] == "gyrojax-fit/1"
+    assert result["model"] == "time-domain" and result["converged"] is True
+    truth = read_sweep(bundled_path(DEFAULT_SWEEP)).truth
+    for name, tol in (("f_hz", 0.5e-3), ("phase_delay_deg", 5e-3)):
+        p = result["parameters"][name]
+        assert abs(p["value"] - truth[name]) <= min(tol, 4 * p["std"])
+    assert out_png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # Atomic writes leave no temporary files behind.
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["fit.json", "fit.png"]
+
+
+def test_fit_steady_state_model_shows_its_bias(tmp_path, capsys):
+    out_json = tmp_path / "ss.json"
+    assert main(["fit", "--model", "steady-state", "--json", str(out_json)]) == 0
+    capsys.readouterr()
+    result = json.loads(out_json.read_text())
+    assert result["model"] == "steady-state"
+    truth = read_sweep(bundled_path(DEFAULT_SWEEP)).truth
+    bias = result["parameters"]["phase_delay_deg"]["value"] - truth["phase_delay_deg"]
+    assert 9.0 <= abs(bias) <= 10.0
+
+
+def _write(tmp_path, stimulus, name):
+    rec = synthesize_sweep(DriveMode.paper(), SweepConfig(stimulus, adc_bits=20), 3.0, seed=3)
+    csv, _ = write_sweep(tmp_path / name, rec)
+    return csv
+
+
+@pytest.mark.parametrize(
+    "stimulus, code, kind",
+    [
+        (Chirp(3440.0, 3444.0, 2.0), 3, "ResonanceNotInSweep"),
+        (Chirp(3434.88, 3437.25, 11.85), 4, "RecordingTooShort"),
+    ],
+    ids=["no-resonance", "too-short"],
+)
+def test_fit_failures_exit_nonzero(tmp_path, capsys, stimulus, code, kind):
+    path = _write(tmp_path, stimulus, "bad")
+    assert main(["fit", str(path)]) == code
+    err = capsys.readouterr().err
+    assert kind in err and str(path) in err
+
+
+def test_fit_unreadable_recording(tmp_path, capsys):
+    missing = tmp_path / "nothing.csv"
+    assert main(["fit", str(missing)]) == 2
+    assert "nothing" in capsys.readouterr().err

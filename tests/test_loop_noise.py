@@ -1,0 +1,98 @@
+"""The paper-calibrated instrument with noise: Fig. 13, the ZRO, the ARW.
+
+These runs are long (tens of simulated seconds at 200 kHz) and statistical, so they
+are marked slow; each states the spread it allows and why.
+"""
+
+import jax
+import numpy as np
+import pytest
+import scipy.signal
+
+from gyrojax import analytic
+from gyrojax.loop import LoopConfig, run_closed_loop
+from gyrojax.scenario import (
+    PAPER_ARW_DPH_RTHZ,
+    PAPER_ZRO_COMPENSATED_DPS,
+    PAPER_ZRO_RAW_DPS,
+    paper_params,
+    predicted_arw_dph_rthz,
+)
+
+FX, QX = 3436.88, 8129.82
+T_ON = 4.0  # compensator switch-on: drive and FTR settled (slowest pole 2.3 rad/s)
+
+
+@pytest.fixture(scope="module")
+def five_seeds():
+    """The paper's default instrument, noise and delay drift on, compensator on at 4 s
+    with the default T_c = 2.5 s, five seeds (vmap over keys), 18 s."""
+    cfg = LoopConfig(duration_s=18.0, noise=True, compensation=True, time_varying_plant=True)
+    params = paper_params(cfg, design={"compensation_on_s": T_ON})
+    keys = jax.random.split(jax.random.PRNGKey(2026), 5)
+    tel = jax.jit(jax.vmap(lambda k: run_closed_loop(params, cfg, k)))(keys)
+    return cfg, params, jax.tree.map(np.asarray, tel)
+
+
+@pytest.mark.slow
+def test_five_runs_settle_together(five_seeds):
+    """Fig. 13: five runs settle within 0.1° of each other, in ≈10 s.
+
+    The runs differ through their delay drift (58 ns rms, 300 s correlation, from zero
+    at t = 0: ≈0.025° rms of φ0 after 18 s) and noise (1e-4° rms after the 7 Hz LPF and
+    the integrator). Settling: the last exit from a ±2 % band around the final value
+    (the mean of the last 2 s), 9 s for a first-order loop of T_c = 2.5 s with the LPF;
+    7-12 s accepted as "≈10 s". Each run sits within 0.06° of its own fixed point
+    (`analytic.compensator_fixed_point_deg` at its true delay): the loop's residual
+    transient after 14 s (5.5° e^{-14/2.5} = 0.02°), its lag behind the drift and the
+    LPF leakage bias (+0.005°).
+    """
+    cfg, params, tel = five_seeds
+    final = tel.comp_phase_deg[:, -2000:].mean(axis=1)
+    assert np.ptp(final) < 0.1
+    for i in range(5):
+        tau = tel.true_loop_delay_s[i, -2000:].mean()
+        fd = tel.drive_freq_hz[i, -2000:].mean()
+        fp = float(analytic.compensator_fixed_point_deg(fd, 80.0, FX, QX, tau, cfg.sample_rate_hz))
+        assert final[i] == pytest.approx(fp, abs=0.06)
+        outside = np.abs(tel.comp_phase_deg[i] - final[i]) > 0.02 * abs(final[i])
+        settle = tel.time_s[i, np.nonzero(outside)[0][-1] + 1] - T_ON
+        assert 7.0 < settle < 12.0
+
+
+@pytest.mark.slow
+def test_zero_rate_output_before_and_after(five_seeds):
+    """ZRO -0.71 → -0.21 °/s (Fig. 16), the calibration of `gyrojax.scenario`.
+
+    Before: the mean over the second before switch-on; after: the last 2 s. Allowed
+    0.01 °/s: the drift moves the raw ZRO by 0.09 °/s per degree of lock phase, i.e.
+    0.002 °/s for 0.025°, and the white noise averages to 2e-4 °/s in 1 s.
+    """
+    cfg, params, tel = five_seeds
+    before = tel.rate_dps[:, int(T_ON * 1000) - 1000 : int(T_ON * 1000)].mean(axis=1)
+    after = tel.rate_dps[:, -2000:].mean(axis=1)
+    np.testing.assert_allclose(before, PAPER_ZRO_RAW_DPS, atol=0.01)
+    np.testing.assert_allclose(after, PAPER_ZRO_COMPENSATED_DPS, atol=0.01)
+
+
+@pytest.mark.slow
+def test_angle_random_walk_matches_noise_budget():
+    """The rate noise's low-frequency level is the paper's 0.77 °/h/√Hz, the sum of the
+    thermomechanical (0.62), pick-off (0.43) and ADC-rounding (0.15) terms of
+    `predicted_arw_dph_rthz`.
+
+    Estimate: Welch PSD of 4 seeds × 20 s in the 0.1-0.3 Hz band, N = √(S₁/2). About 55
+    independent periodogram values give 7 % rms on N; the FTR's closed-loop response
+    (crossover 0.8 Hz) lifts the band by up to 10 %. 20 % allowed.
+    """
+    cfg = LoopConfig(duration_s=22.0, noise=True, compensation=False)
+    params = paper_params(cfg)
+    budget = predicted_arw_dph_rthz(params, cfg)
+    assert budget["total"] == pytest.approx(PAPER_ARW_DPH_RTHZ, rel=1e-9)
+    keys = jax.random.split(jax.random.PRNGKey(77), 4)
+    tel = jax.jit(jax.vmap(lambda k: run_closed_loop(params, cfg, k)))(keys)
+    rate = np.asarray(tel.rate_dps)[:, 2000:] * 3600.0  # °/h, after 2 s of settling
+    f, psd = scipy.signal.welch(rate, fs=cfg.output_rate_hz, nperseg=2**13, axis=-1)
+    band = (f >= 0.1) & (f < 0.3)
+    arw = np.sqrt(psd[:, band].mean() / 2.0)
+    assert arw == pytest.approx(budget["total"], rel=0.2)
