@@ -27,9 +27,14 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
+import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
+from tqdm.auto import tqdm
 
 from gyrojax.analytic import compensator_residual_phase_deg
+from gyrojax.loop import run_closed_loop, with_drive_mode
 from gyrojax.params import phase_delay_deg
 
 __all__ = [
@@ -243,3 +248,55 @@ def compare_online(
             "formula_prediction_deg": float(post["mean"] + b["mean"]),
         }
     return out
+
+
+def predict_online_phase(
+    draws: dict,
+    params,
+    config,
+    seed: int = 0,
+    batch: int = 8,
+    progress: bool = False,
+):
+    """Settled $\\varphi_0$ of the closed loop for each posterior draw (posterior predictive).
+
+    Runs `gyrojax.loop.run_closed_loop` `vmap`ped over draws of (`f_hz`, `Q`,
+    `loop_delay_s`) with everything else (compensator, loops, noise, duration) from the
+    telemetry sidecar's `params` and `config`; each draw gets its own noise key, so the
+    spread includes the run-to-run scatter of a real instrument. Each trace is read by
+    `online_reading` exactly as the observed log is.
+
+    **Returns:** `(settled_deg, traces)`: array (K,) and the `comp_phase_deg` traces (K, rows).
+    """
+    f = np.asarray(draws["f_hz"], dtype=float)
+    q = np.asarray(draws["Q"], dtype=float)
+    tau = np.asarray(draws["loop_delay_s"], dtype=float)
+    k = len(f)
+    keys = jax.random.split(jax.random.PRNGKey(seed), k)
+
+    def padded(a, sl):
+        # Every call has the same batch size (one compilation); the last batch repeats.
+        part = jnp.asarray(a[sl])
+        return jnp.concatenate([part, jnp.repeat(part[-1:], batch - part.shape[0], 0)])
+
+    switch_on = float(params.controller.compensation_on_s)
+    settled, traces = [], []
+    for i in tqdm(range(0, k, batch), desc="posterior predictive", disable=not progress):
+        sl = slice(i, min(k, i + batch))
+        args = (padded(a, sl) for a in (f, q, tau, keys))
+        t, phi, fd = jax.device_get(_closed_loop_batch(params, config, *args))
+        for j in range(sl.stop - sl.start):
+            settled.append(online_reading(t[j], phi[j], fd[j], switch_on).mean_deg)
+            traces.append(phi[j])
+    return np.asarray(settled), np.asarray(traces)
+
+
+@eqx.filter_jit
+def _closed_loop_batch(params, config, f, q, tau, keys):
+    """Closed-loop runs over a batch of drive-mode draws (one compilation per config)."""
+
+    def one(f, q, tau, key):
+        tel = run_closed_loop(with_drive_mode(params, f, q, tau), config, key)
+        return tel.time_s, tel.comp_phase_deg, tel.drive_freq_hz
+
+    return jax.vmap(one)(f, q, tau, keys)
