@@ -57,12 +57,13 @@ SETTLE_NOISE_SIGMAS = 4.0
 class OnlineReading:
     """The compensator's $\\varphi_0$ from a telemetry log.
 
-    - `mean_deg`, `std_deg`: over the settled window (std of the trace itself: what a
+    - `mean_deg`, `std_deg`: over the reading window (std of the trace itself: what a
       reading at any one moment scatters by).
     - `std_of_mean_deg`: std of the window mean (trace std over √ of the number of
       independent samples, from the trace's autocorrelation).
     - `settling_time_s`: from `switch_on_s` to the start of the settled window.
-    - `drive_freq_hz`: mean DDS drive frequency over the settled window.
+    - `drive_freq_hz`: mean DDS drive frequency over the reading window.
+    - `window_from_s`: start of the reading window (see `online_reading`).
     """
 
     mean_deg: float
@@ -72,6 +73,7 @@ class OnlineReading:
     settling_time_s: float
     switch_on_s: float
     drive_freq_hz: float
+    window_from_s: float
     tolerance_deg: float
     n_rows: int
 
@@ -98,7 +100,10 @@ def online_reading(time_s, comp_phase_deg, drive_freq_hz, switch_on_s: float) ->
 
     The final value is the median of the last quarter of the log; the trace is settled
     from the first time after `switch_on_s` after which it stays within
-    max(2 % of its total move, 4 σ of the last quarter) of that value.
+    max(2 % of its total move, 4 σ of the last quarter) of that value. The reading (mean,
+    std) is taken over the last quarter of the time since switch-on, or from the settling
+    time if that is later: a loop with a slow tail keeps creeping after it enters the 2 %
+    band, and the reading should be its end point, not an average over the creep.
 
     **Raises:** `ValueError` if the log ends before the compensator settles or was never
     switched on.
@@ -131,7 +136,9 @@ def online_reading(time_s, comp_phase_deg, drive_freq_hz, switch_on_s: float) ->
     first = int(np.nonzero(outside)[0][-1]) + 1 if np.any(outside) else int(np.argmax(on))
     if first >= len(phi) - 3:
         raise ValueError("the compensator phase has not settled by the end of the log")
-    window = phi[first:]
+    t_window = max(float(t[first]), t[-1] - 0.25 * (t[-1] - switch_on_s))
+    w0 = max(first, int(np.searchsorted(t, t_window)))
+    window = phi[w0:]
     n_ind = _independent_samples(window)
     return OnlineReading(
         mean_deg=float(np.mean(window)),
@@ -140,7 +147,8 @@ def online_reading(time_s, comp_phase_deg, drive_freq_hz, switch_on_s: float) ->
         settled_from_s=float(t[first]),
         settling_time_s=float(t[first] - switch_on_s),
         switch_on_s=float(switch_on_s),
-        drive_freq_hz=float(np.mean(fd[first:])),
+        drive_freq_hz=float(np.mean(fd[w0:])),
+        window_from_s=float(t[w0]),
         tolerance_deg=float(tol),
         n_rows=int(len(window)),
     )

@@ -17,6 +17,7 @@ COMMAND_MODULES = (
     # "gyrojax.commands.simulate": each is added here when its module exists.
     "fitting.commands.fit",
     "fitting.commands.posterior",
+    "fitting.commands.compare",
     "gyrojax.commands.simulate",
 )
 

@@ -20,7 +20,9 @@ def test_settling_of_a_first_order_approach():
     assert r.tolerance_deg == pytest.approx(0.02 * 5.5, rel=1e-3)
     # Row spacing 1 ms bounds the detection error.
     assert r.settling_time_s == pytest.approx(T * np.log(50.0), abs=2e-3)
-    assert r.mean_deg == pytest.approx(final, abs=0.02 * 5.5)
+    # The reading is the last quarter of the 40 s since switch-on, where exp(-30/2) ~ 3e-7.
+    assert r.window_from_s == pytest.approx(50.0, abs=1e-3)
+    assert r.mean_deg == pytest.approx(final, abs=5.5 * np.exp(-30.0 / T))
     assert r.drive_freq_hz == pytest.approx(3436.86)
 
 

@@ -1,0 +1,189 @@
+"""`gyrojax compare`: the online compensator's φ0 held against the sweep posterior.
+
+Reads a sweep recording and a `gyrojax-telemetry/1` log of the online compensator,
+samples the sweep posterior, and reports the online φ0 (settled mean, std, settling
+time), the posterior φe at the logged drive frequency, their difference and z-score, the
+predicted systematic error of the P-F method and the bias-corrected online estimate, and
+a posterior predictive of the online reading from closed-loop runs over posterior draws.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+EPILOG = """\
+exit codes: 0 ok, 2 unreadable input or bad option, 3-6 the sweep fit failed, 7 the
+posterior chain did not converge, 8 the fast likelihood disagrees with the exact chain,
+9 the compensator trace never settles.
+
+Without --sweep/--telemetry the bundled recordings of the same simulated gyro are used
+(data/chirp_20s.csv and data/online_paper.csv).
+"""
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "compare",
+        help="online phase-delay compensator vs the sweep posterior",
+        description=(
+            "Compare the online compensator's phi_0 (telemetry log) with the posterior of "
+            "the phase delay from a sweep, with the P-F method's predicted bias and a "
+            "closed-loop posterior predictive."
+        ),
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--sweep", metavar="RECORDING.csv", help="gyrojax-sweep/1 recording")
+    parser.add_argument(
+        "--telemetry", metavar="TELEMETRY.csv", help="gyrojax-telemetry/1 compensator log"
+    )
+    parser.add_argument("--json", metavar="OUT.json", help="write gyrojax-compare/1")
+    parser.add_argument(
+        "--plot", metavar="OUT.png", help="posterior band, online phi_0 trace, predicted bias"
+    )
+    parser.add_argument(
+        "--draws",
+        type=int,
+        default=16,
+        help="posterior draws for the closed-loop predictive (default 16; 0 to skip)",
+    )
+    parser.add_argument("--walkers", type=int, default=32, help="emcee walkers (default 32)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of sampler and predictive")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.set_defaults(func=run)
+
+
+def _path(arg, default_name):
+    from gyrojax.cli import CommandError
+    from gyrojax.datasets import bundled_path
+
+    if arg is not None:
+        return arg
+    try:
+        return bundled_path(default_name)
+    except FileNotFoundError as e:
+        raise CommandError(str(e), 2) from None
+
+
+def run(args) -> int:
+    import numpy as np
+
+    from fitting.compare import (
+        compare_online,
+        online_reading,
+        predict_online_phase,
+    )
+    from fitting.errors import FitError
+    from fitting.posterior import sweep_posterior
+    from gyrojax.cli import CommandError
+    from gyrojax.io import RecordingError, read_sweep, write_json
+    from gyrojax.telemetry import read_telemetry
+
+    t0 = time.perf_counter()
+    if args.draws < 0:
+        raise CommandError(f"--draws must be >= 0, got {args.draws}", 2)
+    try:
+        sweep = read_sweep(_path(args.sweep, "chirp_20s.csv"))
+        tel = read_telemetry(_path(args.telemetry, "online_paper.csv"))
+    except RecordingError as e:
+        raise CommandError(str(e), 2) from None
+    fs_sweep = sweep.config.sample_rate_hz
+    fs_tel = tel.config.sample_rate_hz
+    if fs_sweep != fs_tel:
+        raise CommandError(
+            f"{tel.path}: controller.sample_rate_hz {fs_tel:g} differs from the sweep's "
+            f"{fs_sweep:g} ({sweep.name}); phase delays of different controllers are not "
+            f"comparable",
+            2,
+        )
+    ctl = tel.params.controller
+    switch_on = float(ctl.compensation_on_s)
+    try:
+        reading = online_reading(
+            tel["time_s"], tel["comp_phase_deg"], tel["drive_freq_hz"], switch_on
+        )
+    except ValueError as e:
+        raise CommandError(f"{tel.path}: {e}", 9) from None
+    try:
+        post = sweep_posterior(
+            sweep, n_walkers=args.walkers, seed=args.seed, progress=not args.no_progress
+        )
+    except FitError as e:
+        raise CommandError(f"sweep fit failed ({type(e).__name__}): {e}", e.exit_code) from None
+    except RuntimeError as e:
+        raise CommandError(str(e), 8) from None
+    if not post.converged:
+        raise CommandError("posterior chain did not converge (see gyrojax posterior)", 7)
+    cols = {n: post.samples[:, post.names.index(n)] for n in ("f_hz", "Q", "loop_delay_s")}
+    predictive = traces = None
+    if args.draws:
+        rng = np.random.default_rng(args.seed)
+        pick = rng.choice(len(post.samples), size=args.draws, replace=False)
+        draws = {k: v[pick] for k, v in cols.items()}
+        predictive, traces = predict_online_phase(
+            draws, tel.params, tel.config, seed=args.seed, progress=not args.no_progress
+        )
+    report = compare_online(
+        cols,
+        reading,
+        float(ctl.reference_offset_hz),
+        fs_tel,
+        predictive_deg=predictive,
+        truth=tel.sidecar.get("truth"),
+    )
+    report["sweep"] = sweep.name
+    report["telemetry"] = str(tel.path)
+    report["posterior"] = {
+        "autocorr_time_max": float(np.max(post.diagnostics.autocorr_time)),
+        "ess_min": float(np.min(post.diagnostics.ess)),
+        "surrogate_max_loglik_error_nats": post.surrogate_check.max_loglik_error_nats,
+    }
+    print(format_report(report))
+    if args.json:
+        write_json(args.json, report)
+        print(f"wrote {args.json}")
+    if args.plot:
+        from fitting.compare_plots import plot_compare
+
+        plot_compare(report, tel, post, traces, args.plot)
+        print(f"wrote {args.plot}")
+    print(f"total {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def format_report(r: dict) -> str:
+    on = r["online"]
+    post = r["posterior_phase_delay_at_drive_deg"]
+    b = r["predicted_bias_deg"]
+    lines = [
+        f"online phi_0          {on['mean_deg']:+.5f} deg, std {on['std_deg']:.3g} deg "
+        f"(settled {on['settling_time_s']:.1f} s after switch-on at {on['switch_on_s']:g} s; "
+        f"drive {on['drive_freq_hz']:.5f} Hz)",
+        f"posterior phi_e(f_d)  {post['mean']:+.6f} deg ± {post['std']:.2g} "
+        f"(90 %: {post['q05']:+.6f} … {post['q95']:+.6f})",
+        f"difference            {r['difference_deg']:+.5f} deg, z = {r['z_score']:+.2f}",
+        f"predicted P-F bias    {b['mean']:+.5f} deg = residual phase at f_r "
+        f"{b['residual_phase_deg']:+.5f} + delay dispersion over "
+        f"{b['reference_offset_hz']:g} Hz {b['dispersion_deg']:+.5f}",
+        f"bias-corrected online {r['bias_corrected_online_deg']:+.5f} deg; difference "
+        f"{r['corrected_difference_deg']:+.5f} deg, z = {r['corrected_z_score']:+.2f}",
+    ]
+    pp = r.get("posterior_predictive")
+    if pp:
+        lines.append(
+            f"closed-loop predictive {pp['mean']:+.5f} deg ± {pp['std']:.2g} over {pp['draws']} "
+            f"draws (formula {pp['formula_prediction_deg']:+.5f}); observed − predicted "
+            f"{pp['observed_minus_predicted_deg']:+.5f} deg, z = {pp['z_score']:+.2f}"
+        )
+    t = r.get("truth")
+    if t and "phase_delay_deg" in t:
+        lines.append(
+            f"truth                 phi_e(f_x) {t['phase_delay_deg']:+.5f} deg"
+            + (
+                f", compensator fixed point {t['compensator_fixed_point_deg']:+.5f} deg"
+                if "compensator_fixed_point_deg" in t
+                else ""
+            )
+        )
+    return "\n".join(lines)
