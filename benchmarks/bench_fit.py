@@ -51,6 +51,12 @@ def errors_in_sigma(result, truth):
     return {n: (result.value(n) - truth[n], result.std(n)) for n in NAMES}
 
 
+def timed(fn):
+    t0 = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t0
+
+
 def cli_cold_run():
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     t0 = time.perf_counter()
@@ -168,22 +174,19 @@ def batch_benchmark(sizes):
     recs = [synthesize_sweep(d, config, 3.0, seed=i, model=model) for i, d in enumerate(devices)]
     rows = []
     fitting.fit_sweep(recs[0], fitter=fitter)  # compile the single fit
-    t0 = time.perf_counter()
-    loop = [fitting.fit_sweep(r, fitter=fitter) for r in recs[:16]]
-    per_loop = (time.perf_counter() - t0) / 16
+    _, t_loop = timed(lambda: [fitting.fit_sweep(r, fitter=fitter) for r in recs[:16]])
+    per_loop = t_loop / 16
     for b in sizes:
         t0 = time.perf_counter()
         fitting.fit_many(recs[:b], fitter=fitter)
         cold = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        res = fitting.fit_many(recs[:b], fitter=fitter)
-        warm = time.perf_counter() - t0
+        res, warm = timed(lambda b=b: fitting.fit_many(recs[:b], fitter=fitter))
+        warm = min(warm, timed(lambda b=b: fitting.fit_many(recs[:b], fitter=fitter))[1])
         z = [
             (r.value("phase_delay_deg") - rec.truth["phase_delay_deg"]) / r.std("phase_delay_deg")
             for r, rec in zip(res, recs[:b], strict=True)
         ]
         rows.append((b, cold, warm, warm / b, float(np.max(np.abs(z)))))
-    del loop
     return config, per_loop, rows
 
 
@@ -196,30 +199,31 @@ def main(argv=None):
     rec = read_sweep(bundled_path(DEFAULT_SWEEP))
     truth = rec.truth
     lines = []
+    load_before = os.getloadavg()[0]
+    repeats = 1 if args.quick else 2
     print("1. gyrojax fit in a fresh process ...", flush=True)
-    cli_wall = cli_cold_run()
+    cli_wall = min(cli_cold_run() for _ in range(repeats))
 
     print("2. time-domain fit in-process ...", flush=True)
     t0 = time.perf_counter()
     td = fitting.fit_sweep(rec)
     td_cold = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    td = fitting.fit_sweep(rec)
-    td_warm = time.perf_counter() - t0
+    td_warm = min(timed(lambda: fitting.fit_sweep(rec))[1] for _ in range(3))
 
     print("3. steady-state fit ...", flush=True)
     fitting.fit_steady_state(rec)
-    t0 = time.perf_counter()
-    ss = fitting.fit_steady_state(rec)
-    ss_wall = time.perf_counter() - t0
+    ss, ss_wall = timed(lambda: fitting.fit_steady_state(rec))
 
     sp = None
     if not args.quick:
         print("4. scipy least_squares + lfilter/sosfilt ...", flush=True)
-        t0 = time.perf_counter()
-        start = fitting.fit_steady_state(rec).device
-        sp = scipy_fit(rec, start)
-        sp_wall = time.perf_counter() - t0
+
+        def careful_scipy_user():
+            start = fitting.fit_steady_state(rec).device
+            return scipy_fit(rec, start)
+
+        runs = [timed(careful_scipy_user) for _ in range(repeats)]
+        sp, sp_wall = runs[0][0], min(t for _, t in runs)
 
     print("5. batches ...", flush=True)
     sizes = (1, 16) if args.quick else (1, 16, 64)
@@ -240,7 +244,10 @@ def main(argv=None):
         "",
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs; "
         f"jax {jax.__version__}, backend {jax.default_backend()}. Bundled recording "
-        f"`data/{DEFAULT_SWEEP}`: 20 s chirp, 4 M controller steps, 20 000 rows.",
+        f"`data/{DEFAULT_SWEEP}`: 20 s chirp, 4 M controller steps, 20 000 rows. "
+        f"Load average {load_before:.1f} before and {os.getloadavg()[0]:.1f} after the run "
+        f"(the machine is shared; times are the best of {repeats}–3 repeats, first calls "
+        f"single).",
         "",
         "## The 20 s chirp",
         "",

@@ -65,8 +65,10 @@ MODELS = ("time-domain", "steady-state")
 
 SOLVER_UNIT = 30.0
 r"""One solver unit in nominal standard deviations. Levenberg–Marquardt starts with damping
-$\lambda = 1$ in solver units, i.e. ~1e-3 of $J^\top J$: nearly Gauss–Newton. Measured on
-the 20 s chirp from the steady-state start: 10 steps at 1, 7 at 10, 6 at 30 and 100."""
+$\lambda = 1$ in solver units, i.e. ~1e-3 of $J^\top J$: nearly Gauss–Newton, which the
+close envelope start affords. Measured on the 20 s chirp from the steady-state fit (a
+start ~0.14 Hz off): 10 steps at 1, 7 at 10, 6 at 30 and 100; from the envelope start,
+3 steps."""
 
 
 class TimeDomainProblem(ResidualProblem):
@@ -83,6 +85,36 @@ class TimeDomainProblem(ResidualProblem):
         device, offsets = theta_to_device(theta, self.ref)
         model = self.model(device, offsets if theta.shape[0] > 4 else None)
         return self.whitener.whiten(model - self.data).reshape(-1)
+
+    def residual_and_jacobian(self, y):
+        r"""Residual and Jacobian with forward-mode tangents for $f$, $Q$, $\tau$ only.
+
+        The rows are $g\,M(f, Q, \tau) + o$: linear in the gain and the offsets, so
+        $\partial/\partial\log g = g M$ and $\partial/\partial o$ are constant columns.
+        Only three tangents go through the 4 M-step chain (instead of 4, or 6 with
+        offsets); residual and columns are whitened together.
+        """
+        theta = self.theta(y)
+        p = theta.shape[0]
+        ref = self.ref
+
+        def unit_gain(t3):
+            device = DriveMode(ref.f_hz + t3[0], ref.Q * jnp.exp(t3[1]), t3[2] * 1e-6, 1.0)
+            m = self.model(device)
+            return m, m
+
+        dm, m = jax.jacfwd(unit_gain, has_aux=True)(theta[:3])  # (rows, 2, 3), (rows, 2)
+        gain = ref.gain * jnp.exp(theta[3])
+        rows = gain * m - self.data
+        cols = [gain * dm, gain * m[..., None]]
+        if p > 4:
+            rows = rows + theta[4:6]
+            cols.append(jnp.broadcast_to(jnp.eye(2), (m.shape[0], 2, 2)))
+        stacked = jnp.concatenate([rows[..., None], *cols], axis=-1)  # (rows, 2, 1 + p)
+        white = self.whitener.whiten(stacked)
+        r = white[..., 0].reshape(-1)
+        jac = white[..., 1:].reshape(-1, p) * self.scale
+        return r, jac
 
 
 class TimeDomainFitter(eqx.Module):
@@ -117,8 +149,9 @@ class TimeDomainFitter(eqx.Module):
         if fit_offsets and offsets0 is not None:
             theta0 = theta0.at[4:6].set(jnp.asarray(offsets0))
         # Nominal standard deviations for unit ADC noise, from the whitened steady-state
-        # Jacobian: they only set the solver's units (tolerance = 1e-3 of them).
-        wj = self.whitener.whiten(jac).reshape(-1, theta0.shape[0])
+        # Jacobian. They only set the solver's units (convergence is tested in the
+        # Mahalanobis metric of the actual Jacobian, see `fitting.solver`).
+        wj = _whiten(self.whitener, jac).reshape(-1, theta0.shape[0])
         scale = SOLVER_UNIT / jnp.sqrt(jnp.sum(wj**2, axis=0))
         return TimeDomainProblem(
             model=self.model,
@@ -128,6 +161,11 @@ class TimeDomainFitter(eqx.Module):
             theta0=theta0,
             scale=scale,
         )
+
+
+@eqx.filter_jit
+def _whiten(whitener, rows):
+    return whitener.whiten(rows)
 
 
 @eqx.filter_jit

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -38,16 +39,21 @@ def derived_covariance(theta, theta_cov, ref: ParameterReference, sample_rate_hz
     `phase_delay_deg` gets its standard deviation from the correlated $f$ and $\tau$.
     """
     theta = jnp.asarray(theta)
+    values, G = _derived_and_jacobian(theta, ref, sample_rate_hz)
+    values, G = np.asarray(values), np.asarray(G)
+    with np.errstate(invalid="ignore", over="ignore"):  # a failed fit may carry inf/NaN
+        return values, G @ np.asarray(theta_cov) @ G.T
+
+
+@eqx.filter_jit
+def _derived_and_jacobian(theta, ref, sample_rate_hz):
     p = theta.shape[0]
-    full = jnp.zeros(6, theta.dtype).at[:p].set(theta)
+    full = jnp.zeros(6, theta.dtype)
 
     def fn(t):
         return derived_parameters(full.at[:p].set(t), ref, sample_rate_hz)
 
-    values = np.asarray(fn(theta))
-    G = np.asarray(jax.jacfwd(fn)(theta))
-    with np.errstate(invalid="ignore", over="ignore"):  # a failed fit may carry inf/NaN
-        return values, G @ np.asarray(theta_cov) @ G.T
+    return fn(theta), jax.jacfwd(fn)(theta)
 
 
 @dataclass(frozen=True)

@@ -11,10 +11,11 @@ controller steps:
 
 - **One forward pass per Jacobian.** optimistix linearises the residual (`jac="fwd"`
   runs `jax.linearize` and materialises the Jacobian column by column). The residual
-  here carries a custom JVP that computes the full Jacobian in one `jax.jacfwd` pass
-  (all tangents at once, primal shared), so linearisation stores only the small
-  (rows × p) Jacobian instead of every intermediate of the scan. Measured on the
-  20 s chirp: 0.5 s per Jacobian against 1.6 s for `linearize` + `vmap`.
+  here carries a custom JVP that computes the full Jacobian in one forward pass
+  (`ResidualProblem.residual_and_jacobian`: all tangents at once, primal shared), so
+  linearisation stores only the small (rows × p) Jacobian instead of every
+  intermediate of the scan. Measured on the 20 s chirp: 0.5 s per Jacobian against
+  1.6 s for `linearize` + `vmap`.
 - **Statistical termination.** The whitened residual of a 4 M-step model carries
   round-off of ~1e-4 of the noise per row (whitening amplifies the model's ~1e-12
   relative round-off), so near the optimum the loss jitters by ~0.1 (of ~2e5) between
@@ -76,6 +77,14 @@ class ResidualProblem(eqx.Module):
     def residual(self, y: Float[Array, " p"]) -> Float[Array, " n"]:
         return self.residual_theta(self.theta(y))
 
+    def residual_and_jacobian(self, y: Float[Array, " p"]):
+        """`(r, ∂r/∂y)` in one forward pass (`jax.jacfwd`, all tangents at once).
+
+        Subclasses may exploit structure (parameters the residual is linear in).
+        """
+        jac, r = jax.jacfwd(lambda z: (self.residual(z),) * 2, has_aux=True)(y)
+        return r, jac
+
 
 @eqx.filter_custom_jvp
 def _residual(y, problem):
@@ -86,7 +95,7 @@ def _residual(y, problem):
 def _residual_jvp(primals, tangents):
     y, problem = primals
     t_y, _ = tangents
-    jac, r = jax.jacfwd(lambda z: (problem.residual(z),) * 2, has_aux=True)(y)
+    r, jac = problem.residual_and_jacobian(y)
     return r, jac @ t_y
 
 
@@ -160,8 +169,13 @@ class SolveOutput(NamedTuple):
 
 
 def _gauss_newton_step(jac, residual):
-    """Undamped step $-J^+r$ and its length $\\lVert J\\delta\\rVert/\\hat\\sigma$ in std units."""
-    step = -jnp.linalg.lstsq(jac, residual)[0]
+    """Undamped step $-J^+r$ and its length $\\lVert J\\delta\\rVert/\\hat\\sigma$ in std units.
+
+    Normal equations: $J$ has a handful of well-scaled columns (condition number of
+    $J^\\top J$ ~ 10 in solver units), so squaring it costs nothing, and a p×p solve
+    compiles and runs far faster than an SVD of the (rows × p) matrix.
+    """
+    step = -jnp.linalg.solve(jac.T @ jac, jac.T @ residual)
     sigma = jnp.sqrt(jnp.sum(residual**2) / residual.size)
     return step, jnp.sqrt(jnp.sum((jac @ step) ** 2)) / sigma
 
@@ -210,10 +224,6 @@ def solve(problem: ResidualProblem, *, max_steps: int = 64, atol: float = DEFAUL
         jacobian=jac_y / problem.scale,
         final_step_sigma=length,
     )
-
-
-solve_jit = eqx.filter_jit(solve)
-"""`solve` compiled once per problem structure (shapes), reused across recordings."""
 
 
 def covariance_from_jacobian(jacobian, residual, n_params: int | None = None):

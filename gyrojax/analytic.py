@@ -233,6 +233,16 @@ def ftr_rate_output(
     of `gyrojax.params.Resonator` (`kxy` in rad²/s², `dxy` in rad/s) use `m_y=1`;
     with the paper's forces (N/m, N·s/m) pass the modal mass.
 
+    Conventions: this is Eq. 17 as the paper derives it, with its Eq. 14 balance
+    $F_y + K_{vf}(V_\Omega\sin + V_Q\cos) = 0$ and its forces $F_i = +c_{xy}\dot x$,
+    $F_q = +k_{xy}x$ (Eq. 11). `gyrojax.loop` follows DESIGN Sec. 2 and 4 instead: the
+    couplings sit on the left of Eq. 1 (forces $-d_{yx}\dot x$, $-k_{yx}x$) and the
+    feedback code is $u_y = -(V_\Omega\sin\theta + V_Q\cos\theta)$. Both flips cancel
+    in the quadrature and in-phase terms, but the Coriolis force $-2\Omega\dot x$ has the
+    same sign in both, so in `gyrojax.loop` the Coriolis term of $V_\Omega$ is the
+    negative of the one returned here (`tests/test_loop.py` compares with
+    $\Omega\to-\Omega$ for that reason).
+
     **Arguments:**
 
     - `omega_rad_s`: input rate $\Omega$ in rad/s.

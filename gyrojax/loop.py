@@ -7,21 +7,28 @@ At every controller step $k$ (rate $f_s$, DESIGN Sec. 3):
 3. Demodulation with $\varphi_0$ on every reference: $D_I, D_Q$ of $x_m$ and $D_{yI},
    D_{yQ}$ of $y_m$ with $\sin/\cos(\theta_k+\varphi_0)$, $D_{ref}$ of $x_m$ with
    $\cos(\theta_{r,k}+\varphi_0)$ (Eqs. 18, 19, 26), each through its Butterworth LPF.
-4. Controllers (one vector PI update): PLL on $e = \mathrm{atan2}(D_I, -D_Q)$ sets
-   $f_k = f_c + \Delta f$; AGC on $A_{ref} - \mathrm{hypot}(D_I, D_Q)$ sets the drive
-   amplitude $a_d\in[0, a_{max}]$; FTR integrators on $D_{yI}, D_{yQ}$ give
-   $V_\Omega, V_Q$; the compensator integrates $-D_{ref}$ into $\varphi_0$ (Eq. 30).
+4. Every $M$ steps, the controllers (one vector PI update): PLL on
+   $e = \mathrm{atan2}(D_I, -D_Q)$ sets $f_k = f_c + \Delta f$; AGC on
+   $A_{ref} - \mathrm{hypot}(D_I, D_Q)$ sets the drive amplitude $a_d\in[0, a_{max}]$;
+   FTR integrators on $D_{yI}, D_{yQ}$ give $V_\Omega, V_Q$; the compensator
+   integrates $-D_{ref}$ into $\varphi_0$ (Eq. 30).
 5. DAC: $u_x = a_d\sin\theta_k + a_r\sin\theta_{r,k}$,
    $u_y = -(V_\Omega\sin\theta_k + V_Q\cos\theta_k)$; both pass through the same delay
    line and the exact delayed-ZOH plant of `gyrojax.plant` (Eq. 1 with $\Omega$ in the
    state matrix through `discretize_rate_expansion`).
 
-Structure: a scan over output rows (decimation inside, memory O(rows)); inside a row
+Structure. A scan over output rows (decimation inside, memory O(rows)); inside a row
 the rate $\Omega$, the temperature and the plant matrices are constant (the plant is
-re-discretised per row only when `LoopConfig.time_varying_plant`), and an inner scan
-runs the controller steps. The carry is a handful of small arrays (`LoopState`): XLA's
-CPU backend pays per operation and per carry leaf, so the step packs all five PI
-updates into one vector operation and all six carrier sines into one `sin`.
+re-discretised every `plant_update_rows` rows when `LoopConfig.time_varying_plant`).
+The loop registers are updated every $M$ = `control_decimation` steps (a registered
+pipeline; $M = 1$ updates them every step), and each block of $M$ steps is solved at
+once: the plant through block kernels ($p = P s_0 + KF$ on the block's DAC forces, the
+same numbers as $M$ single steps, `_BlockKernels`), the LPFs through block filters
+(`gyrojax.dsp.block_filter`), the carriers by rotating precomputed DDS tables. XLA's
+CPU backend pays per operation and per carry leaf, so this turns ~20 small kernels per
+step into ~25 per block; the carry is a handful of small arrays (`LoopState`), and all
+five PI updates are one vector operation. An independent per-sample implementation
+(`benchmarks/bench_closed_loop.py`, numba) agrees to 1e-9 (tests).
 
 Everything physical is an array leaf of `LoopParams` (no recompilation when a value
 changes, `vmap`-able over any of them); everything structural is in the frozen
@@ -30,6 +37,7 @@ changes, `vmap`-able over any of them); everything structural is in the frozen
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field, fields, replace
 from typing import NamedTuple
@@ -55,7 +63,6 @@ from .plant import discretize_rate_expansion, resonator_matrices, split_delay
 TWO_PI = 2.0 * np.pi
 DEG = np.pi / 180.0
 LOCK_FRACTION = 0.01
-_EXP = {}
 """The PLL's phase detector counts only above this fraction of the amplitude setpoint."""
 
 # Telemetry channels (DESIGN Sec. 4), in CSV column order. Units in `TELEMETRY_UNITS`.
@@ -132,7 +139,9 @@ class Controller(eqx.Module):
 
     - `f_center_hz`: PLL centre frequency $f_c$ (DDS frequency before lock).
     - `pll_kp` (Hz/rad), `pll_ki` (Hz/rad/s), `pll_range_hz`: PI on the phase error,
-      output $\Delta f$ limited to $\pm$ `pll_range_hz`.
+      output $\Delta f$ limited to $\pm$ `pll_range_hz`; keep
+      $2\pi(M-1)\,$`pll_range_hz`$/f_s < 0.6$ (1 kHz at 200 kHz, $M$ = 20), the range of
+      the carrier series (`_small_angle_cos_sin`).
     - `amplitude_ref`: AGC setpoint $A_{ref}$ = hypot$(D_I, D_Q)$ in LSB
       ($=\tfrac12 g_x A_x$).
     - `agc_kp` (code/LSB), `agc_ki` (code/LSB/s), `drive_limit`: AGC PI, drive amplitude
@@ -420,6 +429,8 @@ class LoopState(NamedTuple):
     - `integ`: integrators $[\\Delta f, a_d, V_\\Omega, V_Q, \\varphi_0]$.
     - `reg`: controller registers $[f, a_d, V_\\Omega, V_Q, \\varphi_0]$ (held for a
       control block) and the last LPF outputs $[D_I, D_Q, D_{ref}]$.
+    - `carrier`: the current block's carriers, sin and cos of
+      $[\\theta+\\varphi_0, \\theta+c, \\theta_r+\\varphi_0, \\theta_r+c]$, shape (2, 4, M).
     - `drift`: Gauss–Markov delay drift (s).
     """
 
@@ -429,6 +440,7 @@ class LoopState(NamedTuple):
     lpf: Array
     integ: Array
     reg: Array
+    carrier: Array
     drift: Array
 
 
@@ -611,12 +623,18 @@ def initial_state(params: LoopParams, config: LoopConfig) -> LoopState:
         lpf=jnp.zeros((5, n)),
         integ=integ,
         reg=reg,
+        carrier=jnp.zeros((2, 4, config.control_decimation)),
         drift=jnp.zeros(()),
     )
 
 
-def _group_runner(params: LoopParams, config: LoopConfig, key):
-    """Build `group(state, g) -> (state, telemetry)` for `rows_per_group` rows."""
+def _group_runner(params: LoopParams, config: LoopConfig, key, batched: bool = False):
+    """Build `group(state, g) -> (state, telemetry)` for `rows_per_group` rows.
+
+    `batched` picks how the LPF contractions are written, not what they compute: as
+    multiply + reduce for one trajectory (fused loops, 1.3-1.5× faster there) and as
+    `einsum` under `vmap` (batched GEMMs; the fused reduce is 4× slower at batch 64).
+    """
     fs = config.sample_rate_hz
     ts = config.sample_period_s
     dec = config.decimation
@@ -646,7 +664,6 @@ def _group_runner(params: LoopParams, config: LoopConfig, key):
     w_c = TWO_PI * ts * jnp.stack([ctl.f_center_hz, ctl.f_center_hz + ctl.reference_offset_hz])
     tab_cos = jnp.cos(j[None, :] * w_c[:, None])  # (2, M)
     tab_sin = jnp.sin(j[None, :] * w_c[:, None])
-    four = np.array([0, 0, 1, 1])
 
     temperature0 = _temperature_c(env, 0.0)
     if not config.time_varying_plant:
@@ -659,24 +676,27 @@ def _group_runner(params: LoopParams, config: LoopConfig, key):
         )
         key_rows, key_drift = jax.random.split(key)
 
+    def carriers(dds, f, phi0):
+        """[S; C] (2, 4, M): sin/cos of [θ+φ0, θ+c, θr+φ0, θr+c] + j·2πf Ts, j < M."""
+        rc, rs = _small_angle_cos_sin(j * (TWO_PI * ts * (f - ctl.f_center_hz)))
+        e_cos = tab_cos * rc - tab_sin * rs  # (2, M): cos(j 2π f Ts), drive and reference
+        e_sin = tab_sin * rc + tab_cos * rs
+        # (DDS, shift) = (drive|reference, φ0|trim): broadcasting, no gathers.
+        start = TWO_PI * dds[:, None] + jnp.stack([phi0, trim])[None, :]  # (2, 2)
+        sc = jnp.sin(jnp.stack([start, start + 0.5 * jnp.pi]))  # (2, 2, 2): sin, cos
+        s0, c0 = sc[0][..., None], sc[1][..., None]
+        S = s0 * e_cos[:, None, :] + c0 * e_sin[:, None, :]  # (2, 2, M)
+        C = c0 * e_cos[:, None, :] - s0 * e_sin[:, None, :]
+        return jnp.stack([S.reshape(4, M), C.reshape(4, M)])
+
     def kernels(plant: _Plant, omega):
         return _block_kernels(plant.Ad + omega * plant.dAd, plant.G + omega * plant.dG, M, L)
 
     def block(st: LoopState, xs):
         """M controller steps with the registers held, then one controller update."""
         kern, ref_amp, comp_gate, nk = xs
-        f, a_d, v_rate, v_quad, phi0 = (st.reg[i] for i in range(5))
-        # Carriers: sin/cos of [θ+φ0, θ+c, θr+φ0, θr+c] + j·2πf Ts, c the carrier trim.
-        rc, rs = _small_angle_cos_sin(j * (TWO_PI * ts * (f - ctl.f_center_hz)))
-        e_cos = tab_cos * rc - tab_sin * rs  # (2, M): cos(j 2π f Ts), drive and reference
-        e_sin = tab_sin * rc + tab_cos * rs
-        start = TWO_PI * st.dds[four] + jnp.stack([phi0, trim, phi0, trim])
-        sc = jnp.sin(jnp.concatenate([start, start + 0.5 * jnp.pi]))
-        s0, c0 = sc[:4, None], sc[4:, None]
-        S = s0 * e_cos[four] + c0 * e_sin[four]  # (4, M)
-        C = c0 * e_cos[four] - s0 * e_sin[four]
-        # Materialise once: XLA would otherwise recompute them inside every consumer.
-        S, C = jax.lax.optimization_barrier((S, C))
+        f, a_d, v_rate, v_quad = (st.reg[i] for i in range(4))
+        S, C = st.carrier[0], st.carrier[1]  # (4, M), computed by the previous block
         code_x = a_d * S[1] + ref_amp * S[3]
         code_y = -(v_rate * S[1] + v_quad * C[1])
         force = jnp.stack([code_x, code_y], axis=1) * dac_gain  # (M, 2)
@@ -695,8 +715,7 @@ def _group_runner(params: LoopParams, config: LoopConfig, key):
         mix = jnp.stack(
             [meas[0] * S[0], meas[0] * C[0], meas[1] * S[0], meas[1] * C[0], meas[0] * C[2]]
         )  # (5, M): x_I, x_Q, y_I, y_Q, ref
-        # Small contractions as multiply + reduce (fused loops on XLA's CPU backend).
-        if _EXP.get("lpf_einsum"):
+        if batched:
             dem = jnp.einsum("cn,cn->c", st.lpf, filt.c) + jnp.einsum("cm,cm->c", mix, filt.k)
             lpf = jnp.einsum("cnm,cm->cn", filt.A, st.lpf) + jnp.einsum("cnj,cj->cn", filt.MT, mix)
         else:
@@ -716,11 +735,14 @@ def _group_runner(params: LoopParams, config: LoopConfig, key):
         held = ((pre >= hi) & (step_i > 0)) | ((pre <= lo) & (step_i < 0))
         integ = jnp.clip(jnp.where(held, st.integ, st.integ + step_i), lo, hi)
         u = jnp.clip(kp * err + integ, lo, hi)
-        reg = jnp.concatenate([ctl.f_center_hz + u[:1], u[1:], dem[np.array([0, 1, 4])]])
+        reg = jnp.concatenate([ctl.f_center_hz + u[:1], u[1:], dem[:2], dem[4:]])
         freqs = jnp.stack([f, f + ctl.reference_offset_hz])
         dds = st.dds + (M * ts) * freqs
         dds = dds - jnp.floor(dds)
-        return LoopState(s_next, F[M:], dds, lpf, integ, reg, st.drift), None
+        # The next block's carriers, from the new registers: carried, so computed once
+        # (XLA would otherwise recompute them inside every consumer fusion).
+        carrier = carriers(dds, reg[0], reg[4])
+        return LoopState(s_next, F[M:], dds, lpf, integ, reg, carrier, st.drift), None
 
     def row(carry, xs):
         """One telemetry row: rate and switch-on gates at the row start, then dec/M blocks."""
@@ -801,7 +823,8 @@ def _group_runner(params: LoopParams, config: LoopConfig, key):
         return (st, kern, omega_prev), tel
 
     def start(st: LoopState):
-        """The group carry at the start of a run: kernels at t = 0 for a fixed plant."""
+        """The group carry at the start of a run (or chunk): kernels, carriers."""
+        st = st._replace(carrier=carriers(st.dds, st.reg[0], st.reg[4]))
         omega0 = _rate_dps(env, config, 0.0) * DEG
         if config.time_varying_plant:
             res = effective_resonator(params, temperature0)
@@ -814,10 +837,40 @@ def _group_runner(params: LoopParams, config: LoopConfig, key):
     return group, start, rows_per_group
 
 
-def _scan_rows(params, config, key, state, group0, n_groups):
-    group, start, rows_per_group = _group_runner(params, config, key)
+def _scan_rows(params, config, key, state, group0, n_groups, batched=False):
+    group, start, rows_per_group = _group_runner(params, config, key, batched)
     (state, *_), tel = jax.lax.scan(group, start(state), group0 + jnp.arange(n_groups))
     return state, jax.tree.map(lambda a: a.reshape(n_groups * rows_per_group), tel)
+
+
+def _run(params, config, key, batched):
+    state = initial_state(params, config)
+    _, tel = _scan_rows(params, config, key, state, 0, config.n_groups, batched)
+    return jax.tree.map(lambda a: a[: config.n_rows], tel)
+
+
+@functools.lru_cache(maxsize=64)
+def _vmappable(config: LoopConfig):
+    """`_run` for one config, with a `vmap` rule that switches to the batched layout.
+
+    Unbatched arguments stay unbatched inside (`in_axes=None`), so for example the
+    block kernels of a shared plant are built once for the whole batch.
+    """
+
+    @jax.custom_batching.custom_vmap
+    def run(params, key):
+        return _run(params, config, key, batched=False)
+
+    @run.def_vmap
+    def _rule(axis_size, in_batched, params, key):
+        p_axes, k_axis = in_batched
+        in_axes = (jax.tree.map(lambda b: 0 if b else None, p_axes), 0 if k_axis else None)
+        out = jax.vmap(
+            lambda p, k: _run(p, config, k, batched=True), in_axes=in_axes, axis_size=axis_size
+        )(params, key)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return run
 
 
 def run_closed_loop(params: LoopParams, config: LoopConfig, key) -> Telemetry:
@@ -826,17 +879,22 @@ def run_closed_loop(params: LoopParams, config: LoopConfig, key) -> Telemetry:
     **Arguments:**
 
     - `params`: a `LoopParams` (array leaves: `vmap` over any of them, e.g. posterior
-      draws of `resonator.fx_hz`, `resonator.Qx`, `electronics.loop_delay_s`).
+      draws of `resonator.fx_hz`, `resonator.Qx`, `electronics.loop_delay_s`; see
+      `with_drive_mode`).
     - `config`: the static `LoopConfig` (mark it static: `jax.jit(run_closed_loop,
       static_argnums=1)`, or use `run_closed_loop_jit`).
     - `key`: PRNG key of the noise (ignored when `config.noise` is False). Row $n$ uses
       `fold_in(key_rows, n)`, so the result does not depend on how the run is chunked.
 
+    Under `jax.vmap` a custom batching rule runs the same arithmetic with batch-friendly
+    contractions (`_group_runner`); results agree with single runs to round-off. Keep
+    the rate table unbatched where you can: a batched rate makes the block kernels'
+    rebuild condition batched, and they are then rebuilt every row (57 µs each).
+    `jax.jvp` works on single runs.
+
     **Returns:** `Telemetry`, arrays of length `config.n_rows`.
     """
-    state = initial_state(params, config)
-    _, tel = _scan_rows(params, config, key, state, 0, config.n_groups)
-    return jax.tree.map(lambda a: a[: config.n_rows], tel)
+    return _vmappable(config)(params, key)
 
 
 run_closed_loop_jit = jax.jit(run_closed_loop, static_argnums=1)
@@ -1001,15 +1059,19 @@ def design_controller(
     - **Compensator**: near the fixed point $D_{ref} \approx
       \tfrac12g_xx_r(\varphi_0-\varphi_e(f_r)-\varepsilon)$ (Eq. 29) with $x_r$ the
       reference displacement; an integrator of gain $1/(T_c\tfrac12g_xx_r)$ makes a
-      first-order loop of time constant $T_c$ = 2.5 s (98 % in 10 s, the paper's
-      Fig. 13); the 7 Hz 6th-order LPF costs 1.3° there.
+      loop of time constant $T_c$ = 2.5 s (settles to 2 % in ≈9 s, the paper's ≈10 s of
+      Fig. 13); the 7 Hz 6th-order LPF costs 2° of phase margin there (88°), 20° at the
+      $T_c$ = 0.25 s the tests use (the step response then is faster than
+      $e^{-t/T_c}$, tested against the linear model).
 
     Why 4th-order 20 Hz demodulator LPFs and a 6th-order 7 Hz reference LPF: the 80 Hz
     beat of the reference tone leaks through the drive LPFs into the PLL and AGC, which
     then phase/amplitude-modulate the drive at 80 Hz and put a sideband on top of the
-    reference response. With 2nd-order drive LPFs that biased $\varphi_0$ by about
-    0.2° in a sketch of this loop; 4th-order at 20 Hz (−48 dB at 80 Hz) with the 6th-order
-    7 Hz reference LPF (−128 dB at 80 Hz) put it under 0.01° (tested here).
+    reference response. Measured here (noise-free, `tests/test_loop.py`): 2nd-order
+    20 Hz drive LPFs bias $\varphi_0$ by −0.082°, 4th-order (−48 dB at 80 Hz) by
+    +0.005°, 6th-order by +0.0003°; the 6th-order 7 Hz reference LPF (−128 dB at 80 Hz)
+    keeps the drive's own 80 Hz beat out of $D_{ref}$. 4th order is the default: under
+    0.01° at half the LPF phase lag of 6th order in the drive loops.
 
     **Arguments:**
 
@@ -1027,6 +1089,12 @@ def design_controller(
     **Returns:** a `LoopDesign`.
     """
     fs = config.sample_rate_hz
+    if TWO_PI * (config.control_decimation - 1) * pll_range_hz / fs >= 0.6:
+        raise ValueError(
+            f"pll_range_hz = {pll_range_hz:g} Hz is too wide for control blocks of "
+            f"{config.control_decimation} steps at {fs:g} Hz (the carrier series needs "
+            f"2π(M-1)·range/fs < 0.6)"
+        )
     fx = float(resonator.fx_hz)
     fy = float(resonator.fy_hz)
     Qx = float(resonator.Qx)

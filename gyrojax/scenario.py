@@ -70,9 +70,10 @@ ADC_BITS = 16
 ADC_GAIN_X_LSB_PER_M = 2.0 ** (ADC_BITS - 2) / PAPER_AX_M
 """5 µm of drive motion is half the 16-bit range (16384 LSB): headroom for startup."""
 ADC_GAIN_Y_LSB_PER_M = 10.0 * ADC_GAIN_X_LSB_PER_M
-"""The sense pick-off has 10× the gain: its LSB (3.1e-11 m) lies below the pick-off
-noise per sample (4.5e-11 m rms at 200 kHz), so the held-at-zero sense channel is
-dithered and the ADC's rounding adds only 3.6 % to the rate noise power."""
+"""The sense pick-off has 10× the gain: its LSB (3.1e-11 m) is comparable to the pick-off
+noise per sample (2.6e-11 m rms at 200 kHz), so the held-at-zero sense channel is
+dithered (no dead band in the FTR) and the ADC's rounding is white, 0.15 °/h/√Hz of the
+0.77 total (`predicted_arw_dph_rthz`)."""
 DAC_GAIN_X = 3.0
 """Drive force per unit mass per code (m/s²). Holding 5 µm at Q = 8130 takes
 $\\omega_x^2A_x/Q_x$ = 0.287 m/s², i.e. 0.096 code; the 0.5-code drive limit is 5.2× that,
@@ -126,11 +127,11 @@ def paper_calibration(sample_rate_hz: float = 200_000.0) -> Calibration:
     Uncompensated $\delta_{raw} = -\varphi_e(f_d) = 5.56^\circ$; compensated
     $\delta_c = \varphi_e(f_r) + \varepsilon - \varphi_e(f_d) = +0.024^\circ$
     (`analytic.compensator_fixed_point_deg`). ZRO $-0.71$ and $-0.21$ °/s give
-    $k = -3.87\times10^3$ rad²/s² (quadrature ≈ −5.1 °/s equivalent) and
-    $d = -7.33\times10^{-3}$ rad/s (the in-phase error the compensator cannot remove).
+    $k = -3.91\times10^3$ rad²/s² (quadrature $k/2\omega_x$ ≈ −5.2 °/s equivalent) and
+    $d = -7.26\times10^{-3}$ rad/s (the in-phase error the compensator cannot remove).
 
     Temperature: the compensation phase moves 0.78° from −20 to 40 °C, so
-    $d\tau/dT$ = 0.78°/(60 °C · 360° · $f_r$) = 10.3 ps/°C. The compensated ZRO slope
+    $d\tau/dT$ = 0.78°/(60 °C · 360° · $f_r$) = 10.3 ns/°C. The compensated ZRO slope
     (−0.003 °/s/°C) is $d'/2$; the raw slope (−0.009 °/s/°C) adds
     $(k'\sin\delta + k\cos\delta\,\delta')/2\omega$ with $\delta' = 360^\circ f_d\tau'$,
     which fixes $k'$.
@@ -244,11 +245,12 @@ FX_TEMPCO_PPM_PER_C = -30.0
 QX_TEMPCO_PER_C = -0.003
 """Q falls with temperature (thermoelastic and gas damping); −0.3 %/°C."""
 DELAY_DRIFT_S = 58e-9
-"""Gauss–Markov drift of τ: 58 ns rms (0.072° of phase at f_x) makes the uncompensated
-bias stability ≈ 23 °/h through the quadrature leakage (dZRO/dδ = −325 °/h per degree
-of lock phase, Eq. 17 with the calibrated k); the compensator tracks it (T_c = 2.5 s
-against a 300 s correlation time). Runs start with zero drift, so five 20 s runs differ
-by ≈0.025° rms of φ0, as the paper's Fig. 13 (within 0.1°)."""
+"""Gauss–Markov drift of τ: 58 ns rms (0.072° of phase at f_x). Through the quadrature
+leakage (dZRO/dδ = −325 °/h per degree of lock phase, Eq. 17 with the calibrated k) that
+is an uncompensated bias stability of ≈23 °/h, the paper's 23.3 — derived from the slope,
+not from a simulated hour. The compensator tracks it (T_c = 2.5 s against a 300 s
+correlation time). Runs start with zero drift, so five 18 s runs differ by ≈0.025° rms of
+φ0, as in the paper's Fig. 13 (within 0.1°, tested)."""
 DELAY_DRIFT_TIME_S = 300.0
 
 

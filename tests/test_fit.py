@@ -149,21 +149,25 @@ COVERAGE_CONFIG = SweepConfig(Chirp(3434.88, 3438.88, 5.0), adc_bits=20)
 
 
 @pytest.fixture(scope="module")
-def coverage_fitter():
-    """One compiled model of a 5 s chirp of the paper's resonator (1 M steps)."""
-    return TimeDomainFitter(COVERAGE_CONFIG)
+def coverage_models():
+    """The simulator and one compiled fitter for a 5 s chirp of the paper's resonator."""
+    model = SweepModel(COVERAGE_CONFIG)
+    return model, TimeDomainFitter(COVERAGE_CONFIG, model)
 
 
 @pytest.fixture(scope="module")
-def coverage_runs(coverage_fitter):
-    """24 noisy recordings of the coverage sweep, fitted with one compiled solve."""
-    config = COVERAGE_CONFIG
-    fitter = coverage_fitter
-    model = fitter.model.sweep
+def coverage_fitter(coverage_models):
+    return coverage_models[1]
+
+
+@pytest.fixture(scope="module")
+def coverage_runs(coverage_models):
+    """24 noisy recordings (1 M steps each) fitted with one compiled solve."""
+    model, fitter = coverage_models
     device = DriveMode.paper()
     runs = []
     for seed in range(N_SEEDS):
-        rec = synthesize_sweep(device, config, 3.0, seed=1000 + seed, model=model)
+        rec = synthesize_sweep(device, COVERAGE_CONFIG, 3.0, seed=1000 + seed, model=model)
         runs.append((rec, fitting.fit_sweep(rec, fitter=fitter)))
     return fitter, runs
 

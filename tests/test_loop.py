@@ -16,8 +16,13 @@ import scipy.signal
 
 from gyrojax import analytic
 from gyrojax.loop import (
+    Environment,
     LoopConfig,
+    _rate_dps,
+    _temperature_c,
     design_controller,
+    effective_loop_delay_s,
+    effective_resonator,
     run_closed_loop,
     run_closed_loop_jit,
     simulate_closed_loop,
@@ -422,3 +427,74 @@ def test_design_report_margins():
                 poles = _ftr_baseband(FX, FX + split, 1262.92, 4, 20.0, 6.0 * wi, rot)
                 assert poles.real.max() < 0  # 16 dB at the Table 1 split
     assert rep["compensator"]["phase_margin_deg"] == pytest.approx(88.0, abs=0.1)
+
+
+@pytest.mark.slow
+def test_temperature_moves_resonator_and_delay():
+    """A 25 → 35 °C ramp (t = 2-3 s) moves f_x by -30 ppm/°C, Q_x by -0.3 %/°C and τ by
+    10.3 ns/°C (`gyrojax.scenario`); the plant is re-discretised every 10 ms. 3 s later φ0
+    sits at the fixed point of the warm device within 0.01° (the leakage bias, +0.005°),
+    having moved by the predicted -0.124°, and the drive at Eq. 8's lock of the warm
+    resonator within 1e-4 Hz (the PLL's transient after tracking a -1 Hz/s ramp)."""
+    cfg = CONFIG.with_(duration_s=6.0, time_varying_plant=True)
+    env = Environment(
+        np.array([0.0]), np.array([0.0]), np.array([0.0, 2.0, 3.0]), np.array([25.0, 25.0, 35.0])
+    )
+    params = paper_params(cfg, environment=env, resonator=Resonator(), design=COMPENSATOR_DESIGN)
+    tel = jax.tree.map(np.asarray, run_closed_loop_jit(params, cfg, KEY))
+    assert tel.temperature_c[-1] == 35.0
+    warm = effective_resonator(params, 35.0)
+    tau = float(effective_loop_delay_s(params, cfg, 35.0, 0.0))
+    assert tail_mean(tel.true_loop_delay_s) == pytest.approx(tau, rel=1e-12)
+    fd = tail_mean(tel.drive_freq_hz)
+    phi0 = tail_mean(tel.comp_phase_deg)
+    fx, q = float(warm.fx_hz), float(warm.Qx)
+    fixed = float(analytic.compensator_fixed_point_deg(fd, 80.0, fx, q, tau, cfg.sample_rate_hz))
+    assert phi0 == pytest.approx(fixed, abs=0.01)
+    cold = float(
+        analytic.compensator_fixed_point_deg(
+            FX, 80.0, FX, QX, float(params.electronics.loop_delay_s), cfg.sample_rate_hz
+        )
+    )
+    assert fixed - cold == pytest.approx(-0.1236, abs=1e-3)
+    residual = tail_mean(tel.true_phase_delay_deg) - phi0
+    assert fd == pytest.approx(float(analytic.locked_drive_frequency_hz(fx, q, residual)), abs=1e-4)
+
+
+def test_rate_and_temperature_tables():
+    """Ω held from each breakpoint ("hold": constants and steps) or interpolated
+    ("linear"), the first value before the first breakpoint; T always linear."""
+    env = Environment(
+        np.array([1.0, 2.0, 4.0]),
+        np.array([10.0, -10.0, 30.0]),
+        np.array([0.0, 10.0]),
+        np.array([-20.0, 40.0]),
+    )
+    hold, linear = LoopConfig(), LoopConfig(rate_interpolation="linear")
+    t = jnp.array([0.0, 1.0, 1.5, 2.0, 3.0, 5.0])
+    np.testing.assert_array_equal(
+        jax.vmap(lambda x: _rate_dps(env, hold, x))(t), [10, 10, 10, -10, -10, 30]
+    )
+    np.testing.assert_allclose(
+        jax.vmap(lambda x: _rate_dps(env, linear, x))(t), [10, 10, 0, -10, 10, 30]
+    )
+    assert float(_temperature_c(env, 2.5)) == pytest.approx(-5.0)
+
+
+def test_paper_calibration_numbers():
+    """The couplings and coefficients `gyrojax.scenario` documents, and that they give the
+    paper's ZRO through Eq. 17 (the closed-form check of what the simulation then meets in
+    `test_compensation_removes_quadrature_leakage`)."""
+    from gyrojax.scenario import paper_calibration
+
+    cal = paper_calibration()
+    assert cal.kxy == pytest.approx(-3.914e3, rel=1e-3)
+    assert cal.dxy == pytest.approx(-7.26e-3, rel=1e-3)
+    assert cal.loop_delay_s_per_c == pytest.approx(10.3e-9, rel=1e-2)
+    assert cal.lock_phase_raw_deg == pytest.approx(5.56, abs=1e-4)
+    assert cal.lock_phase_compensated_deg == pytest.approx(0.0237, abs=2e-4)
+    w = 2 * np.pi * FX
+    for delta, zro in ((cal.lock_phase_raw_deg, -0.71), (cal.lock_phase_compensated_deg, -0.21)):
+        d = np.radians(delta)
+        est = (cal.kxy * np.sin(d) + cal.dxy * w * np.cos(d)) / (2 * w)
+        assert np.degrees(est) == pytest.approx(zro, abs=2e-4)  # ω_d vs ω_x: 1e-5

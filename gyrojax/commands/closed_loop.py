@@ -14,7 +14,7 @@ import sys
 SCENARIO_HELP = {
     "paper": "zero rate at 25 degC, compensator on at 20 s (60 s)",
     "rate-steps": "rate steps 0, +-10, +-100 deg/s, 5 s each (30 s)",
-    "scale-factor": "the paper's scale-factor table +-0.1..+-200 deg/s, 2 s each (52 s)",
+    "scale-factor": "the paper's scale-factor table +-0.1..+-200 deg/s, 2 s each (50 s)",
     "temperature": "temperature ramp -20 -> 40 degC with the delay's tempco (120 s)",
 }
 """The scenarios of `gyrojax.scenario.SCENARIOS` (listed here so that `--help` needs no JAX)."""
