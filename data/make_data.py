@@ -1,10 +1,10 @@
 """Regenerate the recordings shipped in `data/`, bit for bit.
 
-Each recording is made by the `gyrojax simulate sweep` command itself, with every
+Each recording is made by the `gyrojax simulate sweep` (or `closed-loop`) command itself, with every
 setting spelled out below (none left to the command's defaults), so this script writes
 exactly the bytes that command writes. Run from anywhere:
 
-    python data/make_data.py            # rewrites data/chirp_20s.* and data/stepped.*
+    python data/make_data.py            # rewrites data/chirp_20s.*, stepped.*, online_paper.*
     python data/make_data.py --out-dir /tmp/check --only chirp_20s
 
 See `data/README.md` for what the recordings hold.
@@ -59,8 +59,33 @@ RECORDINGS = {
 }  # fmt: skip
 
 
+# Online-compensator telemetry of the same simulated gyro (the paper scenario: drive
+# from rest, compensator switched on at 20 s, 40 s in all, noise and delay drift on),
+# logged at 100 Hz: the input of `gyrojax compare` next to chirp_20s.
+TELEMETRY = {
+    "online_paper": [
+        "--scenario", "paper",
+        "--duration", "40",
+        "--seed", "1",
+        "--decimation", "2000",
+        "--sample-rate-hz", "200000",
+    ],
+}  # fmt: skip
+
+ALL = (*RECORDINGS, *TELEMETRY)
+
+
 def command(name: str, out_dir: Path) -> list[str]:
     """The `gyrojax` arguments that write recording `name` into `out_dir`."""
+    if name in TELEMETRY:
+        return [
+            "simulate",
+            "closed-loop",
+            *TELEMETRY[name],
+            "--no-progress",
+            "--out",
+            str(out_dir / name),
+        ]
     return [
         "simulate",
         "sweep",
@@ -74,15 +99,15 @@ def command(name: str, out_dir: Path) -> list[str]:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
-        description="Regenerate the simulated sweep recordings shipped in data/ bit for bit "
-        "(each through `gyrojax simulate sweep`)."
+        description="Regenerate the simulated recordings shipped in data/ bit for bit "
+        "(each through `gyrojax simulate sweep` or `gyrojax simulate closed-loop`)."
     )
     parser.add_argument(
         "--out-dir", type=Path, default=HERE, help="where to write them (default: data/)"
     )
     parser.add_argument(
         "--only",
-        choices=sorted(RECORDINGS),
+        choices=sorted(ALL),
         action="append",
         help="regenerate only this recording (repeatable; default: all)",
     )
@@ -90,7 +115,7 @@ def main(argv=None) -> int:
 
     from gyrojax.cli import main as gyrojax_main
 
-    for name in args.only or RECORDINGS:
+    for name in args.only or ALL:
         argv = command(name, args.out_dir)
         print("gyrojax " + " ".join(argv), flush=True)
         code = gyrojax_main(argv)

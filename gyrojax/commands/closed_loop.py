@@ -9,6 +9,7 @@ runs in chunks of simulated time, with a progress bar on a terminal.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 
 SCENARIO_HELP = {
@@ -67,6 +68,13 @@ def register(subparsers) -> None:
         help="controller rate f_s (default: 200000)",
     )
     p.add_argument(
+        "--decimation",
+        type=int,
+        default=None,
+        help="controller steps per telemetry row (default: the scenario's, 200 = 1 kHz "
+        "at 200 kHz); must be a multiple of the loop-update decimation (20)",
+    )
+    p.add_argument(
         "--progress",
         action=argparse.BooleanOptionalAction,
         default=None,
@@ -101,6 +109,11 @@ def run(args) -> int:
         )
     except ValueError as e:
         raise CommandError(str(e)) from None
+    if args.decimation is not None:
+        try:
+            sc = dataclasses.replace(sc, config=sc.config.with_(decimation=args.decimation))
+        except ValueError as e:
+            raise CommandError(f"--decimation: {e}") from None
     if sc.config.n_rows < 1:
         raise CommandError(
             f"--duration {args.duration:g} s is shorter than one telemetry row "
