@@ -16,6 +16,12 @@ delay, and is the online estimate biased?"
   $f_r$, $-360^\circ\Delta f_r(\tau + T_s/2)$. Evaluated per posterior draw, so it
   carries the posterior's uncertainty. The bias-corrected online estimate is
   $\varphi_0 - b$.
+- **z-scores**: the raw and bias-corrected z-scores combine the reading's scatter with the
+  posterior's and assume the delay did not change between the sweep and the log. A
+  delay that drifts (temperature, ageing; the simulated `paper` scenario has a
+  Gauss–Markov drift of 58 ns rms, ≈0.07° at 3.4 kHz) shows up there as a large |z|;
+  the posterior predictive below runs the drift model of the telemetry sidecar and is
+  the comparison that accounts for it.
 - **Posterior predictive** (`predict_online_phase`): the closed-loop simulator run
   `vmap`ped over posterior draws with the compensator configuration of the telemetry
   sidecar, so loop interactions the formula leaves out (the reference tone leaking

@@ -132,6 +132,15 @@ def run(args) -> int:
         predictive_deg=predictive,
         truth=tel.sidecar.get("truth"),
     )
+    if "true_phase_delay_deg" in tel.columns and report["truth"] is not None:
+        # Simulated logs carry the true phi_e(f_d) per row: its value during the reading
+        # shows how far the delay drifted between the sweep's nominal value and the log.
+        t = np.asarray(tel["time_s"])
+        window = t >= reading.window_from_s
+        true_phi = np.asarray(tel["true_phase_delay_deg"])[window]
+        report["truth"] = dict(
+            report["truth"], phase_delay_during_reading_deg=float(np.mean(true_phi))
+        )
     report["sweep"] = sweep.name
     report["telemetry"] = str(tel.path)
     report["posterior"] = {
@@ -177,6 +186,12 @@ def format_report(r: dict) -> str:
             f"{pp['observed_minus_predicted_deg']:+.5f} deg, z = {pp['z_score']:+.2f}"
         )
     t = r.get("truth")
+    if t and "phase_delay_during_reading_deg" in t:
+        lines.append(
+            f"truth during reading  phi_e(f_d) {t['phase_delay_during_reading_deg']:+.5f} deg "
+            f"(the simulated delay drifts; the raw z-scores assume it does not, the "
+            f"predictive includes it)"
+        )
     if t and "phase_delay_deg" in t:
         lines.append(
             f"truth                 phi_e(f_x) {t['phase_delay_deg']:+.5f} deg"
