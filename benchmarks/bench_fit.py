@@ -209,6 +209,8 @@ def main(argv=None):
     td = fitting.fit_sweep(rec)
     td_cold = time.perf_counter() - t0
     td_warm = min(timed(lambda: fitting.fit_sweep(rec))[1] for _ in range(3))
+    fitter = fitting.TimeDomainFitter(rec.config)
+    td_reuse = min(timed(lambda: fitting.fit_sweep(rec, fitter=fitter))[1] for _ in range(3))
 
     print("3. steady-state fit ...", flush=True)
     fitting.fit_steady_state(rec)
@@ -261,7 +263,13 @@ def main(argv=None):
             td_cold,
             f"{td.iterations} LM steps",
         ),
-        err_row("time-domain fit, compiled", td, td_warm, "honest σ (whitened)"),
+        err_row("time-domain fit, compiled (model rebuilt)", td, td_warm, "honest σ (whitened)"),
+        err_row(
+            "time-domain fit, compiled, `TimeDomainFitter` reused",
+            td,
+            td_reuse,
+            "what a batch of recordings of one sweep costs each",
+        ),
         err_row("steady-state (Lorentzian) fit", ss, ss_wall, "σ assumes independent rows"),
     ]
     if sp is not None:
@@ -275,7 +283,8 @@ def main(argv=None):
         )
         lines += [
             "",
-            f"Ratios: scipy / gyrojax-compiled = {sp_wall / td_warm:.1f}×, scipy / "
+            f"Ratios: scipy / gyrojax-compiled = {sp_wall / td_warm:.1f}× "
+            f"({sp_wall / td_reuse:.1f}× with the fitter reused), scipy / "
             f"gyrojax-first-call = {sp_wall / td_cold:.1f}×, scipy / `gyrojax fit` fresh "
             f"process = {sp_wall / cli_wall:.2f}×.",
         ]

@@ -43,6 +43,11 @@ from .steady_state import StartEstimate
 
 __all__ = ["EnvelopeFit", "EnvelopeModel", "fit_envelope"]
 
+N_GRID_F = 13
+N_GRID_Q = 7
+"""Coarse grid of the envelope fit: 13 frequencies × 7 Q values (91 evaluations, ~2 ms
+each on a 20 000-row recording) pick the start of the Levenberg–Marquardt refinement."""
+
 
 class EnvelopeModel:
     """Row-rate envelope of one sweep configuration (numpy; built once per recording).
@@ -121,8 +126,8 @@ def fit_envelope(recording: SweepRecording, start: StartEstimate) -> EnvelopeFit
     lo, hi = start.half_power_hz
     width = max(hi - lo, f_pk / q_pk)
     st = cfg.stimulus
-    f_grid = np.linspace(max(st.start_hz, lo - width), f_pk + 0.25 * width, 25)
-    q_grid = q_pk * np.logspace(math.log10(1 / 3), math.log10(30.0), 10)
+    f_grid = np.linspace(max(st.start_hz, lo - width), f_pk + 0.25 * width, N_GRID_F)
+    q_grid = q_pk * np.logspace(math.log10(1 / 3), math.log10(30.0), N_GRID_Q)
     best = (np.inf, f_pk, q_pk)
     n_eval = 0
     for f0 in f_grid:

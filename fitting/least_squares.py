@@ -45,7 +45,7 @@ from gyrojax.sweep import SweepConfig, SweepModel
 
 from .envelope import fit_envelope
 from .errors import FitNotConverged, ParameterNotIdentified, ResonanceNotInSweep
-from .model import ParameterReference, TimeDomainModel, device_to_theta, theta_to_device
+from .model import ParameterReference, TimeDomainModel, theta_to_device
 from .noise import RowNoiseWhitener
 from .result import FitResult
 from .solver import ResidualProblem, SolveOutput, covariance_from_jacobian, solve
@@ -307,8 +307,3 @@ def fit_sweep(
         notes=notes,
     )
     return check_result(result, recording) if check else result
-
-
-def theta_of(result: FitResult, ref: ParameterReference, fit_offsets=False) -> Array:
-    """The parameter vector of a result around `ref` (for restarting or comparing fits)."""
-    return device_to_theta(result.device, ref, result.offsets if fit_offsets else None)

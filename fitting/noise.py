@@ -65,7 +65,14 @@ def _state_space(config: SweepConfig):
 
 
 def _kalman_gains(A, c, k, M, rows: int):
-    """Predictor gains $K_n$ and innovation variances $s_n$ for unit ADC variance."""
+    """Predictor gains $K_n$ and innovation variances $s_n$ for unit ADC variance.
+
+    Correlated process and measurement noise (both come from the same block of
+    samples): $K_n = (A P_n c + S)/s_n$, $s_n = cP_nc^\\top + R$,
+    $P_{n+1} = AP_nA^\\top + Q - s_nK_nK_n^\\top$, from $P_0 = 0$ (the LPF starts at
+    rest). The recursion becomes stationary within tens of rows; from there the last gain
+    is repeated.
+    """
     Q = 0.5 * M.T @ M
     R = 0.5 * float(k @ k)
     S = 0.5 * M.T @ k
@@ -215,7 +222,6 @@ def row_noise_covariance(config: SweepConfig, rows: int) -> np.ndarray:
     """
     bf = block_filter(config.lowpass.sos(), config.decimation)
     A, c, k, M = bf.A_L, bf.c_last, bf.k, bf.M
-    nq = A.shape[0]
     # y_n = sum_{m<n} c A^{n-1-m} M^T v_m + k^T v_m (m = n): coefficient vectors per block.
     coeffs = np.zeros((rows, rows, k.size))
     for n in range(rows):
@@ -224,6 +230,5 @@ def row_noise_covariance(config: SweepConfig, rows: int) -> np.ndarray:
         for m in range(n - 1, -1, -1):
             coeffs[n, m] = M @ g
             g = A.T @ g
-    del nq
     flat = coeffs.reshape(rows, -1)
     return 0.5 * flat @ flat.T

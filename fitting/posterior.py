@@ -17,8 +17,8 @@ Priors (flat in the sampling coordinates, bounded, all physically meaningful):
 
 - $f$ uniform on the swept band: the resonance is inside the sweep;
 - $Q$ log-uniform on [10, 1e7]: any MEMS resonator, scale-free;
-- $\tau$ uniform on [0, 100 µs): a causal transport delay no longer than the delay line
-  of `gyrojax.sweep` (the electronics of a 1–30 kHz gyro add a few µs);
+- $\tau$ uniform on [0, τ_max): a causal transport delay no longer than the delay line
+  of `gyrojax.sweep` (≈100 µs; the electronics of a 1–30 kHz gyro add a few µs);
 - gain log-uniform within a factor 1000 of the least-squares value (scale-free; the data
   pin it to 1e-6 relative, so the bounds never bind);
 - DC offsets (when fitted) uniform within ± the largest $|D|$;
@@ -41,7 +41,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from gyrojax.io import SweepRecording
-from gyrojax.sweep import MAX_LOOP_DELAY_S
 
 from .least_squares import TimeDomainFitter, TimeDomainProblem, fit_sweep
 from .model import DERIVED_NAMES, ParameterReference, derived_parameters, device_to_theta
@@ -108,7 +107,7 @@ class SweepPosterior:
         upper = [
             st.stop_hz - f_ref,
             math.log(Q_BOUNDS[1] / q_ref),
-            (MAX_LOOP_DELAY_S - 2.0 * cfg.sample_period_s) * 1e6,
+            self.fitter.model.max_loop_delay_s * 1e6,
             math.log(GAIN_FACTOR),
         ]
         if self.fit_offsets:
