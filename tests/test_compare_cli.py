@@ -61,3 +61,8 @@ def test_compare_noise_free_loop(tmp_path, capsys):
     # The uncorrected method is off by the predicted bias, +0.024 deg for Table 1.
     assert abs(r["difference_deg"] - r["predicted_bias_deg"]["mean"]) < 0.01
     assert plot.stat().st_size > 10_000
+    # On the shipped chirp the posterior's fast likelihood matches the carrier-rate chain
+    # at its most extreme draws to far below the noise: residuals within 1 % of sigma and
+    # the log-likelihood within 0.05 nats (round-off of the 4 M-step chain is ~0.01 nats).
+    assert r["posterior"]["surrogate_max_residual_error_sigma"] < 0.01
+    assert r["posterior"]["surrogate_max_loglik_error_nats"] < 0.05

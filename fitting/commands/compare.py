@@ -147,6 +147,7 @@ def run(args) -> int:
         "autocorr_time_max": float(np.max(post.diagnostics.autocorr_time)),
         "ess_min": float(np.min(post.diagnostics.ess)),
         "surrogate_max_loglik_error_nats": post.surrogate_check.max_loglik_error_nats,
+        "surrogate_max_residual_error_sigma": post.surrogate_check.max_residual_error_sigma,
     }
     print(format_report(report))
     if args.json:
