@@ -54,21 +54,10 @@ def register(subparsers) -> None:
     parser.set_defaults(func=run)
 
 
-def _path(arg, default_name):
-    from gyrojax.cli import CommandError
-    from gyrojax.datasets import bundled_path
-
-    if arg is not None:
-        return arg
-    try:
-        return bundled_path(default_name)
-    except FileNotFoundError as e:
-        raise CommandError(str(e), 2) from None
-
-
 def run(args) -> int:
     import numpy as np
 
+    from fitting.commands._inputs import load_sweep, recording_path
     from fitting.compare import (
         compare_online,
         online_reading,
@@ -77,15 +66,15 @@ def run(args) -> int:
     from fitting.errors import FitError
     from fitting.posterior import sweep_posterior
     from gyrojax.cli import CommandError
-    from gyrojax.io import RecordingError, read_sweep, write_json
+    from gyrojax.io import RecordingError, write_json
     from gyrojax.telemetry import read_telemetry
 
     t0 = time.perf_counter()
     if args.draws < 0:
         raise CommandError(f"--draws must be >= 0, got {args.draws}", 2)
+    sweep = load_sweep(args.sweep)
     try:
-        sweep = read_sweep(_path(args.sweep, "chirp_20s.csv"))
-        tel = read_telemetry(_path(args.telemetry, "online_paper.csv"))
+        tel = read_telemetry(recording_path(args.telemetry, "online_paper.csv"))
     except RecordingError as e:
         raise CommandError(str(e), 2) from None
     fs_sweep = sweep.config.sample_rate_hz

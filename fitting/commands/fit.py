@@ -63,26 +63,15 @@ def register(subparsers) -> None:
 
 def run(args) -> int:
     import fitting
+    from fitting.commands._inputs import load_sweep
     from fitting.errors import FitError
     from gyrojax.cli import CommandError
-    from gyrojax.io import RecordingError, read_sweep, write_json
+    from gyrojax.io import write_json
 
     t0 = time.perf_counter()
-    if args.recording is None:
-        from gyrojax.datasets import DEFAULT_SWEEP, bundled_path
-
-        try:
-            path = bundled_path(DEFAULT_SWEEP)
-        except FileNotFoundError as e:
-            raise CommandError(str(e), 2) from None
-    else:
-        path = args.recording
     if args.max_steps < 1:
         raise CommandError(f"--max-steps must be >= 1, got {args.max_steps}", 2)
-    try:
-        recording = read_sweep(path)
-    except RecordingError as e:
-        raise CommandError(str(e), 2) from None
+    recording = load_sweep(args.recording)
     cfg = recording.config
     st = cfg.stimulus
     print(

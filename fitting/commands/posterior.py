@@ -62,29 +62,18 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
+    from fitting.commands._inputs import load_sweep
     from fitting.errors import FitError
     from fitting.posterior import sweep_posterior
     from gyrojax.cli import CommandError
-    from gyrojax.io import RecordingError, read_sweep, write_json
+    from gyrojax.io import write_json
 
     t0 = time.perf_counter()
     if args.walkers < 2:
         raise CommandError(f"--walkers must be >= 2, got {args.walkers}", 2)
     if args.steps is not None and args.steps < 10:
         raise CommandError(f"--steps must be >= 10, got {args.steps}", 2)
-    if args.recording is None:
-        from gyrojax.datasets import DEFAULT_SWEEP, bundled_path
-
-        try:
-            path = bundled_path(DEFAULT_SWEEP)
-        except FileNotFoundError as e:
-            raise CommandError(str(e), 2) from None
-    else:
-        path = args.recording
-    try:
-        recording = read_sweep(path)
-    except RecordingError as e:
-        raise CommandError(str(e), 2) from None
+    recording = load_sweep(args.recording)
     print(f"{recording.name}: least-squares fit, then {args.walkers} walkers")
     try:
         post = sweep_posterior(
