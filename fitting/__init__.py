@@ -11,11 +11,19 @@ Public API (everything else is private to its module):
 - `TimeDomainFitter(config)`, `TimeDomainModel(config)`, `RowNoiseWhitener.from_config`
 - errors: `FitError`, `ResonanceNotInSweep`, `RecordingTooShort`, `FitNotConverged`,
   `ParameterNotIdentified`
+- posterior: `sweep_posterior(recording, n_walkers=..., n_steps=..., chain_path=...)
+  -> PosteriorResult`, `plot_corner(post, path)`
+- comparison with the online compensator: `online_reading`, `compare_online`,
+  `predict_online_phase`, `plot_compare`
 """
 
 from gyrojax import _x64  # noqa: F401
 
 from .batch import fit_many as fit_many
+from .compare import compare_online as compare_online
+from .compare import online_reading as online_reading
+from .compare import predict_online_phase as predict_online_phase
+from .compare_plots import plot_compare as plot_compare
 from .envelope import EnvelopeModel as EnvelopeModel
 from .envelope import fit_envelope as fit_envelope
 from .errors import FitError as FitError
@@ -30,6 +38,9 @@ from .model import TimeDomainModel as TimeDomainModel
 from .model import steady_state_response as steady_state_response
 from .noise import RowNoiseWhitener as RowNoiseWhitener
 from .plots import plot_fit as plot_fit
+from .posterior import PosteriorResult as PosteriorResult
+from .posterior import sweep_posterior as sweep_posterior
+from .posterior_plots import plot_corner as plot_corner
 from .result import FitResult as FitResult
 from .steady_state import StartEstimate as StartEstimate
 from .steady_state import estimate_start as estimate_start
