@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
+import emcee
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -85,20 +86,13 @@ class OnlineReading:
 
 
 def _independent_samples(x: np.ndarray) -> float:
-    """Number of independent samples in `x` (integrated autocorrelation, Sokal window)."""
-    x = np.asarray(x, dtype=float) - np.mean(x)
-    n = len(x)
-    if n < 4 or not np.any(x):
-        return float(n)
-    f = np.fft.rfft(x, 2 * n)
-    acf = np.fft.irfft(f * np.conj(f))[:n]
-    acf /= acf[0]
-    tau = 1.0
-    for m in range(1, n):
-        tau += 2.0 * acf[m]
-        if m >= 5.0 * tau:
-            break
-    return float(n / max(tau, 1.0))
+    """Number of independent samples in `x`: its length over emcee's integrated
+    autocorrelation time (Sokal's automatic window, the estimator the posterior uses)."""
+    x = np.asarray(x, dtype=float)
+    if len(x) < 4 or np.ptp(x) == 0:
+        return float(len(x))
+    tau = float(emcee.autocorr.integrated_time(x, tol=0, quiet=True)[0])
+    return len(x) / max(tau, 1.0)
 
 
 def online_reading(time_s, comp_phase_deg, drive_freq_hz, switch_on_s: float) -> OnlineReading:

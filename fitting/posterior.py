@@ -129,10 +129,6 @@ class SweepPosterior:
     def n_dim(self) -> int:
         return self.lower.shape[0]
 
-    def residual(self, theta):
-        """Exact whitened residual (per unit σ) at $\\theta$: the carrier-rate chain."""
-        return self.problem.residual_theta(theta)
-
     def build_surrogate(self) -> QuadraticSurrogate:
         # A bound method of the (equinox) problem: compiled once per sweep configuration.
         self.expansion = expand_residual(self.problem.residual_theta, self.theta_hat)
@@ -168,7 +164,10 @@ class SweepPosterior:
         cols = [derived[:, DERIVED_NAMES.index(n)] for n in REPORTED[:-1]]
         cols.append(np.exp(x[:, -1]))
         if self.fit_offsets:
-            cols += [derived[:, DERIVED_NAMES.index("offset_i")], derived[:, 6]]
+            cols += [
+                derived[:, DERIVED_NAMES.index("offset_i")],
+                derived[:, DERIVED_NAMES.index("offset_q")],
+            ]
         return np.stack(cols, axis=1)
 
     @property
