@@ -534,6 +534,52 @@ def _scale_factor_settled(duration_s, noise, compensation, fs):
     )
 
 
+PF_SWEEP_SETPOINTS_DEG = (-30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0)
+"""`pf-sweep`: the drive PLL's phase setpoints, in order."""
+PF_SWEEP_LOCK_S = 3.0
+"""`pf-sweep`: lock at setpoint 0 before the first step."""
+PF_SWEEP_DWELL_S = 3.0
+r"""`pf-sweep`: dwell per setpoint. After a 30° step the drive frequency is within 1e-3 of
+the step in 1 s and the drive level in 2.2 s (the AGC against the resonator's
+$2Q/\omega_x$ = 0.75 s); the transients carry information too."""
+
+
+def pf_sweep_program(duration_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Times and values of the `pf-sweep` setpoint program over `duration_s`.
+
+    0° for `PF_SWEEP_LOCK_S`, then `PF_SWEEP_SETPOINTS_DEG` with equal dwells that fill
+    the duration (`PF_SWEEP_DWELL_S` each at the default 24 s).
+    """
+    n = len(PF_SWEEP_SETPOINTS_DEG)
+    dwell = (duration_s - PF_SWEEP_LOCK_S) / n
+    if not dwell >= 0.5:
+        raise ConfigError(
+            f"duration_s {duration_s:g} s is too short for the pf-sweep scenario: its "
+            f"{n} setpoints need at least 0.5 s each after the {PF_SWEEP_LOCK_S:g} s lock, "
+            f"{PF_SWEEP_LOCK_S + 0.5 * n:g} s in all"
+        )
+    times = [0.0] + [PF_SWEEP_LOCK_S + i * dwell for i in range(n)]
+    return np.asarray(times), np.asarray((0.0, *PF_SWEEP_SETPOINTS_DEG))
+
+
+def _pf_sweep(duration_s, noise, compensation, fs):
+    # A P-F sweep runs with the compensator off (`compensation` is not used): the
+    # setpoint program moves the lock phase, which the compensator would undo. No delay
+    # drift (`time_varying_plant` off): the sweep identifies the delay of its 24 s.
+    del compensation
+    duration = PF_SWEEP_LOCK_S + len(PF_SWEEP_SETPOINTS_DEG) * PF_SWEEP_DWELL_S
+    duration = duration if duration_s is None else duration_s
+    config = LoopConfig(sample_rate_hz=fs, duration_s=duration, noise=noise, compensation=False)
+    times, values = pf_sweep_program(duration)
+    env = eqx.tree_at(
+        lambda e: (e.phase_setpoint_times_s, e.phase_setpoint_deg),
+        constant_environment(),
+        (jnp.asarray(times), jnp.asarray(values)),
+    )
+    params = paper_params(config, environment=env)
+    return Scenario("pf-sweep", config, params, SCENARIO_DESCRIPTIONS["pf-sweep"])
+
+
 SCENARIOS = {  # the same names as SCENARIO_DESCRIPTIONS (tested)
     "paper": _paper,
     "rate-steps": _rate_steps,
@@ -541,5 +587,6 @@ SCENARIOS = {  # the same names as SCENARIO_DESCRIPTIONS (tested)
     "temperature": _temperature,
     "zro": _zro,
     "scale-factor-settled": _scale_factor_settled,
+    "pf-sweep": _pf_sweep,
 }
 """Scenario builders by name: `(duration_s, noise, compensation, sample_rate_hz) -> Scenario`."""

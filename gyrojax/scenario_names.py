@@ -13,5 +13,7 @@ SCENARIO_DESCRIPTIONS = {
     "(Fig. 16, 17; 3620 s)",
     "scale-factor-settled": "the scale-factor table with dwells long enough for the FTR to settle "
     "(Fig. 15; 10 s each, 226 s)",
+    "pf-sweep": "closed-loop P-F sweep: the drive PLL's phase setpoint stepped -30..+30 deg "
+    "in 10 deg steps, 3 s each after a 3 s lock, compensator off (24 s)",
 }
 """Name -> description; the default duration in parentheses."""

@@ -93,6 +93,9 @@ _SCALAR_MODULES = {
     "thermal": Thermal,
 }
 _TABLES = ("rate_times_s", "rate_dps", "temperature_times_s", "temperature_c")
+_SETPOINT_TABLES = ("phase_setpoint_times_s", "phase_setpoint_deg")
+"""`Environment`'s phase-setpoint program, written under `controller` (a controller's
+register program, not the world's); a sidecar without it (before 2026-12-17) holds 0."""
 _LOOP_CONFIG_KEYS = {
     "sample_rate_hz": "controller.sample_rate_hz",
     "duration_s": "simulation.duration_s",
@@ -112,6 +115,10 @@ _LOOP_CONFIG_KEYS = {
     "noise_generator": "noise.generator",
 }
 """The sidecar key of each `LoopConfig` field, for messages."""
+
+
+def _float_list(values) -> list[float]:
+    return [float(v) for v in np.asarray(values).reshape(-1)]
 
 
 def _module_dict(module) -> dict:
@@ -173,6 +180,7 @@ def telemetry_sidecar(
         "adc_bits": config.adc_bits,
         "compensation": config.compensation,
         **ctl,
+        **{k: _float_list(getattr(params.environment, k)) for k in _SETPOINT_TABLES},
     }
     env = params.environment
     noise = {
@@ -185,7 +193,7 @@ def telemetry_sidecar(
         "controller": controller,
         "electronics": _module_dict(params.electronics),
         "resonator": _module_dict(params.resonator),
-        "environment": {k: [float(v) for v in np.asarray(getattr(env, k))] for k in _TABLES},
+        "environment": {k: _float_list(getattr(env, k)) for k in _TABLES},
         "thermal": _module_dict(params.thermal),
         "noise": noise,
         "simulation": {
@@ -262,13 +270,19 @@ def config_from_telemetry_sidecar(meta: dict, file="<sidecar>") -> tuple[LoopCon
             noise_generator=generator,
         )
     tables = {k: number_list(env, k, "environment", file) for k in _TABLES}
-    for t, vals in (("rate_times_s", "rate_dps"), ("temperature_times_s", "temperature_c")):
+    where = dict.fromkeys(_TABLES, "environment")
+    if any(k in ctl for k in _SETPOINT_TABLES):
+        tables.update({k: number_list(ctl, k, "controller", file) for k in _SETPOINT_TABLES})
+        where.update(dict.fromkeys(_SETPOINT_TABLES, "controller"))
+    pairs = [("rate_times_s", "rate_dps"), ("temperature_times_s", "temperature_c")]
+    pairs += [_SETPOINT_TABLES] if _SETPOINT_TABLES[0] in tables else []
+    for t, vals in pairs:
         if tables[t].shape != tables[vals].shape:
             raise RecordingError(
-                f"{file}: keys 'environment.{t}' and 'environment.{vals}' differ in length"
+                f"{file}: keys '{where[t]}.{t}' and '{where[vals]}.{vals}' differ in length"
             )
         if np.any(np.diff(tables[t]) <= 0):
-            raise RecordingError(f"{file}: key 'environment.{t}' must increase strictly")
+            raise RecordingError(f"{file}: key '{where[t]}.{t}' must increase strictly")
     params = LoopParams(
         resonator=_module(Resonator, section(meta, "resonator", "", file), "resonator", file),
         electronics=_module(

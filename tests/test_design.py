@@ -161,7 +161,7 @@ def test_chunked_estimators_recover_known_signals():
     phi = -5.5 + 1e-3 * rng.standard_normal(n)
     zeros = np.zeros(n)
     tel = Telemetry(
-        t, 3436.9 + zeros, phi, zeros, 8192.0 + zeros, zeros, -8192.0 + zeros, zeros,
+        t, 3436.9 + zeros, phi, zeros, zeros, 8192.0 + zeros, zeros, -8192.0 + zeros, zeros,
         zeros, zeros, rate, zeros, zeros, 2e-6 + zeros, -5.56 + zeros,
     )  # fmt: skip
     spec = WindowSpec(n, 2000, chunk, 10, 1.0 / rate_hz)

@@ -1,7 +1,8 @@
 """`gyrojax simulate closed-loop`: simulate the whole closed loop and write its telemetry.
 
 Runs one of the named scenarios of `gyrojax.scenario` (default `paper`: the paper's
-gyro at zero rate, the online compensator switched on at 20 s) and writes a
+gyro at zero rate, the online compensator switched on at 20 s), or with `--like
+SIDECAR.json` exactly the run a telemetry sidecar describes, and writes a
 `gyrojax-telemetry/1` recording, `STEM.csv` + `STEM.json` (docs/design.md §4, 5). The scan
 runs in chunks of simulated time that are streamed to disk as they come
 (`iter_closed_loop_chunks` into `TelemetryWriter`), so memory does not grow with the
@@ -10,14 +11,15 @@ duration; a progress bar in simulated seconds (rate, ETA) on a terminal.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+from pathlib import Path
 
 from gyrojax.scenario_names import SCENARIO_DESCRIPTIONS
 
 from .options import (
     UsageError,
     add_duration,
-    add_noise,
     add_out_stem,
     add_progress,
     add_seed,
@@ -37,23 +39,39 @@ def register(subparsers) -> None:
             "decimated telemetry as STEM.csv and STEM.json (gyrojax-telemetry/1, with the "
             "whole configuration and a 'truth' block). The telemetry is streamed to "
             "disk chunk by chunk (memory does not grow with --duration-s); the files "
-            "appear only when the run completes."
+            "appear only when the run completes. With --like SIDECAR.json it re-simulates "
+            "the run that sidecar describes (resonator, electronics, controller, "
+            "environment, noise, seed, duration; its 'truth' block is ignored and written "
+            "afresh): edit e.g. resonator.fx_hz, resonator.Qx or electronics.loop_delay_s "
+            "in a copy of a sidecar to simulate that device."
         ),
         epilog="scenarios: " + "; ".join(f"{k}: {v}" for k, v in SCENARIO_DESCRIPTIONS.items()),
     )
     add_out_stem(p)
     p.add_argument(
         "--scenario",
-        default="paper",
+        default=None,
         choices=tuple(SCENARIO_DESCRIPTIONS),
         help="what to simulate (default: paper)",
     )
-    add_duration(p, "the scenario's, 60 s for paper")
-    add_seed(p)
-    add_noise(
-        p,
-        "force, pick-off and delay-drift noise, or with --no-noise none of them (the ADC "
-        "still rounds) (default: --noise)",
+    p.add_argument(
+        "--like",
+        metavar="SIDECAR",
+        type=Path,
+        default=None,
+        help="re-simulate the run this gyrojax-telemetry/1 sidecar (STEM.json, or its "
+        "STEM / STEM.csv) describes, instead of a scenario; --seed and --duration-s, when "
+        "given, replace the sidecar's; --scenario, --sample-rate-hz, --decimation and "
+        "--no-compensation do not apply",
+    )
+    add_duration(p, "the scenario's, 60 s for paper; with --like the sidecar's")
+    add_seed(p, default=None, what="the noise (default: 0; with --like the sidecar's)")
+    p.add_argument(
+        "--noise",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="force, pick-off and delay-drift noise, or with --no-noise none of them (the "
+        "ADC still rounds) (default: --noise; with --like the sidecar's)",
     )
     p.add_argument(
         "--no-compensation",
@@ -64,7 +82,7 @@ def register(subparsers) -> None:
     p.add_argument(
         "--sample-rate-hz",
         type=positive_float,
-        default=200_000.0,
+        default=None,
         help="controller rate f_s (default: 200000)",
     )
     p.add_argument(
@@ -80,6 +98,44 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+def like_scenario(args):
+    """The `Scenario` a telemetry sidecar describes, with `--seed`/`--duration-s`/`--noise`."""
+    from gyrojax.scenario import Scenario
+    from gyrojax.telemetry import config_from_telemetry_sidecar
+    from gyrojax.validation import read_sidecar
+
+    refused = [
+        flag
+        for flag, given in (
+            ("--scenario", args.scenario is not None),
+            ("--sample-rate-hz", args.sample_rate_hz is not None),
+            ("--decimation", args.decimation is not None),
+            ("--no-compensation", not args.compensation),
+        )
+        if given
+    ]
+    if refused:
+        raise UsageError(
+            f"--like takes the whole run from the sidecar; {', '.join(refused)} cannot be "
+            f"combined with it (edit the sidecar instead)"
+        )
+    # `read_sidecar` finds STEM.json beside STEM.csv; a RecordingError names file and key.
+    meta, side = read_sidecar(args.like)
+    config, params = config_from_telemetry_sidecar(meta, side)
+    changes = {}
+    if args.duration_s is not None:
+        changes["duration_s"] = args.duration_s
+    if args.noise is not None:
+        changes["noise"] = args.noise
+    if changes:
+        config = config.with_(**changes)
+    sim = meta["simulation"]  # a section: checked by `config_from_telemetry_sidecar`
+    name = sim.get("scenario") if isinstance(sim.get("scenario"), str) else None
+    seed = args.seed if args.seed is not None else int(sim.get("seed") or 0)
+    what = f"like {side}" + (f" (scenario {name})" if name else "")
+    return Scenario(name or "like", config, params, what), seed
+
+
 def run(args) -> int:
     """Build the scenario, simulate in chunks, write the recording, print a summary."""
     import jax
@@ -89,30 +145,34 @@ def run(args) -> int:
     from gyrojax.scenario import build_scenario
     from gyrojax.telemetry import TelemetryWriter
 
-    # An impossible configuration is a ConfigError (exit 2, gyrojax.cli).
-    sc = build_scenario(
-        args.scenario,
-        duration_s=args.duration_s,
-        noise=args.noise,
-        compensation=args.compensation,
-        sample_rate_hz=args.sample_rate_hz,
-    )
-    if args.decimation is not None:
-        sc = dataclasses.replace(sc, config=sc.config.with_(decimation=args.decimation))
+    if args.like is not None:
+        sc, seed = like_scenario(args)
+    else:
+        # An impossible configuration is a ConfigError (exit 2, gyrojax.cli).
+        sc = build_scenario(
+            args.scenario or "paper",
+            duration_s=args.duration_s,
+            noise=True if args.noise is None else args.noise,
+            compensation=args.compensation,
+            sample_rate_hz=200_000.0 if args.sample_rate_hz is None else args.sample_rate_hz,
+        )
+        seed = 0 if args.seed is None else args.seed
+        if args.decimation is not None:
+            sc = dataclasses.replace(sc, config=sc.config.with_(decimation=args.decimation))
     if sc.config.n_rows < 1:
         raise UsageError(
             f"--duration-s {args.duration_s:g} s is shorter than one telemetry row "
             f"({sc.config.decimation / sc.config.sample_rate_hz:g} s)"
         )
     progress = show_progress(args)
-    key = jax.random.PRNGKey(args.seed)
+    key = jax.random.PRNGKey(seed)
     # Chunks go to disk as they come; only the last second's rows stay, for the summary.
     tail = LastRows(int(sc.config.output_rate_hz))
     with TelemetryWriter(
         args.out,
         sc.params,
         sc.config,
-        seed=args.seed,
+        seed=seed,
         scenario=sc.name,
         generator="gyrojax simulate closed-loop",
     ) as out:
@@ -126,7 +186,7 @@ def run(args) -> int:
         f"wrote {csv_file} and {json_file}: scenario {sc.name}, {sc.config.duration_s:g} s, "
         f"{sc.config.n_rows} rows at {sc.config.output_rate_hz:g} Hz; last second: drive "
         f"{np.mean(tel.drive_freq_hz[last]):.5f} Hz, phi_0 {np.mean(tel.comp_phase_deg[last]):.4f}"
-        f" deg, rate {np.mean(tel.rate_dps[last]):.4f} deg/s; seed {args.seed}"
+        f" deg, rate {np.mean(tel.rate_dps[last]):.4f} deg/s; seed {seed}"
     )
     for note in run_notes(sc, tel):
         print(f"note: {note}")

@@ -18,6 +18,7 @@ class Telemetry(NamedTuple):
     time_s: Array
     drive_freq_hz: Array
     comp_phase_deg: Array
+    phase_setpoint_deg: Array
     drive_amplitude: Array
     amplitude: Array
     d_i: Array
@@ -39,6 +40,7 @@ TELEMETRY_UNITS = {
     "time_s": "s",
     "drive_freq_hz": "Hz",
     "comp_phase_deg": "deg",
+    "phase_setpoint_deg": "deg",
     "drive_amplitude": "drive DAC code",
     "amplitude": "LSB",
     "d_i": "LSB",

@@ -95,23 +95,34 @@ class Controller(eqx.Module):
 
 
 class Environment(eqx.Module):
-    r"""Input rate $\Omega(t)$ and temperature $T(t)$ as breakpoint tables.
+    r"""Input rate $\Omega(t)$, temperature $T(t)$ and the PLL's phase-setpoint program.
 
     $\Omega$ is held from each breakpoint to the next (`LoopConfig.rate_interpolation`
     "hold": constants and steps) or interpolated linearly ("linear": ramps); $T$ is
-    always piecewise linear. Before the first breakpoint the first value applies. Both
-    are evaluated at the start of every output row.
+    always piecewise linear; the phase setpoint $\varphi_s$ is always held (steps, as a
+    controller's register is written). Before the first breakpoint the first value
+    applies. All are evaluated at the start of every output row.
 
     **Arguments:**
 
     - `rate_times_s`, `rate_dps`: rate table (°/s).
     - `temperature_times_s`, `temperature_c`: temperature table (°C).
+    - `phase_setpoint_times_s`, `phase_setpoint_deg`: the drive PLL's phase setpoint
+      $\varphi_s$ (°), default 0 throughout. The PLL locks where the demodulated phase
+      $\mathrm{atan2}(D_I, -D_Q)$ equals $-\varphi_s$, so $\varphi_s$ adds to the loop's
+      phase like $\varphi_e$: the drive locks at
+      $f \approx f_x(1 + \tan(\varphi_e + \varphi_s - \varphi_0)/2Q)$ and needs the least drive
+      where $\varphi_e + \varphi_s = \varphi_0$ (the P-F characteristic; the `pf-sweep`
+      scenario steps it). A program of the controller rather than of the world, it lives
+      here with the other time tables (the sidecar writes it under `controller`).
     """
 
     rate_times_s: Float[Array, " nr"] = eqx.field(converter=_f64)
     rate_dps: Float[Array, " nr"] = eqx.field(converter=_f64)
     temperature_times_s: Float[Array, " nt"] = eqx.field(converter=_f64)
     temperature_c: Float[Array, " nt"] = eqx.field(converter=_f64)
+    phase_setpoint_times_s: Float[Array, " ns"] = eqx.field(converter=_f64, default=(0.0,))
+    phase_setpoint_deg: Float[Array, " ns"] = eqx.field(converter=_f64, default=(0.0,))
 
 
 class Thermal(eqx.Module):

@@ -38,6 +38,11 @@ def environment_rate_dps(env: Environment, config: LoopConfig, t):
     return _table_hold(env.rate_times_s, env.rate_dps, t)
 
 
+def environment_phase_setpoint_deg(env: Environment, t):
+    """The PLL's phase setpoint $\\varphi_s(t)$ in degrees, held from each breakpoint."""
+    return _table_hold(env.phase_setpoint_times_s, env.phase_setpoint_deg, t)
+
+
 def environment_temperature_c(env: Environment, t):
     """Temperature $T(t)$ in °C, piecewise linear."""
     return jnp.interp(t, env.temperature_times_s, env.temperature_c)

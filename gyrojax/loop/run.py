@@ -38,6 +38,7 @@ from .plant import (
     delayed_plant,
     effective_loop_delay_s,
     effective_resonator,
+    environment_phase_setpoint_deg,
     environment_rate_dps,
     environment_temperature_c,
 )
@@ -234,13 +235,16 @@ def row_step(
     else:
         ref_amp = jnp.zeros(())
         comp_gate = jnp.zeros(())
+    setpoint_deg = environment_phase_setpoint_deg(env, t0)
+    setpoint = jnp.stack([jnp.cos(setpoint_deg * DEG), jnp.sin(setpoint_deg * DEG)])
     if config.noise:
         noise = step_noise(rc, config, res, temperature, key_steps)
     else:
         noise = None
 
     def blk(s, nk):
-        return control_block(s, BlockInputs(kern, ref_amp, comp_gate, nk), rc.step, config, batched)
+        inputs = BlockInputs(kern, ref_amp, comp_gate, setpoint, nk)
+        return control_block(s, inputs, rc.step, config, batched)
 
     def scan_body(s, nk):
         return blk(s, nk), None
@@ -251,6 +255,7 @@ def row_step(
         time_s=((n + 1) * dec - 1) * ts,
         drive_freq_hz=f,
         comp_phase_deg=st.demod_phase_rad / DEG,
+        phase_setpoint_deg=setpoint_deg,
         drive_amplitude=st.drive_amplitude,
         amplitude=jnp.hypot(st.d_i, st.d_q),
         d_i=st.d_i,

@@ -291,6 +291,7 @@ class BlockInputs(NamedTuple):
     - `kernels`: the plant over one block at the row's rate.
     - `reference_amplitude`: $a_r$ once the tone is on, else 0.
     - `comp_gate`: 1 once the $\\varphi_0$ integrator is on, else 0.
+    - `setpoint`: $[\\cos\\varphi_s, \\sin\\varphi_s]$ of the PLL's phase setpoint.
     - `noise`: (M, 4) forces per unit mass on (x, y) then pick-off LSB on (x, y), or
       `None` without noise.
     """
@@ -298,6 +299,7 @@ class BlockInputs(NamedTuple):
     kernels: BlockKernels
     reference_amplitude: Array
     comp_gate: Array
+    setpoint: Array
     noise: Array | None
 
 
@@ -325,7 +327,7 @@ def control_block(
     M = config.control_decimation
     ts = config.sample_period_s
     filt = consts.filters
-    kern, ref_amp, comp_gate, nk = inputs
+    kern, ref_amp, comp_gate, setpoint, nk = inputs
     f, a_d, v_rate, v_quad = st.drive_freq_hz, st.drive_amplitude, st.rate_out, st.quad_out
     S, C = st.carrier[SIN], st.carrier[COS]  # (4, M), computed by the previous block
     code_x = a_d * S[DRIVE_DAC] + ref_amp * S[REF_DAC]
@@ -363,8 +365,13 @@ def control_block(
         )
     # Controllers, one vector PI update for all five loops.
     amp = jnp.hypot(dem[X_I], dem[X_Q])
-    # No phase before there is amplitude (a lock detector): atan2(0, -0) = π.
-    e_pll = jnp.where(amp > consts.lock_level, jnp.arctan2(dem[X_I], -dem[X_Q]), 0.0)
+    # The phase detector: atan2(D_I, -D_Q) + φs, wrapped, as the angle of the phasor
+    # (-D_Q + i D_I) rotated by e^{iφs} (exact for φs = 0: cos 1, sin 0). No phase before
+    # there is amplitude (a lock detector): atan2(0, -0) = π.
+    cs, sn = setpoint[0], setpoint[1]
+    ph_re = -dem[X_Q] * cs - dem[X_I] * sn
+    ph_im = dem[X_I] * cs - dem[X_Q] * sn
+    e_pll = jnp.where(amp > consts.lock_level, jnp.arctan2(ph_im, ph_re), 0.0)
     # Errors by loop: PLL, AGC, FTR_RATE, FTR_QUAD, COMPENSATOR.
     err = jnp.stack([e_pll, consts.amplitude_ref - amp, dem[Y_I], dem[Y_Q], -comp_gate * dem[REF]])
     # Conditional integration (anti-windup): hold an integrator whose register is
