@@ -43,6 +43,14 @@ zero-order hold, mixers, LPF, decimation) with the LPF-correlated row noise whit
 exactly, so its standard deviations are honest. The steady-state model is the
 Lorentzian-with-delay baseline; on a chirp it is biased and its std assumes
 independent rows.
+
+Closed-loop telemetry (gyrojax-telemetry/1) is fitted by the whole loop simulator
+(PLL, AGC, FTR, compensator, demodulator LPFs) from rest, as the sidecar describes it,
+with the drive mode's f, Q, loop delay and gain free (the sidecar's truth is never
+read), started from the P-F relations of the settled levels. Its noise is filtered by
+the loops, so the std come from a Newey-West sandwich over the per-row scores; a
+recording whose lock phase never moves (no setpoint program, no compensator) cannot
+separate f, Q and the delay (exit 6).
 """
 )
 
@@ -50,14 +58,19 @@ independent rows.
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
         "fit",
-        help="identify f, Q, loop delay and gain from a sweep recording or a lab table",
+        help="identify f, Q, loop delay and gain from a sweep, a lab table or closed-loop "
+        "telemetry",
         description=(
             "Fit the natural frequency, Q, loop delay and gain (and the phase delay "
             "phi_e = -360 f (tau + Ts/2)) of the drive mode to a gyrojax-sweep/1 recording "
             "(STEM.csv with its STEM.json sidecar), or f, Q, gain, delay slope, reference "
             "phase and feedthrough to a lab frequency-response table (a CSV without sidecar "
             "whose header has a frequency column and x,y or amplitude,phase: a lock-in "
-            "sweeper or network-analyser export)."
+            "sweeper or network-analyser export), or f, Q, loop delay and gain to closed-loop "
+            "telemetry (gyrojax-telemetry/1, e.g. a P-F sweep of the PLL's phase setpoint: "
+            "`gyrojax simulate closed-loop --scenario pf-sweep`) by differentiating the "
+            "closed-loop simulator through the recorded drive frequency, drive level, D_I "
+            "and D_Q."
         ),
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -66,8 +79,9 @@ def register(subparsers) -> None:
         "recording",
         nargs="*",
         metavar="RECORDING.csv",
-        help="sweep recordings (STEM.csv with STEM.json beside it) or frequency-response "
-        "tables; several, or globs, with --summary; default: the bundled 20 s chirp",
+        help="sweep recordings (STEM.csv with STEM.json beside it), closed-loop telemetry "
+        "recordings or frequency-response tables; several, or globs, with --summary; "
+        "default: the bundled 20 s chirp",
     )
     add_json(parser, "the gyrojax-fit/1 result")
     parser.add_argument(
@@ -141,6 +155,20 @@ def register(subparsers) -> None:
         action="store_false",
         help="no complex feedthrough background (default: fitted)",
     )
+    closed = parser.add_argument_group(
+        "closed-loop telemetry",
+        "A gyrojax-telemetry/1 recording (STEM.csv + STEM.json) is recognised by its "
+        "sidecar's format. --max-steps counts Jacobian evaluations (each a forward-mode "
+        "run of the whole loop); --json, --plot and --progress apply.",
+    )
+    closed.add_argument(
+        "--noise-runs",
+        type=int_at_least(0),
+        default=32,
+        help="simulated noise realisations of the recording's configuration at the fit, "
+        "for the covariance (default 32: the std to ~12 %%); 0: the data-driven "
+        "Newey-West sandwich only",
+    )
     add_progress(parser)
     parser.set_defaults(func=run)
 
@@ -212,6 +240,84 @@ def finish(args, result, plot, t0: float) -> int:
     return 0
 
 
+def is_telemetry(path) -> bool:
+    """Whether `path` is a closed-loop `gyrojax-telemetry/1` recording (by its sidecar)."""
+    if path is None:
+        return False
+    import json
+
+    from gyrojax.validation import sidecar_path
+
+    side = sidecar_path(path)
+    try:
+        meta = json.loads(side.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False  # no or unreadable sidecar: the sweep reader says why
+    return isinstance(meta, dict) and meta.get("format") == "gyrojax-telemetry/1"
+
+
+def check_telemetry_options(args) -> None:
+    """Sweep- and table-only options given for a telemetry recording are a usage error."""
+    from .options import UsageError
+
+    for flag, given in (
+        ("--model", args.model != "time-domain"),
+        ("--offsets", args.offsets),
+        ("--robust", args.robust),
+        ("--noise-lsb", args.noise_lsb is not None),
+        ("--table", args.table),
+        ("--columns", args.columns is not None),
+        ("--phase-unit", args.phase_unit is not None),
+        ("--no-background", not args.background),
+    ):
+        if given:
+            raise UsageError(f"{flag} does not apply to closed-loop telemetry recordings")
+
+
+def fit_telemetry_file(args, path):
+    """Read and fit one closed-loop telemetry recording: `(recording, result)`."""
+    from fitting.closed_loop_fit import fit_closed_loop
+    from gyrojax.telemetry import read_telemetry
+
+    from .options import show_progress
+
+    check_telemetry_options(args)
+    recording = read_telemetry(path)
+    result = fit_closed_loop(
+        recording,
+        max_steps=args.max_steps,
+        noise_runs=args.noise_runs,
+        progress=show_progress(args),
+    )
+    return recording, result
+
+
+def run_telemetry(args, path, t0: float) -> int:
+    """`gyrojax fit TELEMETRY.csv`: identify the drive mode through the closed loop."""
+    from fitting.closed_loop_plots import plot_closed_loop_fit
+    from fitting.closed_loop_start import settled_levels
+
+    recording, result = fit_telemetry_file(args, path)
+    cfg = recording.config
+    scenario = recording.sidecar.get("simulation", {}).get("scenario")
+    levels = settled_levels(recording)
+    phases = [lv.control_phase_deg for lv in levels]
+    print(
+        f"{recording.path}: closed-loop telemetry"
+        + (f" (scenario {scenario})" if scenario else "")
+        + f", {cfg.n_rows} rows at {cfg.output_rate_hz:g} Hz, fs {cfg.sample_rate_hz:g} Hz; "
+        f"{len(levels)} settled levels, lock phase phi_s - phi_0 {min(phases):+.3g} .. "
+        f"{max(phases):+.3g} deg"
+    )
+    print(
+        f"model: closed-loop (the loop simulator, differentiated); converged in "
+        f"{result.iterations} evaluations, {result.wall_s:.1f} s"
+    )
+    print(result.table(recording.sidecar.get("truth")))
+    print(result.quality.summary())
+    return finish(args, result, lambda out: plot_closed_loop_fit(recording, result, out), t0)
+
+
 def check_sweep_options(args) -> None:
     """Table-only options given for a sweep recording are a usage error."""
     from .options import UsageError
@@ -257,11 +363,15 @@ def run(args) -> int:
         from .fit_batch import run_batch
 
         def fit_one(path):
+            if is_telemetry(path):
+                return fit_telemetry_file(args, path)[1]
             fit = fit_table_file if is_table(args, path) else fit_sweep_file
             return fit(args, path)[1]
 
         return run_batch(args, fit_one)
     path = paths[0] if paths else None
+    if is_telemetry(path):
+        return run_telemetry(args, path, t0)
     if is_table(args, path):
         return run_table(args, path, t0)
     recording, result = fit_sweep_file(args, path)

@@ -57,6 +57,7 @@ from .params import Thermal as Thermal
 from .params import with_drive_mode as with_drive_mode
 from .plant import effective_loop_delay_s as effective_loop_delay_s
 from .plant import effective_resonator as effective_resonator
+from .run import closed_loop_jvp as closed_loop_jvp
 from .run import iter_closed_loop_chunks as iter_closed_loop_chunks
 from .run import run_closed_loop as run_closed_loop
 from .run import run_closed_loop_jit as run_closed_loop_jit

@@ -398,6 +398,34 @@ def run_closed_loop(params: LoopParams, config: LoopConfig, key) -> Telemetry:
 run_closed_loop_jit = jax.jit(run_closed_loop, static_argnums=1)
 """`run_closed_loop` under `jax.jit` with `config` static."""
 
+
+def closed_loop_jvp(params: LoopParams, config: LoopConfig, key, tangents: LoopParams):
+    r"""`run_closed_loop` and its directional derivatives along a batch of `tangents`.
+
+    Forward mode: one `jax.jvp` of the scan per tangent, `vmap`ped over the tangents'
+    leading axis, so the primal is computed once and each derivative is carried along
+    the run beside it (memory O(rows), not O(steps) as reverse mode would need). It
+    differentiates the run itself, not its `custom_vmap` wrapper (`jax.jacfwd` of
+    `run_closed_loop` fails there). Mark `config` static under `jit`.
+
+    **Arguments:**
+
+    - `params`, `config`, `key`: as `run_closed_loop`.
+    - `tangents`: a `LoopParams` whose every leaf has a leading axis $k$ (zeros where a
+      leaf is held), e.g. $\partial/\partial f_x$ as `resonator.fx_hz` = 1, rest 0.
+
+    **Returns:** `(telemetry, derivatives)`: the primal `Telemetry` and a `Telemetry`
+    whose channels have shape (k, rows), $\partial$channel$/\partial$tangent.
+    """
+
+    def run(p):
+        return _run(p, config, key, batched=False)
+
+    def one(t):
+        return jax.jvp(run, (params,), (t,))
+
+    return jax.vmap(one, out_axes=(None, 0))(tangents)
+
 _chunk = jax.jit(scan_rows, static_argnums=(1, 5))
 
 

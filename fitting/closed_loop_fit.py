@@ -1,0 +1,465 @@
+r"""Identify $f$, $Q$, loop delay and drive gain from closed-loop telemetry (docs/design.md §15).
+
+`fit_closed_loop` fits a `gyrojax-telemetry/1` recording (a P-F sweep of the phase
+setpoint, or any run where the lock phase moves, such as the compensator switching on)
+by differentiating the closed-loop simulator (`fitting.closed_loop_model`) through the
+recorded locked frequency, drive level, $D_I$, $D_Q$ (and $\varphi_0$, $D_{ref}$ when the
+compensator runs), transients included.
+
+**Estimator.** Weighted least squares, each channel scaled by its noise level
+$\sigma_c$ (`channel_noise`: the robust spread of the data at a 25-row lag, fixed before
+the fit so that the objective does not move under the solver), solved by a
+Levenberg–Marquardt on the host (one forward-mode Jacobian per trial point; every
+evaluation shows in a tqdm bar) from the P-F start (`fitting.closed_loop_start`).
+
+**Uncertainty.** The telemetry's noise is filtered by the loops and the demodulator
+LPFs: the residuals are correlated over tens of rows, and across channels (the PLL's
+frequency and $D_I$ move together). Treating rows as independent would understate the
+std several-fold. The covariance is the sandwich $A^{-1}\hat\Omega A^{-1}$,
+$A = J^\top J$, with $\hat\Omega$ the Newey–West (Bartlett-kernel) long-run covariance of
+the per-row score $s_n = \sum_c J_{cn}r_{cn}$ (all channels of a row together, so
+cross-channel correlation counts), bandwidth `hac_bandwidth` from the residual's own
+correlation length. It needs no noise model, only that the noise be stationary at the
+scale of the bandwidth, and its coverage is tested over seeds (tests/test_closed_loop_fit.py).
+
+**Goodness of fit.** The settled levels of the residual (each dwell's tail, frequency
+and drive level) are tested against their long-run noise: a $\chi^2$ that the noise
+alone would exceed with probability $< 10^{-3}$ flags a model mismatch, and the std are
+then widened by $\sqrt{\chi^2/\mathrm{dof}}$ (a $\chi^2$-scaled covariance).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from gyrojax.errors import FitNotConverged, NotIdentified
+from gyrojax.params import DriveMode
+
+from .closed_loop_model import ClosedLoopModel, noise_realisations
+from .closed_loop_start import SettledLevel, pf_start
+from .parameters import RESONATOR, ParameterReference
+from .result import FitResult
+
+__all__ = ["ClosedLoopQuality", "fit_closed_loop", "hac_bandwidth", "long_run_covariance"]
+
+NOISE_LAG_ROWS = 25
+"""`channel_noise` reads the spread of the data at this lag: beyond the demodulator LPF's
+correlation (the residual's autocorrelation falls below 0.05 by ~40 rows at 1 kHz, 20 Hz
+LPF), short against the settling of a step (seconds)."""
+
+ACF_THRESHOLD = 0.05
+"""`hac_bandwidth`: a channel's correlation length is the first lag where its residual's
+autocorrelation falls below this."""
+
+BANDWIDTH_FACTOR = 8
+"""Bartlett weights $1 - l/(L+1)$ bias a long-run variance by about $-\\sum_l |l|\\gamma_l /
+(L\\sum_l\\gamma_l)$, i.e. by ~ℓ/L for a correlation length ℓ; L = 8ℓ keeps that near
+10 % of the variance (5 % of the std) while the estimate's own scatter,
+$\\sqrt{4L/3N}$, stays ~10 % on a 24 s run."""
+
+MISMATCH_P = 1e-3
+"""The settled-level test flags a mismatch (and widens the std) below this p-value."""
+
+DEFAULT_ATOL = 0.1
+"""Stop when the Gauss–Newton step is shorter than this, in standard deviations."""
+
+DEFAULT_NOISE_RUNS = 32
+r"""Simulated noise realisations for the covariance: a second moment over K runs has a
+relative std of $\sqrt{2/K}$ = 25 % in variance, 12.5 % in std."""
+
+
+def channel_noise(data: np.ndarray, lag: int = NOISE_LAG_ROWS) -> np.ndarray:
+    """Noise scale per channel: 1.4826·MAD of the lag-`lag` difference, over √2."""
+    d = data[:, lag:] - data[:, :-lag]
+    mad = np.median(np.abs(d - np.median(d, axis=1, keepdims=True)), axis=1)
+    sigma = 1.4826 * mad / math.sqrt(2.0)
+    # A channel that does not move at all (e.g. phi_0 held) gets the scale of its values.
+    floor = 1e-12 * np.maximum(np.max(np.abs(data), axis=1), 1.0)
+    return np.maximum(sigma, floor)
+
+
+def autocorrelation(x: np.ndarray, max_lag: int) -> np.ndarray:
+    """Autocovariance $\\gamma_0 \\ldots \\gamma_{L}$ of each row of `x` (C, N), by FFT."""
+    n = x.shape[-1]
+    size = 1 << (2 * n - 1).bit_length()
+    f = np.fft.rfft(x, size, axis=-1)
+    return np.fft.irfft(f * np.conj(f), size, axis=-1)[..., : max_lag + 1] / n
+
+
+def hac_bandwidth(residual: np.ndarray) -> int:
+    """Newey–West bandwidth $L$ (rows) from the correlation length of the residuals (C, N)."""
+    n = residual.shape[-1]
+    max_lag = max(1, n // 10)
+    g = autocorrelation(residual - residual.mean(axis=1, keepdims=True), max_lag)
+    rho = g / np.maximum(g[:, :1], 1e-300)
+    below = rho < ACF_THRESHOLD
+    lengths = [int(np.argmax(b)) if np.any(b) else max_lag for b in below]
+    return int(np.clip(BANDWIDTH_FACTOR * max(lengths + [1]), 10, max_lag))
+
+
+def long_run_covariance(scores: np.ndarray, bandwidth: int) -> np.ndarray:
+    r"""The Newey–West long-run covariance of a score series (N, p), positive semidefinite:
+
+    $\hat\Omega = \Gamma_0 + \sum_{l=1}^{L} (1 - \tfrac{l}{L+1})(\Gamma_l + \Gamma_l^\top)$,
+    $\Gamma_l = \sum_n s_n s_{n+l}^\top$.
+    """
+    n, p = scores.shape
+    size = 1 << (n + bandwidth).bit_length()
+    f = np.fft.rfft(scores, size, axis=0)  # (F, p)
+    # Cross-covariances Γ_l[i, j] = Σ_n s_i(n) s_j(n + l), l = 0..L.
+    cross = np.fft.irfft(np.conj(f)[:, :, None] * f[:, None, :], size, axis=0)[: bandwidth + 1]
+    w = 1.0 - np.arange(bandwidth + 1) / (bandwidth + 1.0)
+    omega = cross[0] + np.einsum("l,lij->ij", w[1:], cross[1:] + np.transpose(cross[1:], (0, 2, 1)))
+    return 0.5 * (omega + omega.T)
+
+
+@dataclass(frozen=True)
+class ClosedLoopQuality:
+    """Goodness of a closed-loop fit: noise, correlation, the settled-level test.
+
+    - `channels`, `noise`: the compared channels and their residual rms (channel units).
+    - `noise_ratio`: per channel, the residual's variance over the simulated noise's
+      (1 where the sidecar's noise model describes the recording; 1s without runs).
+    - `bandwidth_rows`: the Newey–West bandwidth.
+    - `correlation_inflation`: per parameter, the reported std over the std that
+      independent rows would give (how much the loops' filtering matters).
+    - `hac_ratio`: per parameter, the data-driven Newey–West std over the reported one
+      (a cross-check of the simulated noise: ~1 within the Newey–West's own ~20 %).
+    - `level_chi2`, `level_dof`, `level_p`: the settled-level test.
+    - `std_inflation`: the factor the std were widened by (1 unless a mismatch).
+    """
+
+    channels: tuple[str, ...]
+    noise: tuple[float, ...]
+    noise_ratio: tuple[float, ...]
+    bandwidth_rows: int
+    correlation_inflation: tuple[float, ...]
+    hac_ratio: tuple[float, ...]
+    level_chi2: float
+    level_dof: int
+    level_p: float
+    std_inflation: float
+    noise_runs: int
+
+    @property
+    def mismatch(self) -> bool:
+        return self.level_p < MISMATCH_P
+
+    @property
+    def widened(self) -> bool:
+        return self.std_inflation > 1.0
+
+    def summary(self) -> str:
+        rms = ", ".join(f"{c} {v:.3g}" for c, v in zip(self.channels, self.noise, strict=True))
+        verdict = (
+            f"MISMATCH: the settled levels are off the model by more than the noise "
+            f"(chi2 {self.level_chi2:.1f} for {self.level_dof}, p {self.level_p:.2g}); std "
+            f"widened x{self.std_inflation:.3g}"
+            if self.mismatch
+            else f"settled levels consistent with the noise (chi2 {self.level_chi2:.1f} for "
+            f"{self.level_dof}, p {self.level_p:.2g})"
+        )
+        return (
+            f"residual rms: {rms}; loop-filtered noise (std x"
+            f"{max(self.correlation_inflation):.2g} against independent rows); {verdict}"
+        )
+
+    def notes(self) -> tuple[str, ...]:
+        out = []
+        lo, hi = NOISE_RATIO_RANGE
+        if self.noise_runs and any(not lo <= k <= hi for k in self.noise_ratio):
+            ratios = ", ".join(
+                f"{c} x{k:.3g}" for c, k in zip(self.channels, self.noise_ratio, strict=True)
+            )
+            out.append(
+                f"the residual's noise differs from the sidecar's noise model ({ratios} in "
+                f"variance); the simulated covariance is scaled to the data"
+            )
+        if self.mismatch:
+            out.append(
+                "model mismatch: the recording's settled levels differ from the closed-loop "
+                "model by more than its noise; the std are chi2-scaled"
+            )
+        return tuple(out)
+
+    def to_json(self) -> dict:
+        return {
+            "channels": list(self.channels),
+            "residual_rms": [float(v) for v in self.noise],
+            "noise_ratio": [float(v) for v in self.noise_ratio],
+            "noise_runs": int(self.noise_runs),
+            "hac_bandwidth_rows": int(self.bandwidth_rows),
+            "correlation_inflation": [float(v) for v in self.correlation_inflation],
+            "hac_ratio": [float(v) for v in self.hac_ratio],
+            "level_chi2": float(self.level_chi2),
+            "level_dof": int(self.level_dof),
+            "level_p": float(self.level_p),
+            "mismatch": bool(self.mismatch),
+            "std_inflation": float(self.std_inflation),
+        }
+
+
+def _tails(time_s, levels: list[SettledLevel]):
+    for lv in levels:
+        tail = (time_s >= lv.stop_s - 0.4 * (lv.stop_s - lv.start_s)) & (time_s < lv.stop_s)
+        if tail.sum() >= 2:
+            yield tail
+
+
+LEVEL_CHANNELS = ("drive_freq_hz", "drive_amplitude")
+"""The settled-level test reads these (their noises are uncorrelated with each other)."""
+
+
+def _level_test(residual, channels, time_s, levels, bandwidth, realisations=None):
+    """χ² of the settled levels' mean residuals against the noise of such a mean.
+
+    The variance of a tail's mean comes from the simulated realisations when given
+    (their tails' mean squares), else from the residual's Bartlett long-run variance.
+    """
+    from scipy.stats import chi2
+
+    w = 1.0 - np.arange(bandwidth + 1) / (bandwidth + 1.0)
+    stat, dof = 0.0, 0
+    for name in LEVEL_CHANNELS:
+        c = channels.index(name)
+        r = residual[c]
+        g = autocorrelation(r[None] - r.mean(), bandwidth)[0]
+        long_run = g[0] + 2.0 * np.dot(w[1:], g[1:])
+        for tail in _tails(time_s, levels):
+            if realisations is not None:
+                var = float(np.mean(np.mean(realisations[:, c, tail], axis=1) ** 2))
+            else:
+                var = long_run / int(tail.sum())
+            if var > 0:
+                stat += float(np.mean(r[tail]) ** 2 / var)
+                dof += 1
+    p = float(chi2.sf(stat, dof)) if dof else 1.0
+    return stat, dof, p
+
+
+class _Evaluation(NamedTuple):
+    theta: np.ndarray
+    residual: np.ndarray  # (C, N), whitened by the channel scales
+    jacobian: np.ndarray  # (C, N, p), likewise
+    chi2: float
+
+    @property
+    def hessian(self) -> np.ndarray:
+        j = self.jacobian.reshape(-1, self.jacobian.shape[-1])
+        return j.T @ j
+
+    @property
+    def gradient(self) -> np.ndarray:
+        j = self.jacobian.reshape(-1, self.jacobian.shape[-1])
+        return j.T @ self.residual.reshape(-1)
+
+    def scores(self, residual=None) -> np.ndarray:
+        """Per-row scores $s_n = \\sum_c J_{cn} r_{cn}$, (N, p)."""
+        r = self.residual if residual is None else residual
+        return np.einsum("cnp,cn->np", self.jacobian, r)
+
+
+def _hac_covariance(ev: _Evaluation, residual=None):
+    r = ev.residual if residual is None else residual
+    bw = hac_bandwidth(r)
+    a_inv = np.linalg.inv(ev.hessian)
+    return a_inv @ long_run_covariance(ev.scores(r), bw) @ a_inv, bw
+
+
+def _check_identified(ev: _Evaluation, name: str) -> None:
+    h = ev.hessian
+    d = np.diag(h)
+    if not np.all(np.isfinite(h)) or np.min(d) <= 0:
+        raise NotIdentified(f"{name}: the closed loop does not depend on every parameter")
+    cond = np.linalg.cond(h / np.sqrt(np.outer(d, d)))
+    if cond > 1e14:
+        raise NotIdentified(
+            f"{name}: f, Q, loop delay and gain are not separately identified by this "
+            f"recording (condition number {cond:.3g})"
+        )
+
+
+def _solve(evaluate, theta, *, max_steps, atol, bar, name):
+    """Levenberg–Marquardt on the host, one Jacobian per trial point; Marquardt scaling.
+
+    Stops when the Gauss–Newton step is shorter than `atol` std (the sandwich of the
+    current point, `_hac_covariance`), then takes that step.
+
+    **Returns:** `(theta, last_evaluation, evaluations, step_sigma)`.
+    """
+    ev = evaluate(theta)
+    evaluations, damping = 1, 1e-3
+    while True:
+        _check_identified(ev, name)
+        gn = -np.linalg.solve(ev.hessian, ev.gradient)
+        cov, _ = _hac_covariance(ev)
+        step_sigma = float(np.sqrt(max(gn @ np.linalg.solve(cov, gn), 0.0)))
+        bar.set_postfix(chi2=f"{ev.chi2:.4g}", step_sigma=f"{step_sigma:.3g}")
+        if step_sigma < atol:
+            return ev.theta + gn, ev, evaluations, step_sigma
+        if evaluations >= max_steps:
+            raise FitNotConverged(
+                f"{name}: the closed-loop fit did not converge in {max_steps} evaluations "
+                f"(last Gauss-Newton step {step_sigma:.3g} std)"
+            )
+        # Trial points until one lowers the loss (or the evaluations run out).
+        damped = ev.hessian + damping * np.diag(np.diag(ev.hessian))
+        trial = evaluate(ev.theta - np.linalg.solve(damped, ev.gradient))
+        evaluations += 1
+        bar.update(1)
+        if np.isfinite(trial.chi2) and trial.chi2 <= ev.chi2:
+            ev, damping = trial, max(damping / 10.0, 1e-9)
+        else:
+            damping *= 10.0
+
+
+def fit_closed_loop(
+    recording,
+    *,
+    max_steps: int = 20,
+    atol: float = DEFAULT_ATOL,
+    noise_runs: int = DEFAULT_NOISE_RUNS,
+    start: DriveMode | None = None,
+    progress: bool = False,
+    seed: int = 0,
+) -> FitResult:
+    """Fit $f$, $Q$, $\\tau$ and the drive gain of a telemetry recording by the closed loop.
+
+    **Arguments:**
+
+    - `recording`: a `gyrojax.telemetry.TelemetryRecording` (`read_telemetry`).
+    - `max_steps`: most Jacobian evaluations (Levenberg–Marquardt trial points).
+    - `atol`: stop when the Gauss–Newton step is shorter than this many std.
+    - `noise_runs`: simulated noise realisations for the covariance (0: the data-driven
+      Newey–West sandwich alone; also used when the recording's noise is off).
+    - `start`: the starting drive mode (default: `pf_start` of the recording).
+    - `progress`: tqdm bars over evaluations and noise runs.
+    - `seed`: seed of the simulated noise realisations (never the recording's own).
+
+    **Returns:** a `FitResult` (`model = "closed-loop"`), `parameters.{f_hz, Q,
+    loop_delay_s, gain, phase_delay_deg}`. Raises `NotIdentified` (the lock never
+    moved, or the Jacobian is singular) or `FitNotConverged`.
+    """
+    import jax
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    start_device, levels = pf_start(recording)
+    if start is not None:
+        start_device = start
+    ref = ParameterReference.of(start_device)
+    model = ClosedLoopModel(recording.params, recording.config, ref)
+    channels = model.channels
+    data = np.stack([np.asarray(recording[c], float) for c in channels])
+    sigma = channel_noise(data)
+    name = str(recording.path) if recording.path is not None else "<memory>"
+
+    def evaluate(th):
+        pred, jac = model.predict_and_jacobian(th)
+        res = (pred - data) / sigma[:, None]
+        return _Evaluation(np.asarray(th), res, jac / sigma[:, None, None], float(np.sum(res**2)))
+
+    theta0 = np.asarray(RESONATOR.from_device(start_device, ref))
+    with tqdm(total=max_steps, unit="eval", desc="closed-loop fit", disable=not progress) as bar:
+        bar.update(1)
+        theta, ev, evaluations, step_sigma = _solve(
+            evaluate, theta0, max_steps=max_steps, atol=atol, bar=bar, name=name
+        )
+    # The residual at the final point (one primal run) with the last Jacobian: within
+    # `atol` std the model is linear far below the noise.
+    res = (model.predict(theta) - data) / sigma[:, None]
+    hac, bw = _hac_covariance(ev, res)
+    a_inv = np.linalg.inv(ev.hessian)
+    naive = a_inv * float(np.sum(res**2)) / max(res.size - len(theta), 1)
+    cfg = recording.config
+    realisations = None
+    notes = []
+    if noise_runs > 0 and cfg.noise:
+        keys = jax.random.split(jax.random.PRNGKey(seed), noise_runs)
+        runs = tqdm(total=noise_runs, unit="run", desc="noise runs", disable=not progress)
+        with runs:
+            realisations = noise_realisations(model, cfg, theta, keys, on_batch=runs.update)
+        realisations = realisations / sigma[None, :, None]
+        cov, ratio = _simulated_covariance(ev, res, realisations, a_inv)
+        method = f"the score's covariance over {noise_runs} simulated noise runs"
+    else:
+        cov, ratio = hac, np.ones(len(channels))
+        method = f"the Newey-West sandwich (bandwidth {bw} rows)"
+        if cfg.noise is False:
+            notes.append("the recording has no noise model (noise off): std from the residual")
+    time_s = np.asarray(recording["time_s"])
+    stat, dof, p = _level_test(res, channels, time_s, levels, bw, realisations)
+    widen = math.sqrt(stat / dof) if (p < MISMATCH_P and dof) else 1.0
+    cov = cov * widen**2
+    quality = ClosedLoopQuality(
+        channels=channels,
+        noise=tuple(float(v) for v in np.sqrt(np.mean((res * sigma[:, None]) ** 2, axis=1))),
+        noise_ratio=tuple(float(v) for v in ratio),
+        bandwidth_rows=bw,
+        correlation_inflation=tuple(float(v) for v in np.sqrt(np.diag(cov) / np.diag(naive))),
+        hac_ratio=tuple(float(v) for v in np.sqrt(np.diag(hac) / np.diag(cov))),
+        level_chi2=stat,
+        level_dof=dof,
+        level_p=p,
+        std_inflation=widen,
+        noise_runs=0 if realisations is None else noise_runs,
+    )
+    notes = [
+        f"closed-loop fit: {len(levels)} settled levels, {data.shape[1]} rows of "
+        f"{', '.join(channels)}; std from {method}",
+        *notes,
+        *quality.notes(),
+    ]
+    q_rel = math.sqrt(cov[1, 1])
+    if not q_rel < 0.5:
+        raise NotIdentified(f"{name}: Q is not identified (relative std {q_rel:.3g})")
+    d_rows = [channels.index("d_i"), channels.index("d_q")]
+    return FitResult.from_theta(
+        model="closed-loop",
+        theta=theta,
+        theta_cov=cov,
+        ref=ref,
+        sample_rate_hz=cfg.sample_rate_hz,
+        space=RESONATOR,
+        converged=True,
+        iterations=evaluations,
+        residual_rms=float(np.sqrt(np.mean((res[d_rows] * sigma[d_rows, None]) ** 2))),
+        noise_lsb=None,
+        start=start_device,
+        input=name,
+        wall_s=time.perf_counter() - t0,
+        notes=tuple(notes),
+        residual_rows=(res * sigma[:, None]).T,
+        final_step_sigma=step_sigma,
+        quality=quality,
+    )
+
+
+NOISE_RATIO_RANGE = (0.5, 2.0)
+"""A recording whose residual variance is outside this multiple of the simulated noise's
+(per channel) gets a note: the sidecar's noise model does not describe it."""
+
+
+def _simulated_covariance(ev: _Evaluation, res, realisations, a_inv):
+    r"""$A^{-1}\,\mathrm{E}[S S^\top]\,A^{-1}$ over simulated noise, scaled to the data.
+
+    $S^{(k)} = \sum_{c,n} J_{cn} e^{(k)}_{cn}$ is the score the noise of realisation $k$
+    puts on the parameters. Per channel $c$ the realisations are scaled by
+    $\sqrt{\kappa_c}$, $\kappa_c$ the data residual's variance over theirs, so that a
+    recording noisier or quieter than its sidecar says is still covered; the raw
+    second moment (not centred) keeps what the rounding does alike in every run.
+
+    **Returns:** `(covariance, kappa)`.
+    """
+    var_data = np.mean(res**2, axis=1)
+    var_sim = np.mean(realisations**2, axis=(0, 2))
+    kappa = var_data / np.maximum(var_sim, 1e-300)
+    scaled = realisations * np.sqrt(kappa)[None, :, None]
+    s = np.einsum("cnp,kcn->kp", ev.jacobian, scaled)
+    omega = s.T @ s / s.shape[0]
+    return a_inv @ omega @ a_inv, kappa

@@ -1,0 +1,197 @@
+r"""The start of a closed-loop fit: settled levels and the P-F relations they obey.
+
+In a settled lock the drive PLL holds the resonator where its phase plus the loop's
+equals the controller's (docs/design.md §15). With $\psi = \varphi_e(f) + \varphi_s -
+\varphi_0$ (electronics phase at the locked frequency, phase setpoint, demodulation
+phase) the locked frequency and the AGC's drive level $a_d$ obey, exactly for the
+linear resonator of Eq. 1 without the sense mode,
+
+$$\frac{Q(\omega^2 - \omega_x^2)}{\omega\,\omega_x} = \tan\psi, \qquad
+A_\mathrm{ref} = \tfrac12\, g\, |H(\omega)|\, a_d\, \mathrm{sinc}(f/f_s),$$
+
+$|H(\omega)| = 1/\sqrt{(\omega_x^2-\omega^2)^2 + (\omega\omega_x/Q)^2}$, $g$ the drive
+gain (ADC × DAC), $A_\mathrm{ref}$ the AGC setpoint: so $f \approx f_x(1 +
+\tan\psi/2Q)$ and $a_d \propto 1/\cos\psi$, smallest where $\psi = 0$ (the P-F
+characteristic). Every settled level (the tail of each dwell of the setpoint program;
+with the compensator on, before it starts and after it has settled) gives two such
+equations; two levels at different $\psi$ fix $f_x$, $Q$, $\varphi_e$ and $g$.
+`pf_start` solves them: a grid over $\varphi_e$ with the rest linear, then scipy's
+`least_squares` on the exact relations. Its answer starts the closed-loop fit; it is
+not the estimate (it ignores the transients, and its precision is set by a handful of
+averages).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from gyrojax.errors import NotIdentified
+from gyrojax.params import DriveMode, loop_delay_from_phase, phase_delay_deg
+
+DEG = np.pi / 180.0
+
+SETTLED_FRACTION = 0.4
+"""The settled level of a dwell is the mean of its last 40 %: after a 30° step the drive
+frequency settles to 1e-3 of the step in 1 s and the drive level in 2.2 s (3 s dwells)."""
+
+MIN_DWELL_S = 0.5
+"""Dwells shorter than this give no settled level."""
+
+FREQ_SCALE = 1e-8
+"""Relative scale of a settled frequency in `pf_start`'s residual: the P-F relation holds
+at the pf-sweep's dwell tails to 5e-9 of the frequency."""
+
+DRIVE_SCALE = 3e-4
+"""Relative scale of a settled drive level: the AGC is the slowest loop, and 1.8 s into a
+3 s dwell after a 30° step its level is still 2e-4 from the relation."""
+
+
+@dataclass(frozen=True)
+class SettledLevel:
+    """The mean of one dwell's tail: where the lock sat and how hard the AGC drove."""
+
+    start_s: float
+    stop_s: float
+    setpoint_deg: float
+    demod_phase_deg: float
+    freq_hz: float
+    drive_amplitude: float
+
+    @property
+    def control_phase_deg(self) -> float:
+        r"""$\varphi_s - \varphi_0$: the controller's share of $\psi$."""
+        return self.setpoint_deg - self.demod_phase_deg
+
+
+def settled_levels(recording) -> list[SettledLevel]:
+    """The settled levels of a telemetry recording (`gyrojax.telemetry.TelemetryRecording`).
+
+    Dwells run between the breakpoints of the phase-setpoint program and, with the
+    compensator on, its switch-on time; each gives the means of its last
+    `SETTLED_FRACTION` (at least two rows).
+    """
+    t = np.asarray(recording["time_s"])
+    env, ctl = recording.params.environment, recording.params.controller
+    end = float(t[-1])
+    cuts = {float(x) for x in np.asarray(env.phase_setpoint_times_s) if 0.0 < x < end}
+    if recording.config.compensation and 0.0 < float(ctl.compensation_on_s) < end:
+        cuts.add(float(ctl.compensation_on_s))
+    edges = [0.0, *sorted(cuts), end + 1e-9]
+    setpoint = setpoint_column(recording)
+    levels = []
+    for a, b in zip(edges[:-1], edges[1:], strict=True):
+        if b - a < MIN_DWELL_S:
+            continue
+        tail = (t >= b - SETTLED_FRACTION * (b - a)) & (t < b)
+        if tail.sum() < 2:
+            continue
+        levels.append(
+            SettledLevel(
+                start_s=a,
+                stop_s=min(b, end),
+                setpoint_deg=float(np.mean(setpoint[tail])),
+                demod_phase_deg=float(np.mean(recording["comp_phase_deg"][tail])),
+                freq_hz=float(np.mean(recording["drive_freq_hz"][tail])),
+                drive_amplitude=float(np.mean(recording["drive_amplitude"][tail])),
+            )
+        )
+    return levels
+
+
+def setpoint_column(recording) -> np.ndarray:
+    """The phase setpoint per row: the CSV column, or the sidecar's program (older files)."""
+    if "phase_setpoint_deg" in recording.columns:
+        return np.asarray(recording["phase_setpoint_deg"])
+    from gyrojax.loop.plant import environment_phase_setpoint_deg
+
+    t = np.asarray(recording["time_s"])
+    ts = recording.config.sample_period_s
+    row_start = t - (recording.config.decimation - 1) * ts
+    return np.asarray(environment_phase_setpoint_deg(recording.params.environment, row_start))
+
+
+def locked_state(fx_hz, Q, tau_s, gain, level: SettledLevel, *, fs, trim_deg, amplitude_ref):
+    """Locked frequency and drive level of the P-F relations at one settled level.
+
+    The lock condition is solved by fixed-point iteration on $\\varphi_e(f)$ (it moves
+    by 360° f τ per Hz, ~1e-5 of a degree per mHz, so three passes reach round-off).
+    """
+    wx = 2.0 * np.pi * fx_hz
+    f = fx_hz
+    for _ in range(4):
+        psi = (phase_delay_deg(f, tau_s, fs) + trim_deg + level.control_phase_deg) * DEG
+        # Q(ω² − ωx²)/(ω ωx) = tan ψ, a quadratic in ω: ω² − (ωx tanψ/Q) ω − ωx² = 0.
+        b = wx * np.tan(psi) / Q
+        w = 0.5 * (b + np.sqrt(b * b + 4.0 * wx * wx))
+        f = w / (2.0 * np.pi)
+    h = 1.0 / np.hypot(wx * wx - w * w, w * wx / Q)
+    drive = 2.0 * amplitude_ref / (gain * h * np.sinc(f / fs))
+    return f, drive
+
+
+def pf_start(recording) -> tuple[DriveMode, list[SettledLevel]]:
+    """The drive mode that the recording's settled levels imply (the P-F relations).
+
+    Raises `NotIdentified` when fewer than two levels with distinct control phases
+    exist: one settled lock gives two equations for four unknowns.
+    """
+    from scipy.optimize import least_squares
+
+    levels = settled_levels(recording)
+    phases = np.array([lv.control_phase_deg for lv in levels])
+    if len(levels) < 2 or np.ptp(phases) < 0.5:
+        raise NotIdentified(
+            f"{recording.path}: a closed-loop fit needs the lock at two or more phases "
+            f"(a phase-setpoint program such as the pf-sweep scenario, or the compensator "
+            f"moving phi_0); this recording has {len(levels)} settled level(s) spanning "
+            f"{np.ptp(phases) if len(levels) else 0.0:.3g} deg"
+        )
+    cfg, par = recording.config, recording.params
+    fs = cfg.sample_rate_hz
+    trim = float(par.electronics.carrier_phase_deg)
+    a_ref = float(par.controller.amplitude_ref)
+    f = np.array([lv.freq_hz for lv in levels])
+    a = np.array([lv.drive_amplitude for lv in levels])
+
+    # Grid over φe: f = fx + b tan(φe + ψc) and a cos(φe + ψc) = K f are then linear.
+    best = None
+    for phi_e in np.arange(-89.0, 89.0, 0.05):
+        psi = (phi_e + phases) * DEG
+        if np.max(np.abs(psi)) >= 89.0 * DEG:
+            continue
+        A = np.stack([np.ones_like(psi), np.tan(psi)], axis=1)
+        (fx, b), *_ = np.linalg.lstsq(A, f, rcond=None)
+        k = np.mean(a * np.cos(psi) / f)
+        if b <= 0 or k <= 0:
+            continue
+        cost = np.sum(((A @ [fx, b]) - f) ** 2) / (FREQ_SCALE * np.mean(f)) ** 2
+        cost += np.sum((k * f / np.cos(psi) / a - 1.0) ** 2) / DRIVE_SCALE**2
+        if best is None or cost < best[0]:
+            best = (cost, phi_e, fx, b, k)
+    if best is None:
+        raise NotIdentified(f"{recording.path}: the settled levels fit no P-F characteristic")
+    _, phi_e, fx, b, k = best
+    Q = fx / (2.0 * b)
+    tau = float(loop_delay_from_phase(phi_e - trim, fx, fs))
+    wx = 2.0 * np.pi * fx
+    gain = 2.0 * a_ref * wx * 2.0 * np.pi / (Q * k * np.sinc(fx / fs))
+
+    def residual(x):
+        fx_, Q_, tau_, g_ = fx + x[0], Q * np.exp(x[1]), tau + 1e-6 * x[2], gain * np.exp(x[3])
+        out = []
+        for lv in levels:
+            fm, am = locked_state(fx_, Q_, tau_, g_, lv, fs=fs, trim_deg=trim, amplitude_ref=a_ref)
+            out += [
+                (fm - lv.freq_hz) / (FREQ_SCALE * lv.freq_hz),
+                (am / lv.drive_amplitude - 1.0) / DRIVE_SCALE,
+            ]
+        return np.asarray(out)
+
+    sol = least_squares(residual, np.zeros(4), x_scale="jac", method="lm", xtol=1e-12)
+    x = sol.x
+    device = DriveMode(
+        f_hz=fx + x[0], Q=Q * np.exp(x[1]), loop_delay_s=tau + 1e-6 * x[2], gain=gain * np.exp(x[3])
+    )
+    return device, levels
