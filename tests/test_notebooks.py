@@ -4,6 +4,8 @@ A broken example fails the suite. Each notebook is its own test; the kernel impo
 checkout's packages (the repository root is put first on its `PYTHONPATH`) and runs in
 an unrelated empty folder, so a notebook that depends on the working directory fails.
 A warning printed to the notebook's stderr (e.g. tqdm's "IProgress not found") fails too.
+Notebooks whose work has a size read `GYROJAX_NOTEBOOK_SIZE` (set to `ci` here: the small
+size that keeps each under a minute on 2 cores; unset, a reader gets the full size).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ def test_notebook_executes(path, monkeypatch, tmp_path):
     pythonpath = os.environ.get("PYTHONPATH")
     monkeypatch.setenv("PYTHONPATH", str(ROOT) + (os.pathsep + pythonpath if pythonpath else ""))
     monkeypatch.setenv("MPLBACKEND", "Agg")
+    monkeypatch.setenv("GYROJAX_NOTEBOOK_SIZE", "ci")
     nb = nbformat.read(path, as_version=4)
     client = nbclient.NotebookClient(
         nb,
