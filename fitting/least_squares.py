@@ -134,6 +134,9 @@ class TimeDomainProblem(ResidualProblem):
         """`(DriveMode, offsets)` at the parameter vector `theta` (offsets zero if not fitted)."""
         return self.space.to_device(jnp.asarray(theta), self.ref)
 
+    def residual_size(self) -> int:
+        return self.data.size
+
     def residual_theta(self, theta):
         device, offsets = self.device(theta)
         model = self.model(device, offsets if self.space.has_offsets else None)
@@ -156,10 +159,15 @@ class TimeDomainProblem(ResidualProblem):
 
         def unit_gain(t):
             device, _ = space.to_device(jnp.concatenate([t, theta[i_gain:]]), self.ref)
-            m = self.model(DriveMode(device.f_hz, device.Q, device.loop_delay_s, 1.0))
-            return m, m
+            x, valid = self.model.unit_displacement(device)
+            return x, (x, valid)
 
-        dm, m = jax.jacfwd(unit_gain, has_aux=True)(theta[:i_gain])  # (rows, 2, 3), (rows, 2)
+        # Only the resonator goes through forward mode; the demodulator and LPF are
+        # linear, so the displacement and its tangents are demodulated together.
+        dx, (x, valid) = jax.jacfwd(unit_gain, has_aux=True)(theta[:i_gain])  # (dec, rows, 3)
+        both = self.model.demodulate(jnp.concatenate([x[..., None], dx], axis=-1))
+        m = jnp.where(valid, both[..., 0], jnp.nan)  # (rows, 2), NaN outside the delay line
+        dm = jnp.where(valid, both[..., 1:], 0.0)  # (rows, 2, 3)
         gain = space.value("gain", theta, self.ref)
         rows = gain * m - self.data
         cols = [gain * dm, gain * m[..., None]]

@@ -1,7 +1,37 @@
 r"""What a fit compares: the two sweep models, and the recorded rows in their layout.
 
 `TimeDomainModel` is the exact signal chain of `gyrojax.sweep.SweepModel`
-(delayed-ZOH resonator with its transient, DDS, mixers, LPF from zero state, decimation).
+(delayed-ZOH resonator with its transient, DDS, mixers, LPF from zero state, decimation),
+written for a fit: the same recurrences in the same order, with two changes that cost
+nothing in accuracy and much in time.
+
+- *The drive mode's discretisation in closed form* (`discretize_drive`). `SweepModel`
+  takes $e^{At}$ and $\int_0^t e^{A\sigma}d\sigma\,B$ from a balanced Padé `expm` of the
+  3×3 Van Loan matrix; for $A = [[0, 1], [-\omega^2, -\omega/Q]]$ both have a closed form
+  (below), a few dozen scalar operations against the `expm`'s hundreds (five Padé orders,
+  an LU solve, 16 conditional squarings), whose forward-mode derivative made up half of
+  the fit's XLA compile time (measured on the 20 s chirp: ~5 s of ~9 s on 2 loaded
+  cores) and a third of its tracing. The two agree to 2e-15 of the largest entry over
+  $f$ 100 Hz–25 kHz, $Q$ 1–1e7, $\tau$ 0–30 µs, $f_s$ 100–500 kHz (tests: 1e-14).
+- *The demodulator's block kernels as matrix products*: `SweepModel.demodulate`'s
+  `einsum("jq,jnc->nqc")` lowers on XLA:CPU to a dot whose layout costs ~40× a plain
+  `(q, D) @ (D, rows)` product per channel (176 ms against 4.6 ms per evaluation of the
+  20 s chirp).
+
+The outputs agree with `SweepModel` to round-off (~1e-15 of $\max|D|$; tests: 1e-12),
+far below what moves a fit (a relative error $\epsilon$ in $A_d$ moves $f$ by
+~$\epsilon f_s/2\pi$, 3e-12 Hz at 200 kHz for $\epsilon$ = 1e-16, against the bundled
+chirp's $\sigma_f$ = 1.3e-8 Hz).
+
+**Closed form.** With $a = \omega/2Q$, $b^2 = \omega^2 - a^2$, $c = \cos bt$,
+$s = \sin(bt)/b$ (cosh, sinh for $b^2 < 0$; $s = t$ at $b = 0$):
+$e^{At} = e^{-at}\begin{bmatrix} c + as & s\\ -\omega^2 s & c - as\end{bmatrix}$,
+$\Gamma(t) = \int_0^t e^{A\sigma}d\sigma\,B = [\gamma_x, e^{-at}s]^\top$ with
+$\omega^2\gamma_x = 1 - e^{-at}(c + as) = -\mathrm{expm1}(-at) - a e^{-at}s + 2e^{-at}\sin^2(bt/2)$
+(no cancellation of $1 - c$). Then $A_d = e^{At_0}e^{At_1}$, $\Gamma_0 = \Gamma(t_0)$,
+$\Gamma_1 = e^{At_0}\Gamma(t_1)$, $t_0 = (1-\alpha)T_s$, $t_1 = \alpha T_s$, as in
+`gyrojax.plant.discretize`.
+
 `steady_state_response` is the Lorentzian-with-delay a user would otherwise fit,
 $D_I + jD_Q = \tfrac12 a\,g\,H(f)\,\mathrm{sinc}(fT_s)\,e^{-j2\pi f(\tau+T_s/2)}e^{-j\varphi_0}$,
 $H(f) = 1/(\omega_0^2-\omega^2+j\omega\omega_0/Q)$ (Eqs. 18–21 with the resonator's
@@ -15,15 +45,18 @@ What the fit moves, the parameter vector $\theta$ and its transforms, is
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from gyrojax.dsp import block_filter
 from gyrojax.io import SweepRecording
 from gyrojax.params import DriveMode
-from gyrojax.sweep import SweepConfig, SweepModel
+from gyrojax.plant import DiscretePlant, split_delay
+from gyrojax.sweep import SweepConfig, SweepModel, check_memory
 
-__all__ = ["TimeDomainModel", "recording_rows", "steady_state_response"]
+__all__ = ["TimeDomainModel", "discretize_drive", "recording_rows", "steady_state_response"]
 
 
 def recording_rows(recording: SweepRecording) -> np.ndarray:
@@ -38,50 +71,209 @@ def recording_rows(recording: SweepRecording) -> np.ndarray:
     return np.stack([np.asarray(recording.d_i), np.asarray(recording.d_q)], axis=-1)
 
 
+def _oscillator(w, Q, t):
+    r"""$e^{At}$ and $\Gamma(t)$ of the drive mode at the times `t` (any shape; module docstring).
+
+    **Returns:** `(phi, gamma)`, shapes `(2, 2, *t.shape)` and `(2, *t.shape)`.
+    """
+    a = 0.5 * w / Q
+    beta = w * w - a * a  # b², negative when overdamped
+    under = beta > 0
+    r = jnp.sqrt(jnp.abs(beta))
+    r_safe = jnp.where(r > 0, r, 1.0)
+    rt = r * t
+    c = jnp.where(under, jnp.cos(rt), jnp.cosh(rt))
+    s = jnp.where(r > 0, jnp.where(under, jnp.sin(rt), jnp.sinh(rt)) / r_safe, t)
+    half = jnp.where(under, jnp.sin(0.5 * rt), jnp.sinh(0.5 * rt))
+    one_minus_c = jnp.where(under, 2.0, -2.0) * half * half
+    e = jnp.exp(-a * t)
+    es = e * s
+    phi = jnp.stack([jnp.stack([e * c + a * es, es]), jnp.stack([-(w * w) * es, e * c - a * es])])
+    gx = (-jnp.expm1(-a * t) - a * es + e * one_minus_c) / (w * w)
+    return phi, jnp.stack([gx, es])
+
+
+def discretize_drive(device: DriveMode, sample_rate_hz: float) -> tuple[DiscretePlant, Array]:
+    """`gyrojax.plant.discretize_drive_mode` in closed form: `(DiscretePlant, d)`.
+
+    Same delay split (`gyrojax.plant.split_delay`), same plant to ~1e-15 (module
+    docstring); the gain is not used.
+    """
+    d, alpha = split_delay(device.loop_delay_s, sample_rate_hz)
+    ts = 1.0 / sample_rate_hz
+    w = 2.0 * jnp.pi * device.f_hz
+    t = jnp.stack([(1.0 - alpha) * ts, alpha * ts])
+    phi, gamma = _oscillator(w, device.Q, t)
+    phi0, phi1 = phi[..., 0], phi[..., 1]
+    return (
+        DiscretePlant(Ad=phi0 @ phi1, gamma0=gamma[:, 0:1], gamma1=phi0 @ gamma[:, 1:2]),
+        d,
+    )
+
+
 class TimeDomainModel(eqx.Module):
     r"""The exact sweep chain, noise-free, as `(rows, 2)` = $[D_I, D_Q]$ per row.
 
-    Wraps a `SweepModel` whose drive code is advanced by one sample and evaluates it at
-    $\tau + T_s$: identical arithmetic, but delays down to $-T_s$ are representable
-    (`SweepModel` clips the whole-sample delay at 0), so a loop without delay sits in
-    the interior of the parameter space. Outside $(-T_s, \tau_\max)$ (`max_loop_delay_s`,
-    at least `gyrojax.sweep.MAX_LOOP_DELAY_S`) the output is NaN, which the least-squares
-    solver rejects as a failed step.
+    The chain of `SweepModel` with its drive code advanced by one sample and evaluated at
+    $\tau + T_s$: identical arithmetic up to round-off (module docstring), but delays
+    down to $-T_s$ are representable (`SweepModel` clips the whole-sample delay at 0),
+    so a loop without delay sits in the interior of the parameter space. Outside
+    $(-T_s, \tau_\max)$ (`max_loop_delay_s`, at least `gyrojax.sweep.MAX_LOOP_DELAY_S`)
+    the output is NaN, which the least-squares solver rejects as a failed step.
 
     **Arguments:**
 
-    - `config`: the sweep description (or pass a prebuilt `sweep_model=`).
+    - `config`: the sweep description.
+    - `sweep_model`: a prebuilt `SweepModel(config)` whose references and filter
+      kernels to share (optional).
     """
 
-    sweep: SweepModel
+    config: SweepConfig = eqx.field(static=True)
+    drive_code: Float[Array, " n"]  # u_{k+1} for k = -nbuf .. rows*dec - 1
+    ref_sin: Float[Array, "dec rows"]
+    ref_cos: Float[Array, "dec rows"]
+    filt_A_L: Float[Array, "q q"]
+    filt_c_last: Float[Array, " q"]
+    filt_k: Float[Array, " dec"]
+    filt_M: Float[Array, "dec q"]
     sample_period_s: float = eqx.field(static=True)
     max_loop_delay_s: float = eqx.field(static=True)
 
     def __init__(self, config: SweepConfig, sweep_model: SweepModel | None = None):
-        sweep = SweepModel(config) if sweep_model is None else sweep_model
-        n = config.n_rows * config.decimation
-        # drive_code[nbuf + k] = u_k; the advanced code holds u_{k+1} there.
-        last = jnp.asarray(config.drive_code(np.array([n])))
-        advanced = jnp.concatenate([sweep.drive_code[1:], last])
-        self.sweep = eqx.tree_at(lambda m: m.drive_code, sweep, advanced)
+        dec, rows = config.decimation, config.n_rows
+        nbuf = config.delay_line_length
+        n = rows * dec
+        self.config = config
+        if sweep_model is None:
+            check_memory(config)
+            # One DDS phase for the drive code (u_k = a sin 2π θ_k, 0 before the sweep)
+            # and the references, as `SweepConfig.drive_code` and `SweepModel` compute it.
+            phase = config.stimulus.phase_cycles(np.arange(n + 1), config.sample_rate_hz)
+            u = config.stimulus.amplitude * np.sin(2.0 * np.pi * phase)
+            # drive_code[nbuf + k] = u_{k+1}, k = -nbuf .. n - 1.
+            self.drive_code = jnp.asarray(np.concatenate([np.zeros(nbuf - 1), u]))
+            arg = 2.0 * np.pi * phase[:n] + np.deg2rad(config.demod_phase_deg)
+            self.ref_sin = jnp.asarray(np.sin(arg).reshape(rows, dec).T)
+            self.ref_cos = jnp.asarray(np.cos(arg).reshape(rows, dec).T)
+            bf = block_filter(config.lowpass.sos(), dec)
+            self.filt_A_L = jnp.asarray(bf.A_L)
+            self.filt_c_last = jnp.asarray(bf.c_last)
+            self.filt_k = jnp.asarray(bf.k)
+            self.filt_M = jnp.asarray(bf.M)
+        else:
+            last = config.drive_code(np.array([n]))
+            self.drive_code = jnp.asarray(
+                np.concatenate([np.asarray(sweep_model.drive_code)[1:], last])
+            )
+            self.ref_sin = sweep_model.ref_sin
+            self.ref_cos = sweep_model.ref_cos
+            self.filt_A_L = sweep_model.filt_A_L
+            self.filt_c_last = sweep_model.filt_c_last
+            self.filt_k = sweep_model.filt_k
+            self.filt_M = sweep_model.filt_M
         self.sample_period_s = config.sample_period_s
         # SweepModel clips the whole-sample delay at delay_line_length - 2.
-        self.max_loop_delay_s = (config.delay_line_length - 2) * config.sample_period_s
+        self.max_loop_delay_s = (nbuf - 2) * config.sample_period_s
 
-    @property
-    def config(self) -> SweepConfig:
-        return self.sweep.config
+    def displacement(self, device: DriveMode) -> Float[Array, "dec rows"]:
+        """Drive displacement $x(kT_s)$ of the advanced drive code, `[j, n]` for $k = nD + j$.
 
-    def __call__(self, device: DriveMode, offsets=None) -> Float[Array, "rows 2"]:
+        `SweepModel.displacement` with the closed-form plant; its 2×2 products written
+        out elementwise (XLA:CPU runs the tiny batched dots of a forward-mode Jacobian
+        ~8× slower than the fused elementwise arithmetic, in the same order).
+        """
+        cfg = self.config
+        dec, rows = cfg.decimation, cfg.n_rows
+        nbuf = cfg.delay_line_length
+        plant, d = discretize_drive(device, cfg.sample_rate_hz)
+        d = jnp.clip(d, 0, nbuf - 2)
+        u0 = jax.lax.dynamic_slice(self.drive_code, (nbuf - d,), (rows * dec,))
+        u1 = jax.lax.dynamic_slice(self.drive_code, (nbuf - d - 1,), (rows * dec,))
+        u0 = u0.reshape(rows, dec).T
+        u1 = u1.reshape(rows, dec).T
+        Ad = plant.Ad
+        g0 = plant.gamma0[:, 0]
+        g1 = plant.gamma1[:, 0]
+
+        # Response of every block from zero state, all blocks at once.
+        def within(p, xs):
+            a, b = xs
+            x0 = Ad[0, 0] * p[0] + Ad[0, 1] * p[1] + g0[0] * a + g1[0] * b
+            x1 = Ad[1, 0] * p[0] + Ad[1, 1] * p[1] + g0[1] * a + g1[1] * b
+            return (x0, x1), p[0]
+
+        zeros = jnp.zeros(rows, self.drive_code.dtype)
+        (e0, e1), x_part = jax.lax.scan(within, (zeros, zeros), (u0, u1))
+
+        # Block-start states s_n, then the free response A_d^j s_n inside each block.
+        Ad_L = jnp.linalg.matrix_power(Ad, dec)
+
+        def across(s, p):
+            s0 = Ad_L[0, 0] * s[0] + Ad_L[0, 1] * s[1] + p[0]
+            s1 = Ad_L[1, 0] * s[0] + Ad_L[1, 1] * s[1] + p[1]
+            return (s0, s1), s
+
+        zero = jnp.zeros((), self.drive_code.dtype)
+        _, (s0, s1) = jax.lax.scan(across, (zero, zero), (e0, e1))
+
+        def powers(P, _):
+            return _mul2(P, Ad), P[0]
+
+        _, first_rows = jax.lax.scan(powers, jnp.eye(2), None, length=dec)
+        return x_part + (first_rows[:, 0:1] * s0[None, :] + first_rows[:, 1:2] * s1[None, :])
+
+    def demodulate(self, x_m: Float[Array, "dec rows *c"]) -> Float[Array, "rows 2 *c"]:
+        """LPF'd mixer outputs $[D_I, D_Q]$ at the rows from ADC readings `x_m`.
+
+        Linear in `x_m`: every trailing index of `x_m` is an independent reading (a
+        Jacobian column), demodulated by the same matrix products.
+        """
+        dec, rows = x_m.shape[:2]
+        tail = x_m.shape[2:]
+        x = x_m.reshape(dec, rows, -1)
+        v = jnp.stack([x * self.ref_sin[..., None], x * self.ref_cos[..., None]], axis=2)
+        v = v.reshape(dec, -1)  # (dec, rows · 2 · c)
+        direct = (self.filt_k @ v).reshape(rows, -1)
+        drive = (self.filt_M.T @ v).reshape(-1, rows, direct.shape[1])  # (q, rows, 2c)
+
+        def across(q, xs):
+            g, dk = xs
+            y = self.filt_c_last @ q + dk
+            return self.filt_A_L @ q + g, y
+
+        q0 = jnp.zeros((self.filt_A_L.shape[0], direct.shape[1]), x.dtype)
+        _, y = jax.lax.scan(across, q0, (jnp.moveaxis(drive, 1, 0), direct))
+        return y.reshape(rows, 2, *tail)
+
+    def unit_displacement(self, device: DriveMode):
+        r"""`(x, valid)`: the displacement at $\tau + T_s$ (gain not applied) and whether
+        $\tau$ lies in $(-T_s, \tau_\max)$."""
         ts = self.sample_period_s
         tau = device.loop_delay_s
         valid = (tau > -ts) & (tau < self.max_loop_delay_s)
         shifted = DriveMode(device.f_hz, device.Q, jnp.clip(tau, -ts, None) + ts, device.gain)
-        d_i, d_q = self.sweep(shifted)
-        d = jnp.stack([d_i, d_q], axis=-1)
+        return self.displacement(shifted), valid
+
+    def __call__(self, device: DriveMode, offsets=None) -> Float[Array, "rows 2"]:
+        x, valid = self.unit_displacement(device)
+        d = device.gain * self.demodulate(x)
         if offsets is not None:
             d = d + offsets
         return jnp.where(valid, d, jnp.nan)
+
+
+def _mul2(P, A):
+    """2×2 matrix product written out (same order as a dot of length 2)."""
+    return jnp.stack(
+        [
+            jnp.stack(
+                [P[0, 0] * A[0, 0] + P[0, 1] * A[1, 0], P[0, 0] * A[0, 1] + P[0, 1] * A[1, 1]]
+            ),
+            jnp.stack(
+                [P[1, 0] * A[0, 0] + P[1, 1] * A[1, 0], P[1, 0] * A[0, 1] + P[1, 1] * A[1, 1]]
+            ),
+        ]
+    )
 
 
 def steady_state_response(

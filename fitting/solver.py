@@ -111,6 +111,11 @@ class ResidualProblem(eqx.Module):
     def residual(self, y: Float[Array, " p"]) -> Float[Array, " n"]:
         return self.residual_theta(self.theta(y))
 
+    def residual_size(self) -> int:
+        """Length of the residual vector (static). Traced once by default; subclasses
+        that know it say so, and `solve` then traces the residual only inside its loop."""
+        return jax.eval_shape(self.residual, jnp.zeros_like(self.theta0)).shape[0]
+
     def residual_and_jacobian(self, y: Float[Array, " p"]):
         """`(r, ∂r/∂y)` in one forward pass (`jax.jacfwd`, all tangents at once).
 
@@ -222,9 +227,9 @@ def solve(problem: ResidualProblem, *, max_steps: int = 64, atol: float = DEFAUL
     p = problem.theta0.shape[0]
     dtype = problem.theta0.dtype
     y0 = jnp.zeros(p, dtype)
-    r_struct, j_struct = jax.eval_shape(problem.residual_and_jacobian, y0)
-    zero_r = jnp.zeros(r_struct.shape, r_struct.dtype)
-    zero_j = jnp.zeros(j_struct.shape, j_struct.dtype)
+    n = problem.residual_size()
+    zero_r = jnp.zeros(n, dtype)
+    zero_j = jnp.zeros((n, p), dtype)
     inf = jnp.asarray(jnp.inf, dtype)
     init = _State(
         y=y0,
