@@ -16,7 +16,14 @@ $h = DT_s$,
 
 an LTI first-order recursion (`scipy.signal.lfilter`). The demodulated output is
 $D_I + jD_Q = j\,g\,e^{-j\varphi_0}\,y\,e^{-j\theta}$ (Eqs. 18–21), low-pass filtered by
-the LPF's exact block response to an input held over each block.
+the LPF's exact block response to an input held over each block: the row-rate system
+$(A^D, \sum_j M_j, c, \sum_j k_j)$ of `gyrojax.dsp.block_filter`, applied as its impulse
+response (iterated from the block filter, as the chain iterates it, until it has decayed
+below 1e-17 of its peak) by FFT convolution. A transfer-function or SOS form would need
+the poles of $A^D$ from an eigen-decomposition, which is ill-conditioned for narrow,
+high-order LPFs: for a 6th-order 5 Hz LPF at 500 kHz, decimation 500, it returned a pole
+of modulus 1.0066 for the true 0.9919, and the filtered basis overflowed to inf over
+the recording's rows (`tests/test_fit_model.py`).
 
 **Fit.** For fixed $(f_0, Q)$ the output is linear in the complex factor
 $C = g\,e^{-j\omega_0(\tau + T_s/2)}$, which is solved in closed form (variable
@@ -31,6 +38,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.fft
 import scipy.optimize
 import scipy.signal
 
@@ -41,7 +49,7 @@ from gyrojax.sweep import SweepConfig
 
 from .steady_state import StartEstimate
 
-__all__ = ["EnvelopeFit", "EnvelopeModel", "fit_envelope"]
+__all__ = ["EnvelopeFit", "EnvelopeModel", "fit_envelope", "row_impulse_response"]
 
 N_GRID_F = 13
 N_GRID_Q = 7
@@ -73,9 +81,19 @@ class EnvelopeModel:
         self.demod_rot = np.exp(-1j * math.radians(config.demod_phase_deg))
         bf = block_filter(config.lowpass.sos(), dec)
         # LPF response to an input held over each block: an LTI system at the row rate.
-        A, B, C, Dd = bf.A_L, bf.M.sum(axis=0), bf.c_last, bf.k.sum()
-        z, p, k = scipy.signal.ss2zpk(A, B[:, None], C[None, :], np.array([[Dd]]))
-        self.lpf_sos = scipy.signal.zpk2sos(z, p, k)
+        h = row_impulse_response(bf.A_L, bf.M.sum(axis=0), bf.c_last, bf.k.sum(), rows)
+        self.lpf_fft_len = scipy.fft.next_fast_len(rows + h.size - 1)
+        self.lpf_fft = np.fft.fft(h, self.lpf_fft_len)
+        # Parameter-independent factors of `basis`, computed once.
+        self.rot_start = np.exp(1j * self.theta_start)
+        self.rot_end = np.exp(-1j * self.theta_end)
+        self.rot_block = np.exp(1j * self.omega * self.h)
+        self.zoh = np.sinc(self.omega / (2.0 * np.pi) * self.sample_period_s)
+
+    def lowpass(self, d: np.ndarray) -> np.ndarray:
+        """The row-rate LPF of a complex row sequence (from rest), by FFT convolution."""
+        n = d.shape[0]
+        return np.fft.ifft(np.fft.fft(d, self.lpf_fft_len) * self.lpf_fft)[:n]
 
     def basis(self, f0_hz: float, Q: float) -> np.ndarray:
         """Complex output per row for $C = 1$ (so that the model is $D = C\\cdot$ basis)."""
@@ -83,14 +101,44 @@ class EnvelopeModel:
         wd = w0 * math.sqrt(max(1.0 - 0.25 / Q**2, 1e-12))
         p = complex(-0.5 * w0 / Q, wd)
         alpha = np.exp(p * self.h)
-        beta = np.exp(1j * self.theta_start) * (
-            (np.exp(1j * self.omega * self.h) - alpha) / (1j * self.omega - p)
-        )
+        beta = self.rot_start * ((self.rot_block - alpha) / (1j * self.omega - p))
         y = scipy.signal.lfilter([1.0], [1.0, -alpha], beta)
-        zoh = np.sinc(self.omega / (2.0 * math.pi) * self.sample_period_s)
-        b = -self.amplitude * zoh / (4.0 * wd)
-        d = 1j * self.demod_rot * b * y * np.exp(-1j * self.theta_end)
-        return scipy.signal.sosfilt(self.lpf_sos, d)
+        b = -self.amplitude * self.zoh / (4.0 * wd)
+        d = 1j * self.demod_rot * b * y * self.rot_end
+        return self.lowpass(d)
+
+
+IMPULSE_RESPONSE_DECAY = 1e-17
+"""`row_impulse_response` stops where the state has decayed below this fraction of its
+largest norm (the rest of the response is below float64's resolution of the filtered
+basis)."""
+
+
+def row_impulse_response(A, B, c, d: float, rows: int) -> np.ndarray:
+    r"""Impulse response $h_0 = d$, $h_n = c\,A^{n-1}B$ of a row-rate state-space filter.
+
+    Iterated as the chain iterates its LPF state (stable wherever the chain is, whatever
+    the conditioning of $A$'s eigenvectors), at most `rows` long, shorter once the state
+    has decayed below `IMPULSE_RESPONSE_DECAY` of its largest norm.
+    """
+    A = np.asarray(A, dtype=np.float64)
+    q = np.asarray(B, dtype=np.float64)
+    c = np.asarray(c, dtype=np.float64)
+    h = np.empty(rows)
+    h[0] = d
+    peak = 0.0
+    n = 1
+    while n < rows:
+        h[n] = c @ q
+        size = float(np.max(np.abs(q)))
+        if not math.isfinite(size):
+            raise ValueError("row-rate LPF is not stable (its impulse response diverges)")
+        peak = max(peak, size)
+        n += 1
+        if size <= IMPULSE_RESPONSE_DECAY * peak:
+            break
+        q = A @ q
+    return h[:n]
 
 
 @dataclass(frozen=True)

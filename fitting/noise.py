@@ -307,24 +307,16 @@ class RowNoiseWhitener(eqx.Module):
         return out.reshape(r.shape[0], *tail)
 
     def color(self, white_rows) -> np.ndarray:
-        r"""Inverse of `whiten` (numpy): residual rows whose innovations are `white_rows`.
+        r"""Inverse of `whiten` (returned as numpy): residual rows whose innovations are
+        `white_rows`.
 
         $r_n = \sqrt{s_n}\,w_n + c\cdot\hat q_n$, $\hat q_{n+1} = A\hat q_n + K_n\sqrt{s_n}\,w_n$.
         Recovers the raw residual from a whitened one without evaluating the model again.
+        A jitted `lax.scan` like `whiten` (a Python loop over the rows cost 0.2–0.5 s on
+        the bundled chirp's 20 000 rows).
         """
         w = np.asarray(white_rows, dtype=np.float64)
-        flat = w.reshape(w.shape[0], -1)
-        A = np.asarray(self.A)
-        c = np.asarray(self.c)
-        K = np.asarray(self.gains)
-        std = 1.0 / np.asarray(self.inv_std)
-        q = np.zeros((A.shape[0], flat.shape[1]))
-        out = np.empty_like(flat)
-        for n in range(flat.shape[0]):
-            e = std[n] * flat[n]
-            out[n] = e + c @ q
-            q = A @ q + np.outer(K[n], e)
-        return out.reshape(w.shape)
+        return np.asarray(_color_rows(self, jnp.asarray(w)))
 
     def log_likelihood(
         self, residual_rows: Float[Array, "rows ..."], sigma_lsb
@@ -379,3 +371,20 @@ def row_noise_covariance(config: SweepConfig, rows: int, floor: float = 0.0) -> 
 def whiten_rows(whitener: RowNoiseWhitener, rows):
     """`whitener.whiten(rows)`, compiled once per whitener structure and row shape."""
     return whitener.whiten(rows)
+
+
+@eqx.filter_jit
+def _color_rows(whitener: RowNoiseWhitener, white):
+    """`RowNoiseWhitener.color` as a scan over rows, any trailing shape."""
+    flat = white.reshape(white.shape[0], -1)
+    std = 1.0 / whitener.inv_std
+
+    def step(q, xs):
+        w_n, K_n, s_n = xs
+        e = s_n * w_n
+        out = e + whitener.c @ q
+        return whitener.A @ q + K_n[:, None] * e[None, :], out
+
+    q0 = jnp.zeros((whitener.A.shape[0], flat.shape[1]), flat.dtype)
+    _, out = jax.lax.scan(step, q0, (flat, whitener.gains, std))
+    return out.reshape(white.shape)

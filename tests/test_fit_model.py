@@ -171,3 +171,54 @@ def test_outside_the_delay_line_is_nan():
     for tau in (-1.5 * ts, model.max_loop_delay_s + ts):
         out = model(DriveMode(device.f_hz, device.Q, tau, device.gain))
         assert np.all(np.isnan(np.asarray(out)))
+
+
+def test_envelope_lowpass_matches_the_block_filter():
+    """The envelope's row-rate LPF (impulse response by FFT) is the chain's row recursion."""
+    from fitting.envelope import EnvelopeModel
+    from gyrojax.dsp import block_filter
+
+    config = CASES[2][0]
+    env = EnvelopeModel(config)
+    rng = np.random.default_rng(3)
+    d = rng.standard_normal(config.n_rows) + 1j * rng.standard_normal(config.n_rows)
+    bf = block_filter(config.lowpass.sos(), config.decimation)
+    B, D = bf.M.sum(axis=0), bf.k.sum()
+    q = np.zeros(bf.A_L.shape[0], complex)
+    ref = np.empty_like(d)
+    for n, u in enumerate(d):
+        ref[n] = bf.c_last @ q + D * u
+        q = bf.A_L @ q + B * u
+    got = env.lowpass(d)
+    # Both accumulate the LPF's round-off along the rows (~3e-11 here).
+    assert np.max(np.abs(got - ref)) <= 1e-9 * np.max(np.abs(ref))
+
+
+def test_envelope_of_a_narrow_sixth_order_lpf_does_not_overflow():
+    """6th-order 5 Hz LPF at 500 kHz, decimation 500 (1 kHz rows), Q = 1e3 at 5 kHz: the
+    SOS form of the row-rate LPF (poles from an eigen-decomposition of A^D) had a pole of
+    modulus 1.0066 and the basis overflowed; the impulse response is exact."""
+    import warnings
+
+    from fitting.envelope import fit_envelope
+    from fitting.steady_state import estimate_start
+    from gyrojax.synthetic import synthesize_sweep
+
+    config = SweepConfig(
+        Chirp(4990.0, 5010.0, 1.0),
+        sample_rate_hz=500e3,
+        lpf_order=6,
+        lpf_cutoff_hz=5.0,
+        decimation=500,
+        adc_bits=20,
+    )
+    truth = DriveMode(5000.0, 1e3, 3e-6, 1e10)
+    rec = synthesize_sweep(truth, config, 3.0, seed=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no overflow, no invalid value
+        fit = fit_envelope(rec, estimate_start(rec))
+    # A start for Levenberg–Marquardt (before: relative residual 0.999, no start at all).
+    assert fit.relative_residual < 2e-3
+    bandwidth = 5000.0 / 1e3
+    assert abs(float(fit.device.f_hz) - 5000.0) < 1e-2 * bandwidth
+    assert abs(float(fit.device.Q) / 1e3 - 1.0) < 1e-2
