@@ -1,0 +1,286 @@
+"""Closed-loop identification: P-F relations, derivatives, accuracy, coverage, the CLI.
+
+Oracles: the steady-state lock relations of a linear resonator (`locked_state`, closed
+form), central finite differences of the simulator (derivatives), the simulated truth
+(accuracy), binomial bounds over seeds (coverage), direct sums (Newey–West).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.stats import binom
+
+from fitting.closed_loop_fit import autocorrelation, fit_closed_loop, long_run_covariance
+from fitting.closed_loop_model import ClosedLoopModel
+from fitting.closed_loop_start import locked_state, pf_start, settled_levels
+from fitting.parameters import RESONATOR, ParameterReference
+from gyrojax.cli import main
+from gyrojax.errors import NotIdentified
+from gyrojax.loop import simulate_closed_loop
+from gyrojax.params import DriveMode
+from gyrojax.scenario import build_scenario
+from gyrojax.telemetry import read_telemetry, truth_block, write_telemetry
+
+SHORT_S = 8.0
+"""A short pf-sweep: the 3 s lock, then seven setpoints of 0.71 s (1.6 M steps)."""
+
+
+def _record(tmp, sc, seed, name):
+    tel = simulate_closed_loop(sc.params, sc.config, jax.random.PRNGKey(seed))
+    stem = tmp / name
+    write_telemetry(stem, tel, sc.params, sc.config, seed=seed, scenario=sc.name)
+    return read_telemetry(f"{stem}.csv")
+
+
+@pytest.fixture(scope="module")
+def short_sweep():
+    return build_scenario("pf-sweep", duration_s=SHORT_S)
+
+
+@pytest.fixture(scope="module")
+def short_recording(short_sweep, tmp_path_factory):
+    return _record(tmp_path_factory.mktemp("pf"), short_sweep, 3, "pf_short")
+
+
+def _truth_device(sc) -> DriveMode:
+    t = truth_block(sc.params, sc.config)
+    return DriveMode(t["f_hz"], t["Q"], t["loop_delay_s"], t["gain"])
+
+
+@pytest.fixture(scope="module")
+def exact_sweep():
+    """The default pf-sweep (3 s dwells) without noise and with an ideal ADC."""
+    sc = build_scenario("pf-sweep", noise=False)
+    return dataclasses.replace(sc, config=sc.config.with_(adc_bits=None))
+
+
+@pytest.fixture(scope="module")
+def exact_recording(exact_sweep, tmp_path_factory):
+    return _record(tmp_path_factory.mktemp("exact"), exact_sweep, 0, "pf_exact")
+
+
+def test_settled_lock_obeys_the_pf_relations(exact_sweep, exact_recording):
+    """Noise-free, ideal ADC, 3 s dwells: each settled level is the closed-form lock.
+
+    Tolerance: the dwell tails are 1.8 s after a step, where the drive frequency has
+    settled to 1e-3 of the step and the drive level to 2e-3 (the AGC is slower;
+    `PF_SWEEP_DWELL_S`); steps are at most 30° here.
+    """
+    sc, rec = exact_sweep, exact_recording
+    dev = _truth_device(sc)
+    levels = settled_levels(rec)
+    assert len(levels) == 8
+    a_ref = float(sc.params.controller.amplitude_ref)
+    prev = None
+    for lv in levels:
+        f, a = locked_state(
+            dev.f_hz, dev.Q, dev.loop_delay_s, dev.gain, lv,
+            fs=sc.config.sample_rate_hz, trim_deg=0.0, amplitude_ref=a_ref,
+        )  # fmt: skip
+        if prev is not None:
+            step_f, step_a = abs(f - prev[0]), abs(a - prev[1])
+            assert abs(lv.freq_hz - f) <= 1e-3 * step_f + 1e-9 * f
+            assert abs(lv.drive_amplitude - a) <= 2e-3 * step_a + 1e-9 * a
+        prev = (f, a)
+    # f ≈ fx(1 + tan ψ / 2Q): the slope over ±30° is the P-F characteristic.
+    phases = np.array([lv.control_phase_deg for lv in levels])
+    f = np.array([lv.freq_hz for lv in levels])
+    assert np.all(np.diff(f[1:]) > 0) and np.all(np.diff(phases[1:]) > 0)
+
+
+def test_pf_start_from_settled_levels(exact_sweep, exact_recording):
+    """The P-F start on settled levels (the test above bounds how settled they are).
+
+    Bounds from those: levels within 1e-3 of 0.04 Hz steps give fx to ~1e-4 Hz and the
+    slope fx/2Q to 1e-3; the slope's zero crossing moves by δf/(fx/2Q) = 2e-4 rad,
+    τ by 9 ns; drive levels within 2e-3 of their steps (scale 3e-4) give the gain to
+    ~1e-3.
+    """
+    dev, levels = pf_start(exact_recording)
+    truth = _truth_device(exact_sweep)
+    assert len(levels) == 8
+    assert abs(float(dev.f_hz) - truth.f_hz) < 1e-3
+    assert abs(float(dev.Q) / truth.Q - 1) < 2e-3
+    assert abs(float(dev.gain) / truth.gain - 1) < 5e-3
+    assert abs(float(dev.loop_delay_s) - truth.loop_delay_s) < 20e-9
+
+
+def test_jacobian_matches_finite_differences(short_recording, short_sweep):
+    """Forward-mode tangents of the loop against central differences, per parameter.
+
+    From the locked state at 3 s (held fixed) through the five seconds of setpoint steps:
+    the start from rest has discrete events (the AGC leaves its drive limit, the PLL's
+    lock detector switches on) whose block moves with θ, so a finite difference across
+    one is a jump, not a derivative; after lock the loop is smooth in θ. The fit's
+    Jacobian is the same tangent code (`closed_loop_jvp`) over the whole run.
+
+    Tolerance: with D(h) the central difference, D(h) - D'(θ) ≈ c h², so D(h/2) is off
+    by about |D(h) - D(h/2)|/3, plus the simulator's round-off ε over h: D(h/2) carries
+    up to 2ε/h. ε is measured, as the largest |y(θ+δ) - y(θ) - δ·J| at δ = 1e-5 h (the
+    linear part, removed by the tangent, is then far below it): ~1e-10 of |D_I| after
+    a million steps at Q = 8130. Allowance: |D(h) - D(h/2)|/3 + 4ε/h, which must also
+    stay below 1e-3 of the derivative's size for the check to mean anything.
+    """
+    from gyrojax.loop.run import scan_rows
+    from gyrojax.loop.step import initial_state
+
+    truth = _truth_device(short_sweep)
+    ref = ParameterReference.of(truth)
+    model = ClosedLoopModel(short_recording.params, short_recording.config, ref)
+    cfg, key = model.config, jax.random.PRNGKey(0)
+    theta = np.asarray(RESONATOR.from_device(truth, ref))
+    base = model.params_at(theta)
+    lock = int(round(3.0 * cfg.output_rate_hz))
+    locked, _ = scan_rows(base, cfg, key, initial_state(base, cfg), 0, lock)
+    channels = model.channels
+
+    @jax.jit
+    def run(th):
+        _, tel = scan_rows(model.params_at(th), cfg, key, locked, lock, cfg.n_rows - lock)
+        return jnp.stack([getattr(tel, c) for c in channels])
+
+    y = np.asarray(run(theta))
+    jac = np.stack(
+        [np.asarray(jax.jvp(run, (jnp.asarray(theta),), (jnp.eye(4)[i],))[1]) for i in range(4)],
+        axis=-1,
+    )
+    # Large enough that round-off (4ε/h) stays below 1e-4 of each derivative; the
+    # truncation term is then smaller still (measured: 1e-5 of it).
+    steps = (1e-3, 1e-4, 1e-2, 1e-4)  # Hz, log Q, µs, log gain
+    for i, h in enumerate(steps):
+        e = np.zeros(4)
+        e[i] = 1.0
+
+        def central(hh, e=e):
+            return (np.asarray(run(theta + hh * e)) - np.asarray(run(theta - hh * e))) / (2 * hh)
+
+        d1, d2 = central(h), central(h / 2)
+        delta = 1e-5 * h
+        roundoff = np.max(np.abs(np.asarray(run(theta + delta * e)) - y - delta * jac[..., i]), 1)
+        for c in range(y.shape[0]):
+            allowance = np.max(np.abs(d1[c] - d2[c])) / 3 + 4 * roundoff[c] / h
+            size = np.max(np.abs(jac[c, :, i]))
+            assert allowance < 1e-3 * size, (i, c, allowance, size)
+            assert np.max(np.abs(jac[c, :, i] - d2[c])) <= allowance, (i, c)
+    # The fit's own Jacobian (from rest, vmapped tangents) is the same tangent code.
+    _, full = model.predict_and_jacobian(theta)
+    assert full.shape == (len(channels), cfg.n_rows, 4) and np.all(np.isfinite(full))
+
+
+def test_long_run_covariance_against_direct_sums(rng):
+    s = rng.standard_normal((500, 3)).cumsum(axis=0) * 0.01 + rng.standard_normal((500, 3))
+    L = 7
+    direct = s.T @ s
+    for lag in range(1, L + 1):
+        g = s[:-lag].T @ s[lag:]
+        direct += (1 - lag / (L + 1)) * (g + g.T)
+    np.testing.assert_allclose(long_run_covariance(s, L), direct, rtol=1e-10)
+    x = rng.standard_normal((2, 300))
+    g = autocorrelation(x, 5)
+    np.testing.assert_allclose(g[1, 3], np.dot(x[1, :-3], x[1, 3:]) / 300, rtol=1e-10)
+
+
+def test_no_pf_sweep_is_not_identified(tmp_path):
+    """Compensator off and no setpoint program: one settled lock, two equations."""
+    sc = build_scenario("paper", duration_s=4.0, noise=False, compensation=False)
+    rec = _record(tmp_path, sc, 0, "flat")
+    with pytest.raises(NotIdentified, match="two or more phases"):
+        fit_closed_loop(rec)
+    assert main(["fit", str(tmp_path / "flat.csv")]) == 6
+
+
+def test_fit_of_a_device_unlike_the_default(tmp_path, capsys):
+    """The issue's acceptance case, through the CLI as a user runs it.
+
+    fx +0.7 Hz, Q −20 %, delay +1.1 µs, a new seed, the truth stripped from the sidecar:
+    f within 2 mHz, Q within 0.5 %, φe within 0.02°, each within 4 reported σ.
+    """
+    base = tmp_path / "base"
+    assert main(["simulate", "closed-loop", "--scenario", "pf-sweep", "--out", str(base)]) == 0
+    meta = json.loads((tmp_path / "base.json").read_text())
+    truth = dict(meta.pop("truth"))
+    meta["resonator"]["fx_hz"] += 0.7
+    meta["resonator"]["Qx"] *= 0.8
+    meta["electronics"]["loop_delay_s"] += 1.1e-6
+    meta["simulation"]["seed"] = 977
+    (tmp_path / "device.json").write_text(json.dumps(meta))
+    dev = tmp_path / "dev"
+    like = ["simulate", "closed-loop", "--like", str(tmp_path / "device.json")]
+    assert main([*like, "--out", str(dev)]) == 0
+    written = json.loads((tmp_path / "dev.json").read_text())
+    truth = written.pop("truth")  # written afresh from the edited configuration
+    assert truth["f_hz"] == pytest.approx(meta["resonator"]["fx_hz"], abs=1e-9)
+    (tmp_path / "dev.json").write_text(json.dumps(written))  # stripped for the fit
+    out = tmp_path / "fit.json"
+    assert main(["fit", str(tmp_path / "dev.csv"), "--json", str(out)]) == 0
+    fit = json.loads(out.read_text())
+    assert fit["model"] == "closed-loop" and fit["converged"]
+    p = fit["parameters"]
+    err = {k: p[k]["value"] - truth[k] for k in ("f_hz", "Q", "loop_delay_s", "phase_delay_deg")}
+    assert abs(err["f_hz"]) < 2e-3
+    assert abs(err["Q"]) < 5e-3 * truth["Q"]
+    assert abs(err["phase_delay_deg"]) < 0.02
+    for k, e in err.items():
+        assert abs(e) < 4 * p[k]["std"], (k, e, p[k]["std"])
+    assert "closed-loop telemetry" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_coverage_over_seeds(short_sweep, tmp_path):
+    """The reported std are honest: 20 seeds of the short pf-sweep.
+
+    Every error within 4σ; per quantity, the count within 1σ and 2σ inside the central
+    99.9 % binomial interval of 20 draws at 68.3 % and 95.4 % (a 16-run simulated
+    covariance has ~12 % scatter in std: a t-like widening the interval absorbs).
+    """
+    truth = truth_block(short_sweep.params, short_sweep.config)
+    names = ("f_hz", "Q", "loop_delay_s", "gain", "phase_delay_deg")
+    z = []
+    for seed in range(100, 120):
+        rec = _record(tmp_path, short_sweep, seed, f"s{seed}")
+        r = fit_closed_loop(rec, noise_runs=16, seed=seed)
+        z.append([(r.value(n) - truth[n]) / r.std(n) for n in names])
+    z = np.abs(np.asarray(z))
+    assert np.all(z < 4.0), z.max(axis=0)
+    for k, p in ((1.0, 0.683), (2.0, 0.954)):
+        lo, hi = binom.interval(0.999, len(z), p)
+        inside = np.sum(z < k, axis=0)
+        assert np.all((inside >= lo) & (inside <= hi)), (k, inside, lo, hi)
+
+
+def test_like_resimulates_the_sidecar_exactly(short_recording, tmp_path):
+    """`--like` reruns what the sidecar says, bit for bit (CSV text), truth ignored."""
+    side = json.loads(short_recording.path.with_suffix(".json").read_text())
+    side["truth"] = {"f_hz": -1.0}  # ignored on input
+    (tmp_path / "in.json").write_text(json.dumps(side))
+    out = tmp_path / "again"
+    like = ["simulate", "closed-loop", "--like", str(tmp_path / "in.json")]
+    assert main([*like, "--out", str(out)]) == 0
+    assert (tmp_path / "again.csv").read_text() == short_recording.path.read_text()
+    again = json.loads((tmp_path / "again.json").read_text())
+    assert again["truth"]["f_hz"] == pytest.approx(side["resonator"]["fx_hz"], abs=1e-9)
+    # --scenario does not combine with --like: a usage error.
+    assert main([*like, "--scenario", "paper", "--out", str(out)]) == 2
+
+
+def test_old_sidecars_read_with_setpoint_zero(short_recording):
+    """A sidecar from before the setpoint program holds φs = 0 throughout."""
+    from gyrojax.telemetry import config_from_telemetry_sidecar
+
+    meta = json.loads(short_recording.path.with_suffix(".json").read_text())
+    for k in ("phase_setpoint_times_s", "phase_setpoint_deg"):
+        del meta["controller"][k]
+    _, params = config_from_telemetry_sidecar(meta, "old.json")
+    np.testing.assert_array_equal(np.asarray(params.environment.phase_setpoint_deg), [0.0])
+    meta["controller"]["phase_setpoint_times_s"] = [0.0, 1.0]
+    meta["controller"]["phase_setpoint_deg"] = [0.0]
+    from gyrojax.errors import RecordingError
+
+    with pytest.raises(RecordingError, match="controller.phase_setpoint"):
+        config_from_telemetry_sidecar(meta, "bad.json")
