@@ -154,6 +154,8 @@ class ClosedLoopQuality:
     def widened(self) -> bool:
         return self.std_inflation > 1.0
 
+    widening_reason = "the settled levels are off the model by more than the noise"
+
     def summary(self) -> str:
         rms = ", ".join(f"{c} {v:.3g}" for c, v in zip(self.channels, self.noise, strict=True))
         verdict = (

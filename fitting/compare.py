@@ -51,6 +51,7 @@ __all__ = [
     "COMPARE_FORMAT",
     "OnlineReading",
     "PredictedBias",
+    "closed_loop_estimate",
     "compare_online",
     "online_reading",
     "posterior_draws",
@@ -195,6 +196,51 @@ def predicted_bias(f_hz, Q, loop_delay_s, drive_freq_hz, reference_offset_hz, sa
         fd, tau, sample_rate_hz
     )
     return PredictedBias(np.asarray(eps, dtype=float), np.asarray(disp, dtype=float))
+
+
+def closed_loop_estimate(
+    result, reading: OnlineReading, posterior_phase: dict, reference_offset_hz, sample_rate_hz
+) -> dict:
+    r"""The third estimate: $\varphi_e(f_d)$ from a closed-loop fit of the telemetry itself.
+
+    `result` is the `FitResult` of `fitting.closed_loop_fit.fit_closed_loop` on the same
+    log. Its $\varphi_e(f_d) = -360^\circ f_d(\tau + T_s/2)$ (std $360^\circ f_d\sigma_\tau$)
+    estimates what the sweep posterior does, from independent data: their predicted
+    difference is 0 (unless the delay changed between the sweep and the log). The
+    online $\varphi_0$ is predicted to sit at that value plus the P-F bias
+    (`predicted_bias` at the fit's $f$, $Q$, $\tau$).
+
+    **Returns:** the report's `closed_loop` block.
+    """
+    fd = reading.drive_freq_hz
+    tau, s_tau = result.value("loop_delay_s"), result.std("loop_delay_s")
+    phi = float(phase_delay_deg(fd, tau, sample_rate_hz))
+    s_phi = 360.0 * fd * s_tau
+    bias = predicted_bias(
+        [result.value("f_hz")], [result.value("Q")], [tau], fd, reference_offset_hz, sample_rate_hz
+    )
+    b = float(bias.total_deg[0])
+    d_post = phi - posterior_phase["mean"]
+    s_post = math.hypot(s_phi, posterior_phase["std"])
+    predicted_online = phi + b
+    d_on = reading.mean_deg - predicted_online
+    s_on = math.hypot(s_phi, reading.std_of_mean_deg)
+    return {
+        "phase_delay_at_drive_deg": {"value": phi, "std": s_phi},
+        "phase_delay_deg": {
+            "value": result.value("phase_delay_deg"),
+            "std": result.std("phase_delay_deg"),
+        },
+        "minus_posterior_deg": float(d_post),
+        "minus_posterior_z": float(d_post / s_post) if s_post > 0 else float("inf"),
+        "predicted_bias_deg": b,
+        "predicted_online_deg": float(predicted_online),
+        "online_minus_predicted_deg": float(d_on),
+        "online_minus_predicted_z": float(d_on / s_on) if s_on > 0 else float("inf"),
+        "mismatch": bool(result.quality.mismatch),
+        "std_inflation": float(result.quality.std_inflation),
+        "fit": result.to_json(),
+    }
 
 
 DRAW_NAMES = ("f_hz", "Q", "loop_delay_s")

@@ -166,10 +166,8 @@ class FitResult:
         text = format_table(self.space, columns, rows)
         q = self.quality
         if q is not None and q.widened:
-            text += (
-                f"\n±1σ widened ×{q.std_inflation:.3g}: the residual is not white (see the "
-                f"notes; fitting.quality)"
-            )
+            why = getattr(q, "widening_reason", "the residual is not white")
+            text += f"\n±1σ widened ×{q.std_inflation:.3g}: {why} (see the notes)"
         return text
 
 

@@ -60,6 +60,13 @@ def register(subparsers) -> None:
     parser.add_argument(
         "--walkers", type=int_at_least(2), default=32, help="emcee walkers (default 32)"
     )
+    parser.add_argument(
+        "--closed-loop",
+        action="store_true",
+        help="also fit the telemetry itself by differentiating the closed-loop simulator "
+        "(as `gyrojax fit TELEMETRY.csv`; a few minutes) and set its model-based phi_e(f_d) "
+        "beside the online phi_0 and the sweep posterior: three estimates of one quantity",
+    )
     add_seed(parser, what="the sampler and the predictive runs")
     add_progress(parser)
     parser.set_defaults(func=run)
@@ -124,6 +131,18 @@ def run(args) -> int:
         true_phi = np.asarray(tel["true_phase_delay_deg"])[window]
         report["truth"] = dict(
             report["truth"], phase_delay_during_reading_deg=float(np.mean(true_phi))
+        )
+    if args.closed_loop:
+        from fitting.closed_loop_fit import fit_closed_loop
+        from fitting.compare import closed_loop_estimate
+
+        fit = fit_closed_loop(tel, progress=progress, seed=args.seed)
+        report["closed_loop"] = closed_loop_estimate(
+            fit,
+            reading,
+            report["posterior_phase_delay_at_drive_deg"],
+            float(ctl.reference_offset_hz),
+            fs_tel,
         )
     report["sweep"] = sweep.name
     report["telemetry"] = str(tel.path)
@@ -228,6 +247,25 @@ def format_report(r: dict) -> str:
             f"closed-loop predictive {pp['mean']:+.5f} deg ± {pp['std']:.2g} over {pp['draws']} "
             f"draws (formula {pp['formula_prediction_deg']:+.5f}); observed − predicted "
             f"{pp['observed_minus_predicted_deg']:+.5f} deg, z = {pp['z_score']:+.2f}"
+        )
+    cl = r.get("closed_loop")
+    if cl:
+        p = cl["phase_delay_at_drive_deg"]
+        lines.append(
+            f"closed-loop fit       phi_e(f_d) {p['value']:+.5f} deg ± {p['std']:.2g} (the log "
+            f"itself, by the loop simulator); minus posterior {cl['minus_posterior_deg']:+.5f} "
+            f"deg, z = {cl['minus_posterior_z']:+.2f} (predicted 0)"
+        )
+        lines.append(
+            f"                      predicts online phi_0 {cl['predicted_online_deg']:+.5f} deg "
+            f"(+ P-F bias {cl['predicted_bias_deg']:+.5f}); observed − predicted "
+            f"{cl['online_minus_predicted_deg']:+.5f} deg, z = "
+            f"{cl['online_minus_predicted_z']:+.2f}"
+            + (
+                f" (fit flagged a model mismatch; its std widened x{cl['std_inflation']:.3g})"
+                if cl["mismatch"]
+                else ""
+            )
         )
     t = r.get("truth")
     if t and "phase_delay_during_reading_deg" in t:
