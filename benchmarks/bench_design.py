@@ -1,21 +1,40 @@
-"""Design-study throughput: trajectory-steps per second against batch and device count.
+"""Design-study throughput: trajectory-steps per second against batch, devices and numba.
 
 Runs the compiled chunk of `gyrojax.design.runner` (the sharded, `vmap`ped closed loop
-with its on-device statistics) for the paper's instrument with noise on, at total
-batches of 8 … 256 trajectories laid over 1, 2 and 4 forced host devices
-(`XLA_FLAGS=--xla_force_host_platform_device_count=N`, one subprocess per count:
-the flag must be set before JAX starts). The first call compiles and is not timed;
-the best of `--repeat` later calls is reported. On a CPU the forced devices share the
-machine's cores, so the device count changes how XLA splits the work, not the
-hardware.
+with its on-device statistics) for the paper's instrument with noise on and a 16-bit
+ADC, at total batches of 8 … 256 trajectories laid over 1, 2 and 4 forced host devices
+(`XLA_FLAGS=--xla_force_host_platform_device_count=N`, one subprocess per count: the
+flag must be set before JAX starts). The first call compiles and is not timed; the
+median of `--repeat` later calls is reported. On a CPU the forced devices share the
+machine's cores, so the device count changes how XLA splits the work (one thread per
+device), not the hardware.
+
+The reference is the numba per-sample closed loop of `bench_closed_loop.py` (imported,
+not copied) on the same trajectory (same `LoopParams` and `LoopConfig`: noise on with
+four Gaussian draws per step, 16-bit ADC), run in a subprocess of its own:
+
+- **numba, 1 core**: one trajectory per call;
+- **numba, all cores**: `--numba-batch` trajectories per call in a `numba.prange` loop
+  (`NUMBA_NUM_THREADS` threads, default every core), each one the sequential loop.
+
+numba runs in each row's process, its calls alternated with the JAX calls, and each
+row's ratio is against its own numba medians, so a change of the machine's load during
+the run falls on both. The numba
+loop computes only the telemetry rows; the JAX chunk also reduces them to the study's
+statistics (window moments, lock-in sums, traces), so the comparison is slightly in
+numba's favour.
 
 Usage::
 
     python benchmarks/bench_design.py [--devices 1,2,4] [--batches 8,32,128,256]
-        [--seconds S] [--repeat N]
+        [--seconds S] [--repeat N] [--numba-batch N] [--markdown OUT.md]
 
-Prints one line per (devices, batch): wall per call, total trajectory-steps/s and per
-trajectory.
+Prints one line per (devices, batch): compile time, wall per call, total
+trajectory-steps/s, per trajectory, and the total against numba on one core and on
+all cores; then the CPU time (`time.process_time`, every thread of the process) per
+trajectory-step of each, which a shared machine's load inflates much less than the
+wall time: their ratio is what the wall-time ratio would be on a quiet machine where
+both use every core. `--markdown` also writes the table.
 """
 
 from __future__ import annotations
@@ -23,24 +42,23 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import platform
 import subprocess
 import sys
 import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
 
 
-def measure(batch: int, seconds: float, repeat: int) -> dict:
-    """Child process: time the chunk call at `batch` trajectories on every device."""
-    import jax
+def study_for(batch: int, seconds: float, n_dev: int):
+    """The benchmark's study: `batch` settings of a_r (every trajectory differs)."""
     import numpy as np
 
-    from gyrojax.design.batch import group_trajectories
-    from gyrojax.design.runner import compiled_chunk, window_spec
-    from gyrojax.design.sharding import batch_mesh, batch_sharding, replicated, to_global
-    from gyrojax.design.study import Axis, Study, static_groups
+    from gyrojax.design.study import Axis, Study
 
-    n_dev = jax.device_count()
     amps = tuple(np.linspace(0.1, 0.5, batch))
-    study = Study(
+    return Study(
         duration_s=seconds,
         design={"compensation_on_s": 0.0, "compensator_time_constant_s": 0.25},
         axes=(Axis("reference_amplitude", amps),),
@@ -48,8 +66,77 @@ def measure(batch: int, seconds: float, repeat: int) -> dict:
         arw=False,
         arw_band_hz=(1.0, 10.0),  # unused: arw off
         chunk_s=seconds,
-        device_batch=batch // n_dev,
+        device_batch=max(1, batch // n_dev),
     )
+
+
+def numba_reference(seconds: float, n_par: int):
+    """The numba calls on the benchmark's trajectory: (one core, prange, steps, threads).
+
+    Each is a zero-argument function running the `bench_closed_loop` kernel (compiled
+    here, before it is returned): one trajectory, or `n_par` in a `numba.prange` loop.
+    """
+    import jax
+    import numba
+    import numpy as np
+
+    sys.path.insert(0, str(HERE))
+    from bench_closed_loop import (
+        REFERENCE_COLUMNS,
+        _reference_loop_nb,
+        noise_sigma,
+        reference_inputs,
+    )
+
+    from gyrojax.design.batch import group_trajectories
+    from gyrojax.design.study import static_groups
+
+    study = study_for(8, seconds, 1)
+    static, settings = static_groups(study)[0]
+    tr = group_trajectories(study, static, settings)
+    cfg = tr.config
+    leaves = [x[0] if f else x for x, f in zip(jax.tree.leaves(tr.params), tr.batched, strict=True)]
+    params = jax.tree.unflatten(jax.tree.structure(tr.params), leaves)
+    Ad, G, sos, sos_r, scalars = reference_inputs(params, cfg)
+    sigma = noise_sigma(params, cfg)
+
+    @numba.njit(parallel=True)
+    def parallel(n_rows, dec, M, ts, Ad, G, sos, sos_r, p, out, sigma):
+        for b in numba.prange(out.shape[0]):
+            _reference_loop_nb(n_rows, dec, M, ts, Ad, G, sos, sos_r, p, out[b], sigma)
+
+    out = np.zeros((n_par, cfg.n_rows, len(REFERENCE_COLUMNS)))
+    args = (cfg.n_rows, cfg.decimation, cfg.control_decimation, cfg.sample_period_s)
+    # The kernel itself (`run_reference` would also time its JAX-side inputs).
+    one = (*args, Ad, G, sos, sos_r, scalars, np.zeros_like(out[0]), sigma)
+    many = (*args, Ad, G, sos, sos_r, scalars, out, sigma)
+    _reference_loop_nb(*one)  # compile
+    parallel(*many)
+    assert np.all(np.isfinite(out))
+    return (
+        lambda: _reference_loop_nb(*one),
+        lambda: parallel(*many),
+        cfg.n_steps,
+        numba.get_num_threads(),
+    )
+
+
+def measure(batch: int, seconds: float, repeat: int, n_par: int) -> dict:
+    """Child process: time the chunk call at `batch` trajectories on every device.
+
+    With `n_par` > 0 the numba reference runs in the same process, its calls alternated
+    with the JAX calls (so that the machine's load falls on both alike).
+    """
+    import jax
+    import numpy as np
+
+    from gyrojax.design.batch import group_trajectories
+    from gyrojax.design.runner import compiled_chunk, window_spec
+    from gyrojax.design.sharding import batch_mesh, batch_sharding, replicated, to_global
+    from gyrojax.design.study import static_groups
+
+    n_dev = jax.device_count()
+    study = study_for(batch, seconds, n_dev)
     static, settings = static_groups(study)[0]
     tr = group_trajectories(study, static, settings)
     spec, gpc = window_spec(study, tr.config)
@@ -66,20 +153,54 @@ def measure(batch: int, seconds: float, repeat: int) -> dict:
     t = time.perf_counter()
     jax.block_until_ready(call(leaves, keys, state0, g0))
     compile_s = time.perf_counter() - t
-    best = float("inf")
+    fns = {"jax": lambda: jax.block_until_ready(call(leaves, keys, state0, g0))}
+    if n_par:
+        one, many, nb_steps, threads = numba_reference(seconds, n_par)
+        fns.update(numba_1=one, numba_par=many)
+    times = {k: [] for k in fns}
+    cpu = {k: [] for k in fns}
     for _ in range(repeat):
-        t = time.perf_counter()
-        jax.block_until_ready(call(leaves, keys, state0, g0))
-        best = min(best, time.perf_counter() - t)
+        for k, fn in fns.items():
+            t, c = time.perf_counter(), time.process_time()
+            fn()
+            times[k].append(time.perf_counter() - t)
+            cpu[k].append(time.process_time() - c)
+    wall = float(np.median(times["jax"]))
     steps = tr.config.n_steps
-    return {
+    out = {
         "devices": n_dev,
         "batch": batch,
         "compile_s": compile_s,
-        "wall_s": best,
-        "total_steps_per_s": batch * steps / best,
-        "per_trajectory_steps_per_s": steps / best,
+        "wall_s": wall,
+        "total_steps_per_s": batch * steps / wall,
+        "per_trajectory_steps_per_s": steps / wall,
+        "cpu_ns_per_step": 1e9 * float(np.median(cpu["jax"])) / (batch * steps),
+        "load": os.getloadavg()[0],
     }
+    if n_par:
+        out["numba_1_steps_per_s"] = nb_steps / float(np.median(times["numba_1"]))
+        out["numba_par_steps_per_s"] = n_par * nb_steps / float(np.median(times["numba_par"]))
+        out["numba_1_cpu_ns_per_step"] = 1e9 * float(np.median(cpu["numba_1"])) / nb_steps
+        out["numba_par_cpu_ns_per_step"] = (
+            1e9 * float(np.median(cpu["numba_par"])) / (n_par * nb_steps)
+        )
+        out["numba_threads"] = threads
+    return out
+
+
+def _child(args_list, env=None) -> dict:
+    out = subprocess.run(
+        [sys.executable, __file__, *args_list],
+        capture_output=True, text=True, env=env, check=True,
+    )  # fmt: skip
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _load() -> str:
+    try:
+        return " / ".join(f"{v:.2f}" for v in os.getloadavg())
+    except OSError:
+        return "n/a"
 
 
 def main(argv=None) -> int:
@@ -87,32 +208,71 @@ def main(argv=None) -> int:
     p.add_argument("--devices", default="1,2,4")
     p.add_argument("--batches", default="8,32,128,256")
     p.add_argument("--seconds", type=float, default=0.2, help="simulated seconds per call")
-    p.add_argument("--repeat", type=int, default=2)
+    p.add_argument("--repeat", type=int, default=5, help="median of N calls")
+    p.add_argument("--numba-batch", type=int, default=8, help="trajectories per prange call")
+    p.add_argument("--no-numba", action="store_true", help="skip the numba reference")
+    p.add_argument("--markdown", default=None, help="also write the table here")
     p.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    n_par = 0 if args.no_numba else args.numba_batch
     if args.child is not None:
-        print(json.dumps(measure(args.child, args.seconds, args.repeat)))
+        print(json.dumps(measure(args.child, args.seconds, args.repeat, n_par)))
         return 0
-    print(f"design-study chunk, noise on, {args.seconds:g} s simulated per call (200 kHz)")
-    head = ("devices", "batch", "compile s", "wall s", "total M/s", "per traj M/s")
-    print(" ".join(f"{h:>{w}}" for h, w in zip(head, (7, 5, 9, 8, 9, 12), strict=True)))
+    lines = []
+
+    def say(line=""):
+        print(line, flush=True)
+        lines.append(line)
+
+    t_start = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    load0 = _load()
+    rows = []
     for d in [int(x) for x in args.devices.split(",")]:
         env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={d}")
         for b in [int(x) for x in args.batches.split(",")]:
             if b % d:
                 continue
-            out = subprocess.run(
-                [sys.executable, __file__, "--child", str(b), "--seconds", str(args.seconds),
-                 "--repeat", str(args.repeat)],
-                capture_output=True, text=True, env=env, check=True,
-            )  # fmt: skip
-            r = json.loads(out.stdout.strip().splitlines()[-1])
+            cmd = ["--child", str(b), "--seconds", str(args.seconds), "--repeat",
+                   str(args.repeat), "--numba-batch", str(n_par)]  # fmt: skip
+            rows.append(_child(cmd, env=env))
+            r = rows[-1]
             print(
-                f"{r['devices']:>7} {r['batch']:>5} {r['compile_s']:>9.1f} {r['wall_s']:>8.2f} "
-                f"{r['total_steps_per_s'] / 1e6:>9.2f} "
-                f"{r['per_trajectory_steps_per_s'] / 1e6:>12.3f}",
+                f"  devices {r['devices']} batch {r['batch']}: {r['wall_s']:.3f} s, "
+                f"{r['total_steps_per_s'] / 1e6:.2f} M/s total (load {r['load']:.1f})",
+                file=sys.stderr,
                 flush=True,
             )
+    load1 = _load()
+    t_end = time.strftime("%H:%M UTC", time.gmtime())
+    say(
+        f"Design-study chunk, paper gyro, noise on, 16-bit ADC, {args.seconds:g} s simulated "
+        f"per call at 200 kHz; {t_start} – {t_end}; {platform.machine()}, "
+        f"{os.cpu_count()} cores; load average (1/5/15 min) {load0} before, {load1} after; "
+        f"medians of {args.repeat} calls, numba ({n_par} trajectories per prange call) "
+        f"alternated with JAX in each row's process."
+    )
+    say()
+    say(
+        "| devices | batch | load | compile (s) | wall per call (s) | total (M traj-steps/s) "
+        "| per trajectory (M steps/s) | numba 1 core (M) | numba all cores (M) "
+        "| vs numba 1 core | vs numba all cores | CPU ns per traj-step: JAX / numba 1 / "
+        "numba prange | CPU-time ratio numba prange / JAX |"
+    )
+    say("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|")
+    nan = float("nan")
+    for r in rows:
+        tot = r["total_steps_per_s"]
+        n1, n2 = r.get("numba_1_steps_per_s", nan), r.get("numba_par_steps_per_s", nan)
+        c0 = r["cpu_ns_per_step"]
+        c1, c2 = r.get("numba_1_cpu_ns_per_step", nan), r.get("numba_par_cpu_ns_per_step", nan)
+        say(
+            f"| {r['devices']} | {r['batch']} | {r['load']:.1f} | {r['compile_s']:.1f} "
+            f"| {r['wall_s']:.3f} | {tot / 1e6:.2f} | {r['per_trajectory_steps_per_s'] / 1e6:.3f} "
+            f"| {n1 / 1e6:.2f} | {n2 / 1e6:.2f} | {tot / n1:.2f}× | {tot / n2:.2f}× "
+            f"| {c0:.0f} / {c1:.0f} / {c2:.0f} | {c2 / c0:.2f}× |"
+        )
+    if args.markdown:
+        Path(args.markdown).write_text("\n".join(lines) + "\n", encoding="utf-8")
     return 0
 
 
