@@ -12,17 +12,30 @@ Measured in one run, on this machine:
    same steady-state fit, unweighted rows.
 5. `fit_many` batches of 1, 16 and 64 recordings of a short production-test sweep,
    cost per recording, against a loop of `fit_sweep` calls.
+6. Start-up (`--startup`): whole fresh processes of `python -m gyrojax.cli fit --json`,
+   timed with `time.perf_counter` around `subprocess.run`, with an empty persistent
+   compilation cache (a new `JAX_COMPILATION_CACHE_DIR` per run) and with a warm one
+   (one folder filled by a first run), the scipy fit of item 4 in the same rounds
+   (cold, warm, scipy alternate, so that they share the machine's load), medians of
+   `--repeats` rounds; the import cost of a process that only imports the fit path; and,
+   with `--baseline CHECKOUT`, the same processes of another checkout's `gyrojax` and
+   `fitting` (before/after in one invocation).
 
-Usage: `python benchmarks/bench_fit.py [--out benchmarks/results/fit.md] [--quick]`.
+Usage: `python benchmarks/bench_fit.py [--out benchmarks/results/fit.md] [--quick]
+[--startup [--repeats N] [--baseline DIR]]`.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
+import shutil
+import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -57,8 +70,15 @@ def timed(fn):
     return out, time.perf_counter() - t0
 
 
+def _env(root=ROOT, cache_dir=None):
+    env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    if cache_dir is not None:
+        env["JAX_COMPILATION_CACHE_DIR"] = str(cache_dir)
+    return env
+
+
 def cli_cold_run():
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = _env()
     t0 = time.perf_counter()
     proc = subprocess.run(
         [sys.executable, "-m", "gyrojax.cli", "fit"], capture_output=True, text=True, env=env
@@ -67,6 +87,107 @@ def cli_cold_run():
     if proc.returncode != 0:
         raise RuntimeError(f"gyrojax fit failed:\n{proc.stdout}\n{proc.stderr}")
     return wall
+
+
+def fresh_fit(cache_dir, root=ROOT):
+    """One fresh `python -m gyrojax.cli fit --json` process: `(wall_s, fit JSON)`.
+
+    Run from a scratch folder so that `root` (this checkout or a baseline) is the only
+    copy of `gyrojax` and `fitting` on the path.
+    """
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "fit.json"
+        t0 = time.perf_counter()
+        proc = subprocess.run(
+            [sys.executable, "-m", "gyrojax.cli", "fit", "--json", str(out)],
+            capture_output=True,
+            text=True,
+            env=_env(root, cache_dir),
+            cwd=tmp,
+        )
+        wall = time.perf_counter() - t0
+        if proc.returncode != 0:
+            raise RuntimeError(f"gyrojax fit failed:\n{proc.stdout}\n{proc.stderr}")
+        return wall, json.loads(out.read_text())
+
+
+IMPORTS = "import gyrojax.cli, gyrojax.commands.fit, gyrojax.io, fitting"
+
+
+def fresh_imports(root=ROOT):
+    """Wall time of a process that only imports what `gyrojax fit` imports."""
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", IMPORTS], check=True, env=_env(root), cwd=root)
+    return time.perf_counter() - t0
+
+
+def startup_benchmark(repeats: int, baseline: Path | None, scipy_run):
+    """Medians of fresh-process fits, empty and warm cache, and of the scipy fit.
+
+    Returns `(rows, fits)`: per code root `{label: (cold, warm, imports, fit_s)}` lists
+    and the fit JSON of the last run of each root.
+    """
+    roots = [("this checkout", ROOT)]
+    if baseline is not None:
+        roots.insert(0, ("baseline", baseline))
+    times = {label: {"cold": [], "warm": [], "imports": [], "fit_s": []} for label, _ in roots}
+    times["scipy"] = {"wall": []}
+    fits = {}
+    scratch = Path(tempfile.mkdtemp(prefix="bench_fit_cache_"))
+    try:
+        warm_dirs = {}
+        for label, root in roots:  # fill each warm cache once
+            warm_dirs[label] = scratch / f"warm-{len(warm_dirs)}"
+            fresh_fit(warm_dirs[label], root)
+        for i in range(repeats):
+            for label, root in roots:
+                cold_dir = scratch / f"cold-{label.replace(' ', '_')}-{i}"
+                wall, _ = fresh_fit(cold_dir, root)
+                times[label]["cold"].append(wall)
+                wall, fit = fresh_fit(warm_dirs[label], root)
+                times[label]["warm"].append(wall)
+                times[label]["fit_s"].append(float(fit["wall_s"]))
+                times[label]["imports"].append(fresh_imports(root))
+                fits[label] = fit
+            times["scipy"]["wall"].append(scipy_run())
+            print(f"   round {i + 1}/{repeats} done", flush=True)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    med = {k: {kk: statistics.median(v) for kk, v in d.items()} for k, d in times.items()}
+    return med, times, fits
+
+
+def max_relative_difference(a, b, skip=("wall_s",)):
+    """Largest relative difference between two fit JSON documents' numbers (and any
+    non-numeric mismatch), skipping `skip` keys."""
+    worst = [0.0, None]
+    other = []
+
+    def walk(x, y, path):
+        if isinstance(x, dict):
+            for k in x:
+                if k in skip:
+                    continue
+                if not isinstance(y, dict) or k not in y:
+                    other.append(path + "/" + k)
+                    continue
+                walk(x[k], y[k], path + "/" + k)
+        elif isinstance(x, list):
+            if not isinstance(y, list) or len(x) != len(y):
+                other.append(path)
+                return
+            for j, (u, v) in enumerate(zip(x, y, strict=True)):
+                walk(u, v, f"{path}[{j}]")
+        elif isinstance(x, float | int) and isinstance(y, float | int) and not isinstance(x, bool):
+            if x != y:
+                rel = abs(x - y) / max(abs(x), abs(y))
+                if rel > worst[0]:
+                    worst[:] = [rel, path]
+        elif x != y:
+            other.append(path)
+
+    walk(a, b, "")
+    return worst[0], worst[1], other
 
 
 # --- the careful scipy user's solution -----------------------------------------------
@@ -194,7 +315,21 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "fit.md"))
     parser.add_argument("--quick", action="store_true", help="skip the scipy fit and batch 64")
+    parser.add_argument(
+        "--startup",
+        action="store_true",
+        help="only the start-up benchmark: fresh processes, empty and warm cache, vs scipy",
+    )
+    parser.add_argument("--repeats", type=int, default=3, help="start-up rounds (median)")
+    parser.add_argument(
+        "--baseline",
+        type=Path,
+        default=None,
+        help="another checkout whose gyrojax/fitting to time the same way (before/after)",
+    )
     args = parser.parse_args(argv)
+    if args.startup:
+        return startup_main(args)
 
     rec = read_sweep(bundled_path(DEFAULT_SWEEP))
     truth = rec.truth
@@ -313,6 +448,77 @@ def main(argv=None):
     print(text)
     atomic_write_text(args.out, text)
     print(f"wrote {args.out}")
+
+
+def startup_main(args):
+    rec = read_sweep(bundled_path(DEFAULT_SWEEP))
+
+    def careful_scipy_user():
+        t0 = time.perf_counter()
+        start = fitting.fit_steady_state(rec).device
+        scipy_fit(rec, start)
+        return time.perf_counter() - t0
+
+    careful_scipy_user()  # the steady-state start's compile is not the scipy user's cost
+    load_before = os.getloadavg()
+    print(f"6. start-up, {args.repeats} rounds ...", flush=True)
+    med, times, fits = startup_benchmark(args.repeats, args.baseline, careful_scipy_user)
+    load_after = os.getloadavg()
+    sp = med["scipy"]["wall"]
+    labels = [k for k in med if k != "scipy"]
+    lines = [
+        "## Start-up: `gyrojax fit` in fresh processes (empty and warm compilation cache)",
+        "",
+        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; "
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs; Python "
+        f"{platform.python_version()}, jax {jax.__version__}. Load average "
+        f"{load_before[0]:.1f} / {load_before[1]:.1f} (1 / 5 min) before, "
+        f"{load_after[0]:.1f} / {load_after[1]:.1f} after. Medians of {args.repeats} rounds; "
+        "each round runs, per code root, a process with a new empty "
+        "`JAX_COMPILATION_CACHE_DIR`, one with a cache filled beforehand, an import-only "
+        "process, then the scipy fit (in this process), so that all share the load.",
+        "",
+        "| code | process | median (s) | all runs (s) | vs scipy |",
+        "| --- | --- | ---: | --- | ---: |",
+    ]
+    for label in labels:
+        for key, what in (
+            ("cold", "`gyrojax fit --json`, empty cache"),
+            ("warm", "`gyrojax fit --json`, warm cache"),
+            ("imports", f"imports only (`{IMPORTS}`)"),
+            ("fit_s", "of which `fit_sweep` (warm cache, its `wall_s`)"),
+        ):
+            runs = ", ".join(f"{t:.2f}" for t in times[label][key])
+            lines.append(
+                f"| {label} | {what} | {med[label][key]:.2f} | {runs} | "
+                f"{med[label][key] / sp:.2f}× |"
+            )
+    runs = ", ".join(f"{t:.2f}" for t in times["scipy"]["wall"])
+    lines.append(
+        f"| scipy | `least_squares` on `lfilter`/`sosfilt`, from the steady-state fit "
+        f"(in-process) | {sp:.2f} | {runs} | 1.00× |"
+    )
+    lines += [
+        "",
+        "Targets (issue #9, part 5): empty cache ≤ 1× scipy, warm cache ≤ 0.4× scipy.",
+    ]
+    if "baseline" in fits:
+        rel, where, other = max_relative_difference(fits["baseline"], fits["this checkout"])
+        lines += [
+            "",
+            f"Fit JSON, this checkout against the baseline: largest relative difference "
+            f"of a number {rel:.2e} (at `{where}`)"
+            + (f"; other differences: {', '.join(other)}" if other else "")
+            + ".",
+        ]
+    text = "\n".join(lines) + "\n"
+    print(text)
+    # Replace this section of the results file (the full run's tables stay).
+    out = Path(args.out)
+    before = out.read_text() if out.exists() else ""
+    head = before.split("## Start-up:")[0].rstrip("\n")
+    atomic_write_text(out, (head + "\n\n" if head else "") + text)
+    print(f"wrote {out}")
 
 
 if __name__ == "__main__":
