@@ -388,6 +388,8 @@ def fit_closed_loop(
             realisations = noise_realisations(model, cfg, theta, keys, on_batch=runs.update)
         realisations = realisations / sigma[None, :, None]
         cov, ratio = _simulated_covariance(ev, res, realisations, a_inv)
+        # The level test then reads the noise as scaled to the data, as the covariance.
+        realisations = realisations * np.sqrt(ratio)[None, :, None]
         method = f"the score's covariance over {noise_runs} simulated noise runs"
     else:
         cov, ratio = hac, np.ones(len(channels))

@@ -236,15 +236,16 @@ def test_coverage_over_seeds(short_sweep, tmp_path):
     """The reported std are honest: 20 seeds of the short pf-sweep.
 
     Every error within 4σ; per quantity, the count within 1σ and 2σ inside the central
-    99.9 % binomial interval of 20 draws at 68.3 % and 95.4 % (a 16-run simulated
-    covariance has ~12 % scatter in std: a t-like widening the interval absorbs).
+    99.9 % binomial interval of 20 draws at 68.3 % and 95.4 %. Twelve noise runs per fit
+    (the CLI's default is 32) keep the test at ~10 s a seed; their covariance scatters by
+    ~20 % in std, a t-like widening (P(|t_12| < 2) = 0.93) that the interval absorbs.
     """
     truth = truth_block(short_sweep.params, short_sweep.config)
     names = ("f_hz", "Q", "loop_delay_s", "gain", "phase_delay_deg")
     z = []
     for seed in range(100, 120):
         rec = _record(tmp_path, short_sweep, seed, f"s{seed}")
-        r = fit_closed_loop(rec, noise_runs=16, seed=seed)
+        r = fit_closed_loop(rec, noise_runs=12, seed=seed)
         z.append([(r.value(n) - truth[n]) / r.std(n) for n in names])
     z = np.abs(np.asarray(z))
     assert np.all(z < 4.0), z.max(axis=0)
