@@ -1,6 +1,6 @@
 """The failures of identification, re-exported from `gyrojax.errors` (one hierarchy).
 
-Inside jit a failed solve is a value (optimistix's `RESULTS`); at the edge it becomes one
+Inside jit a failed solve is a value (`fitting.solver.SolveOutput`); at the edge it becomes one
 of these. Exit codes belong to the command-line layer (`gyrojax.commands.exit_codes`).
 """
 

@@ -4,7 +4,7 @@ Every failure the library raises on purpose is a `GyrojaxError`; its message is 
 that says what happened, where (file, row, key or option) and what was expected. The
 classes carry no exit codes: the command-line layer
 (`gyrojax.commands.exit_codes.EXIT_CODES`) maps them to codes. Inside `jit` a failure is
-a value (optimistix's `RESULTS`, a NaN); it becomes one of these at the edge, never a
+a value (`fitting.solver.SolveOutput`'s flags, a NaN); it becomes one of these at the edge, never a
 bare `RuntimeError` or `ValueError`.
 
 ```
