@@ -90,3 +90,40 @@ def test_compare_report_z_scores(rng):
     assert rep["predicted_bias_deg"]["mean"] == pytest.approx(expected, abs=1e-6)
     assert expected == pytest.approx(0.0237, abs=1e-4)
     assert abs(rep["posterior_predictive"]["z_score"]) < 4
+
+
+def test_closed_loop_estimate_is_the_fits_phase_at_the_drive():
+    """The third estimate: φe(f_d) of the closed-loop fit, its std 360° f_d σ_τ, the
+    difference from the posterior (predicted 0) and the online φ0 predicted at φe(f_d)
+    plus the P-F bias (`predicted_bias`, itself tested against Eq. 25-30 above)."""
+    from types import SimpleNamespace
+
+    from fitting.compare import OnlineReading, closed_loop_estimate
+
+    fs, fd, df_r = 200_000.0, 3436.86, 80.0
+    values = {"f_hz": 3436.88, "Q": 8129.82, "loop_delay_s": 1.99374e-6, "phase_delay_deg": -5.56}
+    stds = {"f_hz": 1e-6, "Q": 0.01, "loop_delay_s": 2e-11, "phase_delay_deg": 2.5e-5}
+    quality = SimpleNamespace(mismatch=False, std_inflation=1.0)
+    result = SimpleNamespace(
+        value=values.__getitem__, std=stds.__getitem__, quality=quality, to_json=dict
+    )
+    reading = OnlineReading(
+        mean_deg=-5.53, std_deg=1e-3, std_of_mean_deg=1e-4, settled_from_s=25.0,
+        settling_time_s=5.0, switch_on_s=20.0, drive_freq_hz=fd, window_from_s=30.0,
+        tolerance_deg=0.01, n_rows=1000,
+    )  # fmt: skip
+    post = {"mean": -5.5601, "std": 3e-5}
+    out = closed_loop_estimate(result, reading, post, df_r, fs)
+    phi = float(phase_delay_deg(fd, values["loop_delay_s"], fs))
+    s_phi = 360.0 * fd * stds["loop_delay_s"]
+    bias = float(
+        predicted_bias(
+            [values["f_hz"]], [values["Q"]], [values["loop_delay_s"]], fd, df_r, fs
+        ).total_deg[0]
+    )
+    assert out["phase_delay_at_drive_deg"]["value"] == pytest.approx(phi, abs=1e-12)
+    assert out["phase_delay_at_drive_deg"]["std"] == pytest.approx(s_phi, rel=1e-12)
+    assert out["minus_posterior_z"] == pytest.approx((phi + 5.5601) / np.hypot(s_phi, 3e-5))
+    assert out["predicted_online_deg"] == pytest.approx(phi + bias, abs=1e-12)
+    z = (-5.53 - phi - bias) / np.hypot(s_phi, 1e-4)
+    assert out["online_minus_predicted_z"] == pytest.approx(z, rel=1e-12)
