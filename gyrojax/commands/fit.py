@@ -48,9 +48,11 @@ Closed-loop telemetry (gyrojax-telemetry/1) is fitted by the whole loop simulato
 (PLL, AGC, FTR, compensator, demodulator LPFs) from rest, as the sidecar describes it,
 with the drive mode's f, Q, loop delay and gain free (the sidecar's truth is never
 read), started from the P-F relations of the settled levels. Its noise is filtered by
-the loops, so the std come from a Newey-West sandwich over the per-row scores; a
-recording whose lock phase never moves (no setpoint program, no compensator) cannot
-separate f, Q and the delay (exit 6).
+the loops (rows and channels are correlated), so the std come from the scores'
+covariance over simulated noise runs of the recording's own configuration
+(--noise-runs; 0: a data-driven Newey-West sandwich); a settled-level chi2 test flags a
+model mismatch and widens them. A recording whose lock phase never moves (no setpoint
+program, no compensator switching on) cannot separate f, Q and the delay (exit 6).
 """
 )
 
