@@ -11,7 +11,7 @@ device), not the hardware.
 
 The reference is the numba per-sample closed loop of `bench_closed_loop.py` (imported,
 not copied) on the same trajectory (same `LoopParams` and `LoopConfig`: noise on with
-four Gaussian draws per step, 16-bit ADC), run in a subprocess of its own:
+four Gaussian draws per step, 16-bit ADC):
 
 - **numba, 1 core**: one trajectory per call;
 - **numba, all cores**: `--numba-batch` trajectories per call in a `numba.prange` loop
@@ -19,22 +19,28 @@ four Gaussian draws per step, 16-bit ADC), run in a subprocess of its own:
 
 numba runs in each row's process, its calls alternated with the JAX calls, and each
 row's ratio is against its own numba medians, so a change of the machine's load during
-the run falls on both. The numba
-loop computes only the telemetry rows; the JAX chunk also reduces them to the study's
-statistics (window moments, lock-in sums, traces), so the comparison is slightly in
-numba's favour.
+the run falls on both. The numba loop computes only the telemetry rows; the JAX chunk
+also reduces them to the study's statistics (window moments, lock-in sums, traces), so
+the comparison is slightly in numba's favour.
 
 Usage::
 
     python benchmarks/bench_design.py [--devices 1,2,4] [--batches 8,32,128,256]
-        [--seconds S] [--repeat N] [--numba-batch N] [--markdown OUT.md]
+        [--seconds S] [--repeat N] [--numba-batch N] [--markdown OUT.md] [--profile]
 
 Prints one line per (devices, batch): compile time, wall per call, total
 trajectory-steps/s, per trajectory, and the total against numba on one core and on
 all cores; then the CPU time (`time.process_time`, every thread of the process) per
 trajectory-step of each, which a shared machine's load inflates much less than the
-wall time: their ratio is what the wall-time ratio would be on a quiet machine where
-both use every core. `--markdown` also writes the table.
+wall time. Their ratio is the wall-time ratio to expect on quiet cores only where JAX
+keeps as many cores busy as the prange does: see `--profile`. `--markdown` also writes
+the table.
+
+`--profile` instead times the full chunk against the same study with noise off and
+against the bare `scan_rows` (no statistics), and samples how many of the process's
+threads are runnable at once during the full chunk's calls (`ThreadStates`; on one
+XLA:CPU device the threads mostly take turns, with one forced device per core each
+shard has its own).
 """
 
 from __future__ import annotations
@@ -121,11 +127,72 @@ def numba_reference(seconds: float, n_par: int):
     )
 
 
-def measure(batch: int, seconds: float, repeat: int, n_par: int) -> dict:
+class ThreadStates:
+    """Samples how many of the process's other threads are runnable ("R"), every 0.5 ms.
+
+    Runnable means running or waiting for a core, so the count says how many threads
+    have work at once whatever the machine's load (Linux `/proc/self/task/*/stat`).
+    Samples are taken only between `on()` and `off()`.
+    """
+
+    def __init__(self):
+        import threading
+
+        self.counts = []
+        self._on, self._stop = threading.Event(), threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        import threading
+
+        me = str(threading.get_native_id())
+        while not self._stop.is_set():
+            if not self._on.wait(0.01):
+                continue
+            n = 0
+            for t in os.listdir("/proc/self/task"):
+                if t == me:
+                    continue
+                try:
+                    with open(f"/proc/self/task/{t}/stat") as f:
+                        n += f.read().rsplit(")", 1)[1].split()[0] == "R"
+                except OSError:
+                    pass
+            self.counts.append(n)
+            time.sleep(0.0005)
+
+    def on(self):
+        self._on.set()
+
+    def off(self):
+        self._on.clear()
+
+    def close(self) -> list[float]:
+        """Stop; the fractions of samples with 0, 1, 2 and 3+ runnable threads."""
+        self._stop.set()
+        self._thread.join()
+        n = max(1, len(self.counts))
+        out = [sum(c == k for c in self.counts) / n for k in (0, 1, 2)]
+        return [*out, sum(c >= 3 for c in self.counts) / n]
+
+
+def measure(
+    batch: int,
+    seconds: float,
+    repeat: int,
+    n_par: int,
+    variant: str = "full",
+    threads: bool = False,
+) -> dict:
     """Child process: time the chunk call at `batch` trajectories on every device.
 
     With `n_par` > 0 the numba reference runs in the same process, its calls alternated
-    with the JAX calls (so that the machine's load falls on both alike).
+    with the JAX calls (so that the machine's load falls on both alike). `variant`:
+    `full` (the runner's chunk), `noise-off` (the same study without noise) or
+    `no-stats` (`scan_rows` under the same `vmap`, returning one value: no statistics,
+    and no telemetry channels that only they read). `threads`: also sample how many
+    threads are runnable during the JAX calls (`ThreadStates`).
     """
     import jax
     import numpy as np
@@ -137,10 +204,27 @@ def measure(batch: int, seconds: float, repeat: int, n_par: int) -> dict:
 
     n_dev = jax.device_count()
     study = study_for(batch, seconds, n_dev)
+    if variant == "noise-off":
+        study = study.with_(noise=False)
     static, settings = static_groups(study)[0]
     tr = group_trajectories(study, static, settings)
     spec, gpc = window_spec(study, tr.config)
-    call, start = compiled_chunk(tr.config, spec, gpc, jax.tree.structure(tr.params), tr.batched)
+    treedef = jax.tree.structure(tr.params)
+    call, start = compiled_chunk(tr.config, spec, gpc, treedef, tr.batched)
+    if variant == "no-stats":
+        from gyrojax.loop.run import scan_rows
+
+        axes = jax.tree.unflatten(treedef, [0 if f else None for f in tr.batched])
+
+        def one(params, key, state, group0):
+            state, tel = scan_rows(params, tr.config, key, state, group0, gpc, batched=True)
+            return state, tel.rate_dps[-1]
+
+        def bare(leaves, keys, state, group0):
+            params = jax.tree.unflatten(treedef, leaves)
+            return jax.vmap(one, in_axes=(axes, 0, 0, None))(params, keys, state, group0)
+
+        call = jax.jit(bare)
     mesh = batch_mesh()
     bs, rep = batch_sharding(mesh), replicated(mesh)
     leaves = [
@@ -165,6 +249,13 @@ def measure(batch: int, seconds: float, repeat: int, n_par: int) -> dict:
             fn()
             times[k].append(time.perf_counter() - t)
             cpu[k].append(time.process_time() - c)
+    states = None
+    if threads:  # in calls of their own: the sampler's CPU time is not the chunk's
+        states = ThreadStates()
+        states.on()
+        for _ in range(repeat):
+            fns["jax"]()
+        states.off()
     wall = float(np.median(times["jax"]))
     steps = tr.config.n_steps
     out = {
@@ -176,7 +267,11 @@ def measure(batch: int, seconds: float, repeat: int, n_par: int) -> dict:
         "per_trajectory_steps_per_s": steps / wall,
         "cpu_ns_per_step": 1e9 * float(np.median(cpu["jax"])) / (batch * steps),
         "load": os.getloadavg()[0],
+        "variant": variant,
+        "us_per_block": 1e6 * wall / (steps // tr.config.control_decimation),
     }
+    if states is not None:
+        out["runnable_fractions"] = states.close()
     if n_par:
         out["numba_1_steps_per_s"] = nb_steps / float(np.median(times["numba_1"]))
         out["numba_par_steps_per_s"] = n_par * nb_steps / float(np.median(times["numba_par"]))
@@ -203,6 +298,38 @@ def _load() -> str:
         return "n/a"
 
 
+def profile(args) -> int:
+    """`--profile`: where a chunk's time goes, and whether its threads work at once."""
+    say = print
+    say(
+        f"Design-study chunk profile, {args.seconds:g} s per call, medians of {args.repeat}; "
+        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, load {_load()}"
+    )
+    say()
+    say(
+        "| devices | batch | variant | load | wall (s) | ns per traj-step | CPU ns per "
+        "traj-step | µs per control block | runnable threads 1 / 2 / 3+ |"
+    )
+    say("|---:|---:|---|---:|---:|---:|---:|---:|---|")
+    for d in [int(x) for x in args.devices.split(",")]:
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={d}")
+        for b in [int(x) for x in args.batches.split(",")]:
+            if b % d:
+                continue
+            for v in ("full", "noise-off", "no-stats"):
+                cmd = ["--child", str(b), "--seconds", str(args.seconds), "--repeat",
+                       str(args.repeat), "--variant", v, "--no-numba"]  # fmt: skip
+                r = _child(cmd + (["--threads"] if v == "full" else []), env=env)
+                fr = r.get("runnable_fractions")
+                thr = "" if fr is None else " / ".join(f"{100 * x:.0f} %" for x in fr[1:])
+                say(
+                    f"| {d} | {b} | {v} | {r['load']:.1f} | {r['wall_s']:.3f} "
+                    f"| {1e9 / r['total_steps_per_s']:.0f} | {r['cpu_ns_per_step']:.0f} "
+                    f"| {r['us_per_block']:.1f} | {thr} |"
+                )
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--devices", default="1,2,4")
@@ -212,12 +339,23 @@ def main(argv=None) -> int:
     p.add_argument("--numba-batch", type=int, default=8, help="trajectories per prange call")
     p.add_argument("--no-numba", action="store_true", help="skip the numba reference")
     p.add_argument("--markdown", default=None, help="also write the table here")
+    p.add_argument(
+        "--profile",
+        action="store_true",
+        help="instead: the chunk with noise off and without statistics against the full "
+        "chunk, and how many threads are runnable at once (no numba)",
+    )
     p.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--variant", default="full", help=argparse.SUPPRESS)
+    p.add_argument("--threads", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
-    n_par = 0 if args.no_numba else args.numba_batch
+    n_par = 0 if args.no_numba or args.profile else args.numba_batch
     if args.child is not None:
-        print(json.dumps(measure(args.child, args.seconds, args.repeat, n_par)))
+        r = measure(args.child, args.seconds, args.repeat, n_par, args.variant, args.threads)
+        print(json.dumps(r))
         return 0
+    if args.profile:
+        return profile(args)
     lines = []
 
     def say(line=""):
