@@ -426,6 +426,7 @@ def closed_loop_jvp(params: LoopParams, config: LoopConfig, key, tangents: LoopP
 
     return jax.vmap(one, out_axes=(None, 0))(tangents)
 
+
 _chunk = jax.jit(scan_rows, static_argnums=(1, 5))
 
 
