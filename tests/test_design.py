@@ -463,3 +463,20 @@ def test_distributed_launch_is_read_from_the_environment():
     assert distributed_requested({"JAX_COORDINATOR_ADDRESS": "a:1234"})
     assert not distributed_requested({"JAX_COORDINATOR_ADDRESS": "a:1", "GYROJAX_DISTRIBUTED": "0"})
     assert distributed_requested({"GYROJAX_DISTRIBUTED": "1"})
+
+
+def test_cpu_devices_option(monkeypatch):
+    """`--cpu-devices`: a count or auto; it cannot change a JAX that has started."""
+    import argparse
+
+    from gyrojax.commands.design import configure_cpu_devices, cpu_devices
+
+    assert cpu_devices("auto") is None and cpu_devices("3") == 3
+    for bad in ("0", "-2", "two"):
+        with pytest.raises(argparse.ArgumentTypeError, match="count >= 1"):
+            cpu_devices(bad)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")
+    # JAX is running in this process: auto is silent, an explicit count says why not.
+    assert configure_cpu_devices(None) is None
+    assert "ignored" in configure_cpu_devices(2)
+    assert os.environ["XLA_FLAGS"] == "--xla_cpu_enable_fast_math=false"

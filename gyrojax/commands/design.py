@@ -89,9 +89,57 @@ def register(subparsers) -> None:
         metavar="N",
         help="stop after N compiled chunks (a later run resumes): for time-limited jobs",
     )
+    p.add_argument(
+        "--cpu-devices",
+        default="auto",
+        metavar="N|auto",
+        type=cpu_devices,
+        help="on a CPU, lay the batch out over N host devices (XLA's "
+        "--xla_force_host_platform_device_count; results do not depend on it): one XLA "
+        "CPU device keeps ~1.2 cores busy, one per core all of them (benchmarks/README.md). "
+        "Default auto: one per core, unless XLA_FLAGS already sets a count",
+    )
     add_seed(p, default=None, what="the noise (default: the study's)")
     add_progress(p)
     p.set_defaults(func=run)
+
+
+HOST_DEVICE_FLAG = "--xla_force_host_platform_device_count"
+
+
+def cpu_devices(text: str) -> int | None:
+    """`--cpu-devices`: a count >= 1, or `auto` (None: one per core)."""
+    if text == "auto":
+        return None
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a count >= 1 or 'auto', got {text!r}")
+    return n
+
+
+def configure_cpu_devices(requested: int | None) -> str | None:
+    """Set XLA's host device count before JAX starts; a note when it cannot apply.
+
+    `requested` None (auto) is one device per core unless `XLA_FLAGS` already names a
+    count. Once JAX has started (a caller that imported it) the flag cannot change.
+    """
+    import os
+    import sys
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if requested is None and HOST_DEVICE_FLAG in flags:
+        return None
+    n = requested if requested is not None else max(1, os.cpu_count() or 1)
+    if "jax" in sys.modules:
+        if requested is not None:
+            return f"--cpu-devices {requested} ignored: JAX had already started in this process"
+        return None
+    kept = " ".join(f for f in flags.split() if not f.startswith(HOST_DEVICE_FLAG))
+    os.environ["XLA_FLAGS"] = f"{kept} {HOST_DEVICE_FLAG}={n}".strip()
+    return None
 
 
 class StudyIncomplete(Exception):
@@ -100,6 +148,9 @@ class StudyIncomplete(Exception):
 
 def run(args) -> int:
     """Read the study, run it (resuming), write the files, print the recommendation."""
+    note = configure_cpu_devices(args.cpu_devices)  # before anything imports JAX
+    if note:
+        print(f"note: {note}")
     from gyrojax.design.study import load_study, quick_study
 
     study = quick_study() if args.quick else load_study(args.config)
