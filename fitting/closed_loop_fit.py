@@ -395,7 +395,15 @@ def fit_closed_loop(
         cov, ratio = hac, np.ones(len(channels))
         method = f"the Newey-West sandwich (bandwidth {bw} rows)"
         if cfg.noise is False:
-            notes.append("the recording has no noise model (noise off): std from the residual")
+            notes.append(
+                "the recording has no noise model (noise off): std from the residual"
+                + (
+                    "; its ADC's rounding is then deterministic, not noise, and its bias "
+                    "(up to ~4 std seen at 16 bits) is not covered"
+                    if cfg.adc_bits is not None
+                    else ""
+                )
+            )
     time_s = np.asarray(recording["time_s"])
     stat, dof, p = _level_test(res, channels, time_s, levels, bw, realisations)
     widen = math.sqrt(stat / dof) if (p < MISMATCH_P and dof) else 1.0
