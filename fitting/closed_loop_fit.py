@@ -329,6 +329,7 @@ def fit_closed_loop(
     start: DriveMode | None = None,
     progress: bool = False,
     seed: int = 0,
+    realisations: np.ndarray | None = None,
 ) -> FitResult:
     """Fit $f$, $Q$, $\\tau$ and the drive gain of a telemetry recording by the closed loop.
 
@@ -342,6 +343,10 @@ def fit_closed_loop(
     - `start`: the starting drive mode (default: `pf_start` of the recording).
     - `progress`: tqdm bars over evaluations and noise runs.
     - `seed`: seed of the simulated noise realisations (never the recording's own).
+    - `realisations`: precomputed `fitting.closed_loop_model.noise_realisations` of this
+      configuration (K, channels, rows), in place of `noise_runs` new ones: recordings
+      of one configuration and nearly one device (a production batch) can share them
+      (they depend on θ only through the loop's small-signal gains).
 
     **Returns:** a `FitResult` (`model = "closed-loop"`), `parameters.{f_hz, Q,
     loop_delay_s, gain, phase_delay_deg}`. Raises `NotIdentified` (the lock never
@@ -379,14 +384,21 @@ def fit_closed_loop(
     a_inv = np.linalg.inv(ev.hessian)
     naive = a_inv * float(np.sum(res**2)) / max(res.size - len(theta), 1)
     cfg = recording.config
-    realisations = None
     notes = []
-    if noise_runs > 0 and cfg.noise:
-        keys = jax.random.split(jax.random.PRNGKey(seed), noise_runs)
-        runs = tqdm(total=noise_runs, unit="run", desc="noise runs", disable=not progress)
-        with runs:
-            realisations = noise_realisations(model, cfg, theta, keys, on_batch=runs.update)
-        realisations = realisations / sigma[None, :, None]
+    given = realisations is not None
+    if given or (noise_runs > 0 and cfg.noise):
+        if not given:
+            keys = jax.random.split(jax.random.PRNGKey(seed), noise_runs)
+            runs = tqdm(total=noise_runs, unit="run", desc="noise runs", disable=not progress)
+            with runs:
+                realisations = noise_realisations(model, cfg, theta, keys, on_batch=runs.update)
+        elif np.shape(realisations)[1:] != data.shape:
+            raise ValueError(
+                f"realisations have shape {np.shape(realisations)}, expected (K, "
+                f"{data.shape[0]}, {data.shape[1]}) for this recording"
+            )
+        noise_runs = int(np.shape(realisations)[0])
+        realisations = np.asarray(realisations) / sigma[None, :, None]
         cov, ratio = _simulated_covariance(ev, res, realisations, a_inv)
         # The level test then reads the noise as scaled to the data, as the covariance.
         realisations = realisations * np.sqrt(ratio)[None, :, None]

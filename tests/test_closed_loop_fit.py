@@ -201,10 +201,11 @@ def test_fit_of_a_device_unlike_the_default(tmp_path, capsys):
     fx +0.7 Hz, Q −20 %, delay +1.1 µs, a new seed, the truth stripped from the sidecar:
     f within 2 mHz, Q within 0.5 %, φe within 0.02°, each within 4 reported σ.
     """
-    base = tmp_path / "base"
-    assert main(["simulate", "closed-loop", "--scenario", "pf-sweep", "--out", str(base)]) == 0
-    meta = json.loads((tmp_path / "base.json").read_text())
-    truth = dict(meta.pop("truth"))
+    from gyrojax.telemetry import telemetry_sidecar
+
+    sc = build_scenario("pf-sweep")  # the sidecar `simulate --scenario pf-sweep` writes
+    meta = telemetry_sidecar(sc.params, sc.config, seed=0, scenario=sc.name)
+    del meta["truth"]
     meta["resonator"]["fx_hz"] += 0.7
     meta["resonator"]["Qx"] *= 0.8
     meta["electronics"]["loop_delay_s"] += 1.1e-6
@@ -218,7 +219,8 @@ def test_fit_of_a_device_unlike_the_default(tmp_path, capsys):
     assert truth["f_hz"] == pytest.approx(meta["resonator"]["fx_hz"], abs=1e-9)
     (tmp_path / "dev.json").write_text(json.dumps(written))  # stripped for the fit
     out = tmp_path / "fit.json"
-    assert main(["fit", str(tmp_path / "dev.csv"), "--json", str(out)]) == 0
+    # 16 noise runs (the default is 32): the std to ~18 %, half the covariance's cost.
+    assert main(["fit", str(tmp_path / "dev.csv"), "--json", str(out), "--noise-runs", "16"]) == 0
     fit = json.loads(out.read_text())
     assert fit["model"] == "closed-loop" and fit["converged"]
     p = fit["parameters"]
@@ -236,16 +238,28 @@ def test_coverage_over_seeds(short_sweep, tmp_path):
     """The reported std are honest: 20 seeds of the short pf-sweep.
 
     Every error within 4σ; per quantity, the count within 1σ and 2σ inside the central
-    99.9 % binomial interval of 20 draws at 68.3 % and 95.4 %. Twelve noise runs per fit
-    (the CLI's default is 32) keep the test at ~10 s a seed; their covariance scatters by
-    ~20 % in std, a t-like widening (P(|t_12| < 2) = 0.93) that the interval absorbs.
+    99.9 % binomial interval of 20 draws at 68.3 % and 95.4 %. The covariance is the
+    CLI's: 32 simulated noise runs, computed once for the configuration at the truth and
+    shared by the 20 fits (`realisations`; they depend on θ only through the loop's
+    small-signal gains, and the fits' θ differ by 1e-7), so the test costs three
+    Jacobians a seed. One draw of 32 runs scatters the std by ~12 %, alike for all seeds.
     """
+    from fitting.closed_loop_model import noise_realisations
+
     truth = truth_block(short_sweep.params, short_sweep.config)
     names = ("f_hz", "Q", "loop_delay_s", "gain", "phase_delay_deg")
-    z = []
+    shared, z = None, []
     for seed in range(100, 120):
         rec = _record(tmp_path, short_sweep, seed, f"s{seed}")
-        r = fit_closed_loop(rec, noise_runs=12, seed=seed)
+        if shared is None:
+            dev = _truth_device(short_sweep)
+            ref = ParameterReference.of(dev)
+            model = ClosedLoopModel(rec.params, rec.config, ref)
+            keys = jax.random.split(jax.random.PRNGKey(7), 32)
+            theta = RESONATOR.from_device(dev, ref)
+            shared = noise_realisations(model, rec.config, theta, keys)
+        r = fit_closed_loop(rec, realisations=shared)
+        assert r.quality.noise_runs == 32
         z.append([(r.value(n) - truth[n]) / r.std(n) for n in names])
     z = np.abs(np.asarray(z))
     assert np.all(z < 4.0), z.max(axis=0)
