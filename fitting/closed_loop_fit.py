@@ -13,17 +13,24 @@ Levenberg–Marquardt on the host (one forward-mode Jacobian per trial point; ev
 evaluation shows in a tqdm bar) from the P-F start (`fitting.closed_loop_start`).
 
 **Uncertainty.** The telemetry's noise is filtered by the loops and the demodulator
-LPFs: the residuals are correlated over tens of rows, and across channels (the PLL's
-frequency and $D_I$ move together). Treating rows as independent would understate the
-std several-fold. The covariance is the sandwich $A^{-1}\hat\Omega A^{-1}$,
-$A = J^\top J$, with $\hat\Omega$ the Newey–West (Bartlett-kernel) long-run covariance of
-the per-row score $s_n = \sum_c J_{cn}r_{cn}$ (all channels of a row together, so
-cross-channel correlation counts), bandwidth `hac_bandwidth` from the residual's own
-correlation length. It needs no noise model, only that the noise be stationary at the
-scale of the bandwidth, and its coverage is tested over seeds (tests/test_closed_loop_fit.py).
+LPFs: the residuals are correlated over tens of rows (the LPF), over the resonator's
+$2Q/\omega_x$ (the force noise moves amplitude and phase), and across channels (the
+PLL's frequency and $D_I$ move together). Treating rows as independent would understate
+the std 20-30 fold. The covariance is the sandwich $A^{-1}\hat\Omega A^{-1}$,
+$A = J^\top J$, with $\hat\Omega$ the second moment of the score $J^\top e_k$ over
+`noise_runs` simulated noise realisations $e_k$ of the recording's own configuration at
+the fit (`_simulated_covariance`, `fitting.closed_loop_model.noise_realisations`),
+scaled per channel to the data's residual variance. Without them (`noise_runs=0`, or a
+recording whose noise is off) it is the Newey–West (Bartlett-kernel) long-run covariance
+of the per-row score $s_n = \sum_c J_{cn}r_{cn}$ (all channels of a row together),
+bandwidth `hac_bandwidth` from the residual's own correlation length: no noise model,
+but a bandwidth of hundreds of rows against the resonator's correlation time, so ~20 %
+scatter; it is reported beside the default (`ClosedLoopQuality.hac_ratio`). Coverage is
+tested over seeds (tests/test_closed_loop_fit.py).
 
 **Goodness of fit.** The settled levels of the residual (each dwell's tail, frequency
-and drive level) are tested against their long-run noise: a $\chi^2$ that the noise
+and drive level) are tested against the noise of such a mean (from the realisations,
+else the long-run variance): a $\chi^2$ that the noise
 alone would exceed with probability $< 10^{-3}$ flags a model mismatch, and the std are
 then widened by $\sqrt{\chi^2/\mathrm{dof}}$ (a $\chi^2$-scaled covariance).
 """
