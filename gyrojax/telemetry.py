@@ -473,5 +473,16 @@ def read_telemetry(path) -> TelemetryRecording:
             f"{csv_file}: row {i + 2}, column 'time_s': {cols['time_s'][i]!r} does not match "
             f"the sidecar's timing (expected {expected[i]!r})"
         )
-    seed = meta["simulation"].get("seed", 0)
-    return TelemetryRecording(cols, meta, config, params, csv_file, int(seed or 0))
+    return TelemetryRecording(cols, meta, config, params, csv_file, sidecar_seed(meta, side))
+
+
+def sidecar_seed(meta: dict, file="<sidecar>") -> int:
+    """`simulation.seed` of a (validated) telemetry sidecar: an integer >= 0, 0 if absent
+    or null."""
+    sim = meta["simulation"]
+    if sim.get("seed") is None:
+        return 0
+    seed = number(sim, "seed", "simulation", file, integer=True)
+    if seed < 0:
+        raise RecordingError(f"{file}: key 'simulation.seed' must be >= 0, got {seed}")
+    return seed

@@ -307,3 +307,16 @@ def test_command_says_when_the_compensator_never_ran(tmp_path, capsys):
     assert code == 0
     out = capsys.readouterr().out
     assert "switches on at 20 s, after the end" in out and "not an estimate" in out
+
+
+def test_sidecar_seed_is_checked():
+    """`simulation.seed`: an integer >= 0 (null or absent reads as 0), else a named error."""
+    from gyrojax.errors import RecordingError
+    from gyrojax.telemetry import sidecar_seed
+
+    assert sidecar_seed({"simulation": {"seed": 7}}) == 7
+    assert sidecar_seed({"simulation": {"seed": None}}) == 0
+    assert sidecar_seed({"simulation": {}}) == 0
+    for bad in ([1], ":", -3, 1.5):
+        with pytest.raises(RecordingError, match="simulation.seed"):
+            sidecar_seed({"simulation": {"seed": bad}}, "x.json")

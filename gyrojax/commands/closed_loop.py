@@ -101,7 +101,7 @@ def register(subparsers) -> None:
 def like_scenario(args):
     """The `Scenario` a telemetry sidecar describes, with `--seed`/`--duration-s`/`--noise`."""
     from gyrojax.scenario import Scenario
-    from gyrojax.telemetry import config_from_telemetry_sidecar
+    from gyrojax.telemetry import config_from_telemetry_sidecar, sidecar_seed
     from gyrojax.validation import read_sidecar
 
     refused = [
@@ -131,7 +131,7 @@ def like_scenario(args):
         config = config.with_(**changes)
     sim = meta["simulation"]  # a section: checked by `config_from_telemetry_sidecar`
     name = sim.get("scenario") if isinstance(sim.get("scenario"), str) else None
-    seed = args.seed if args.seed is not None else int(sim.get("seed") or 0)
+    seed = args.seed if args.seed is not None else sidecar_seed(meta, side)
     what = f"like {side}" + (f" (scenario {name})" if name else "")
     return Scenario(name or "like", config, params, what), seed
 
