@@ -54,7 +54,7 @@ from gyrojax.dsp import block_filter
 from gyrojax.io import SweepRecording
 from gyrojax.params import DriveMode
 from gyrojax.plant import DiscretePlant, split_delay
-from gyrojax.sweep import SweepConfig, SweepModel, check_memory
+from gyrojax.sweep import SweepConfig, SweepModel, check_memory, delayed_codes
 
 __all__ = ["TimeDomainModel", "discretize_drive", "recording_rows", "steady_state_response"]
 
@@ -184,13 +184,8 @@ class TimeDomainModel(eqx.Module):
         """
         cfg = self.config
         dec, rows = cfg.decimation, cfg.n_rows
-        nbuf = cfg.delay_line_length
         plant, d = discretize_drive(device, cfg.sample_rate_hz)
-        d = jnp.clip(d, 0, nbuf - 2)
-        u0 = jax.lax.dynamic_slice(self.drive_code, (nbuf - d,), (rows * dec,))
-        u1 = jax.lax.dynamic_slice(self.drive_code, (nbuf - d - 1,), (rows * dec,))
-        u0 = u0.reshape(rows, dec).T
-        u1 = u1.reshape(rows, dec).T
+        u0, u1 = delayed_codes(self.drive_code, d, cfg)
         Ad = plant.Ad
         g0 = plant.gamma0[:, 0]
         g1 = plant.gamma1[:, 0]

@@ -267,6 +267,16 @@ def _reference(device, config, adc_noise_lsb):
 # --- the block-parallel evaluation ------------------------------------------------
 
 
+def delayed_codes(drive_code, d, config):
+    """The delay line's taps $d$ and $d+1$ of `drive_code` (the model's codes, offset by
+    `delay_line_length`), `[j, n]` for sample $k = nD + j$; $d$ clipped to the line."""
+    dec, rows, nbuf = config.decimation, config.n_rows, config.delay_line_length
+    d = jnp.clip(d, 0, nbuf - 2)
+    u0 = jax.lax.dynamic_slice(drive_code, (nbuf - d,), (rows * dec,))
+    u1 = jax.lax.dynamic_slice(drive_code, (nbuf - d - 1,), (rows * dec,))
+    return u0.reshape(rows, dec).T, u1.reshape(rows, dec).T
+
+
 class SweepModel(eqx.Module):
     """Fast, exact, forward-differentiable evaluation of one sweep configuration.
 
@@ -305,14 +315,8 @@ class SweepModel(eqx.Module):
         """Drive displacement $x(kT_s)$, sample $k = nD + j$ at `[j, n]`."""
         cfg = self.config
         dec, rows = cfg.decimation, cfg.n_rows
-        nbuf = cfg.delay_line_length
         plant, d = discretize_drive_mode(device, cfg.sample_rate_hz)
-        d = jnp.clip(d, 0, nbuf - 2)
-        # drive_code[nbuf + k] = u_k
-        u0 = jax.lax.dynamic_slice(self.drive_code, (nbuf - d,), (rows * dec,))
-        u1 = jax.lax.dynamic_slice(self.drive_code, (nbuf - d - 1,), (rows * dec,))
-        u0 = u0.reshape(rows, dec).T
-        u1 = u1.reshape(rows, dec).T
+        u0, u1 = delayed_codes(self.drive_code, d, cfg)
         Ad = plant.Ad
         g0 = plant.gamma0[:, 0]
         g1 = plant.gamma1[:, 0]
