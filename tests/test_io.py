@@ -533,20 +533,54 @@ def test_shipped_stepped_sweep_obeys_the_resonator():
     assert abs(measured[at_resonance]) == pytest.approx(abs(steady[at_resonance]), rel=0.04)
 
 
-def test_make_data_regenerates_the_chirp_byte_for_byte(tmp_path, capsys):
+def _one_code_flip_peak(config) -> float:
+    """Largest |Delta D_I + j Delta D_Q| one ADC code flip of 1 LSB can cause.
+
+    A flip at sample n enters both mixers as 1 LSB x (sin, cos) of the reference, so the
+    complex output moves by h[m - n] with |sin + j cos| = 1: the peak of the LPF's impulse
+    response, here from scipy's own Butterworth design (independent of `gyrojax.dsp`).
+    """
+    from scipy import signal
+
+    sos = signal.butter(
+        config.lpf_order, config.lpf_cutoff_hz, fs=config.sample_rate_hz, output="sos"
+    )
+    n = int(20 * config.sample_rate_hz / config.lpf_cutoff_hz)  # 20 cutoff periods
+    impulse = np.zeros(n)
+    impulse[0] = 1.0
+    return float(np.max(np.abs(signal.sosfilt(sos, impulse))))
+
+
+def test_make_data_regenerates_the_chirp(tmp_path, capsys):
+    """`data/make_data.py` rewrites the shipped chirp: byte for byte on the CPU that made it,
+    and elsewhere up to ADC code flips.
+
+    Another x86-64 CPU (or XLA's code for it) may round the displacement differently in its
+    last bit; the 20-bit ADC's rounding then flips a code wherever x + noise lies within that
+    bit of a half-LSB boundary. Up to the first flip the rows are identical (the codes are);
+    after it the difference is the flip's impulse response plus the narrow IIR's amplified
+    round-off (measured 1e-6 LSB). The bound allows two flips inside one LPF response; a stale
+    file (a change to the chain) differs from the first rows on, or by more than 2 flips.
+    """
     make_data = _make_data()
     assert make_data.main(["--out-dir", str(tmp_path), "--only", "chirp_20s"]) == 0
     assert "simulate sweep" in capsys.readouterr().out
-    for suffix in (".json", ".csv"):
-        new, shipped = tmp_path / f"chirp_20s{suffix}", DATA / f"chirp_20s{suffix}"
-        if new.read_bytes() != shipped.read_bytes():
-            a, b = read_sweep(new), read_sweep(shipped)
-            worst = max(np.max(np.abs(a.d_i - b.d_i)), np.max(np.abs(a.d_q - b.d_q)))
-            pytest.fail(
-                f"{shipped} is not what `python data/make_data.py` writes now (largest "
-                f"difference {worst:.3g} LSB): stale data, or a CPU that rounds differently "
-                f"(see data/README.md)"
-            )
+    new, shipped = tmp_path / "chirp_20s.json", DATA / "chirp_20s.json"
+    assert new.read_bytes() == shipped.read_bytes(), "the sidecar is exact on every CPU"
+    new, shipped = tmp_path / "chirp_20s.csv", DATA / "chirp_20s.csv"
+    if new.read_bytes() == shipped.read_bytes():
+        return
+    a, b = read_sweep(new), read_sweep(shipped)
+    np.testing.assert_array_equal(a.freq_hz, b.freq_hz)
+    diff = np.abs((a.d_i - b.d_i) + 1j * (a.d_q - b.d_q))
+    first = int(np.argmax(diff > 0))
+    # A flip needs the carrier amplitude ~ the noise far exceeded: not in the first rows.
+    assert first > 100, f"{shipped} differs from row {first}: stale data (see data/README.md)"
+    peak = _one_code_flip_peak(b.config)
+    assert diff.max() <= 2 * peak, (
+        f"{shipped} is not what `python data/make_data.py` writes now: largest difference "
+        f"{diff.max():.3g} LSB, more than two ADC code flips ({2 * peak:.3g} LSB): stale data"
+    )
 
 
 def test_make_data_help(capsys):
