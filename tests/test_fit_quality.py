@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 import fitting
+from fitting.clock import with_clock_uncertainty
 from fitting.least_squares import TimeDomainFitter, check_recording_values
 from fitting.quality import (
     ALPHA,
@@ -378,6 +379,14 @@ def test_mismatch_is_flagged_and_its_widened_std_covers(mismatch_runs, name):
         drift = st.stop_hz * MISMATCHES[name][1]  # drive-frequency error at the end
         err = np.array([r.value("f_hz") - rec.truth["f_hz"] for rec, r in runs])
         assert np.all((err < -0.25 * drift) & (err > -drift)), (err, drift)
+        # Stated as the clock's uncertainty (`--clock-ppm`, its 0.1 ppm), f is covered.
+        ppm = 1e6 * MISMATCHES[name][1]
+        z_f = [
+            (with_clock_uncertainty(r, ppm).value("f_hz") - rec.truth["f_hz"])
+            / with_clock_uncertainty(r, ppm).std("f_hz")
+            for rec, r in runs
+        ]
+        assert np.sum(np.abs(z_f) <= 2.0) >= MIN_WITHIN_2SIGMA, z_f
 
 
 # --- the command line ----------------------------------------------------------------

@@ -124,6 +124,15 @@ def register(subparsers) -> None:
         help="sweeps: the ADC noise, LSB rms per controller sample, to test the residual's "
         "level against (default: the sidecar's truth.noise_lsb, where it has one)",
     )
+    parser.add_argument(
+        "--clock-ppm",
+        type=positive_float,
+        default=None,
+        metavar="PPM",
+        help="uncertainty (1 sigma, ppm) of the recording's frequency reference (the "
+        "controller's or instrument's clock) to add to the std of f, the delay and the gain "
+        "(fitting.clock); default: none, f is relative to the recorded frequencies",
+    )
     table = parser.add_argument_group(
         "frequency-response tables",
         "Header names (case-insensitive, a unit in brackets understood): frequency "
@@ -188,6 +197,15 @@ def column_map(text: str) -> dict[str, str]:
     return out
 
 
+def with_clock(args, result):
+    """`result` with `--clock-ppm` added to its covariance (`fitting.clock`)."""
+    if not args.clock_ppm:
+        return result
+    from fitting.clock import with_clock_uncertainty
+
+    return with_clock_uncertainty(result, args.clock_ppm)
+
+
 def is_table(args, path) -> bool:
     """Whether `path` is a frequency-response table rather than a sweep recording."""
     if args.table or args.columns is not None:
@@ -211,7 +229,7 @@ def fit_table_file(args, path):
         raise UsageError("--noise-lsb applies to sweep recordings")
     table = read_response_table(path, columns=args.columns, phase_unit=args.phase_unit)
     result = fit_response_table(table, fit_background=args.background, robust=args.robust)
-    return table, result
+    return table, with_clock(args, result)
 
 
 def run_table(args, path, t0: float) -> int:
@@ -291,7 +309,7 @@ def fit_telemetry_file(args, path):
         noise_runs=args.noise_runs,
         progress=show_progress(args),
     )
-    return recording, result
+    return recording, with_clock(args, result)
 
 
 def run_telemetry(args, path, t0: float) -> int:
@@ -349,7 +367,7 @@ def fit_sweep_file(args, path):
         robust=args.robust,
         noise_lsb=args.noise_lsb,
     )
-    return recording, result
+    return recording, with_clock(args, result)
 
 
 def run(args) -> int:
