@@ -84,8 +84,14 @@ def _zro_record(sizes, seed, compensation, folder, progress, on_chunk, label):
         out["arw_note"] = (
             f"; the curve has no −½ region near 1 s, so this is σ({t1:g} s)·√τ: the delay "
             "drift's random walk (58 ns rms, 300 s Gauss–Markov, sized from Fig. 16) already "
-            "adds ≈1.1 °/h at τ = 1 s, which the paper's 0.77 at 1 s rules out: its drift is "
-            "slower"
+            "adds ≈1.1 °/h at τ = 1 s, which the paper's 0.77 at 1 s rules out. No stationary "
+            "drift gives both figures: even a pure random walk just large enough for Fig. "
+            "16's 23.3 °/h over an hour adds ≥ 0.55 °/h at τ = 1 s (23.3·√(2/3600 s); 0.70 "
+            "in simulation) and rises from there, above the paper's Allan minimum of 0.22 "
+            "°/h (BI 0.338 × 0.664); a slow trend of the same 23.3 °/h (a linear ramp, e.g. "
+            "a warm-up) on 0.77 °/h/√Hz of white noise gives 0.77 at 1 s and a minimum of "
+            "0.30 °/h at 11 s (BI 0.46). So the paper's raw bias stability is most likely a "
+            "warm-up trend, which this model does not have (docs/design.md §9)"
         )
     try:
         bi = allan.bias_instability(adev, rate_unit="deg/h")
