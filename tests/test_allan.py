@@ -216,3 +216,54 @@ def test_octave_grid_compat_and_errors(rng):
         angle_random_walk(r, rate_unit="rpm")
     with pytest.raises(ValueError, match="nonzero"):
         angle_random_walk(overlapping_adev(np.ones(100), 1.0))
+
+
+# --- (e) why no stationary drift fits Figs. 16 and 17 together (fitting/reproduce/zro.py) --
+
+
+def _one_second_std(y, fs):
+    return float(np.std(y[: y.size // int(fs) * int(fs)].reshape(-1, int(fs)).mean(axis=1)))
+
+
+def test_random_walk_sized_to_fig16_spoils_fig17_but_a_trend_does_not():
+    """The numbers of the reproduction's ARW note, in °/h on an hour at 10 Hz.
+
+    A rate random walk (diffusion K) has σ²(τ) = K²τ/3 and an expected variance about its
+    mean over T of K²T/6, so with the 23.3 °/h bias stability of Fig. 16 expected over an
+    hour it has σ(1 s) = 23.3·√(2/T) = 0.55 °/h before any white noise, and its curve
+    rises past 1 s (no floor near the paper's 0.22 °/h).
+    A linear trend of the same bias stability on Fig. 17's 0.766 °/h/√Hz of white noise
+    keeps σ(1 s) at 0.766 (the trend adds 0.0047·1/√2 there) and makes the minimum where
+    N/√τ meets Rτ/√2: τ* = (N√2/R)^(2/3) ≈ 10 s, σ ≈ 0.30 °/h. Tolerances: the white
+    part's σ(1 s) has ~7000 edf (1 % sd: 5 %); the minimum's location and value are those
+    of a flat bottom, within a factor 1.5 and ±15 %.
+    """
+    rng = np.random.default_rng(16)
+    fs, T, bs = 10.0, 3600.0, 23.3
+    n = int(fs * T)
+    # The random walk whose expected bias stability over the hour is 23.3 °/h.
+    K = bs * np.sqrt(6.0 / T)  # °/h per √s
+    bs2, one_s = [], []
+    for _ in range(40):
+        rw = np.cumsum(K / np.sqrt(fs) * rng.normal(size=n))
+        bs2.append(_one_second_std(rw, fs) ** 2)
+        r = overlapping_adev(rw, fs, taus=[1.0, 10.0, 100.0])
+        one_s.append(r.adev[0])
+        assert r.adev[0] < r.adev[1] < r.adev[2]  # rising: no floor
+    # Its bias stability is Fig. 16's (a mean of 40 draws within 4 of its standard errors)
+    # and σ(1 s) = K/√3 = 23.3·√(2/T) = 0.55 °/h, sharp (3.6e5 samples: < 1 % sd).
+    assert abs(np.mean(bs2) - bs**2) < 4 * np.std(bs2, ddof=1) / np.sqrt(len(bs2))
+    assert np.median(one_s) == pytest.approx(bs * np.sqrt(2.0 / T), rel=0.05)
+    white = paper.ARW_DPH_RTHZ * np.sqrt(fs) * rng.normal(size=n)
+    trend = np.linspace(-1.0, 1.0, n)
+    trend *= bs / _one_second_std(trend, fs)
+    y = white + trend
+    assert _one_second_std(y, fs) == pytest.approx(bs, rel=0.01)
+    r = overlapping_adev(y, fs, taus=np.logspace(0, 3, 31))
+    assert r.adev[0] == pytest.approx(paper.ARW_DPH_RTHZ, rel=0.05)
+    slope = bs * np.sqrt(12.0) / T  # °/h per s of the trend
+    tau_star = (paper.ARW_DPH_RTHZ * np.sqrt(2.0) / slope) ** (2.0 / 3.0)
+    i = int(np.argmin(r.adev))
+    assert tau_star / 1.5 < r.taus[i] < tau_star * 1.5, (r.taus[i], tau_star)
+    floor = np.hypot(paper.ARW_DPH_RTHZ / np.sqrt(tau_star), slope * tau_star / np.sqrt(2.0))
+    assert r.adev[i] == pytest.approx(floor, rel=0.15), (r.adev[i], floor)
