@@ -62,6 +62,6 @@ def with_clock_uncertainty(result, ppm: float):
     cov = np.asarray(result.covariance) + (1e-6 * ppm) ** 2 * np.outer(v, v)
     note = (
         f"f, the delay and the gain include the frequency reference's {ppm:g} ppm (1 sigma, "
-        f"--clock-ppm); Q and phi_e do not depend on it"
+        f"--clock-ppm); Q and the phases (phi_e) do not depend on it"
     )
     return dataclasses.replace(result, covariance=cov, notes=(*result.notes, note))
