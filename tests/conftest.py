@@ -20,7 +20,7 @@ def pytest_configure(config):
     # the controller's environment), the CLI calls (`enable_compilation_cache` reads the
     # variable) and the notebooks' kernels load what another process already compiled,
     # and the user's own cache folder is left alone. A folder given by the caller is used.
-    if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         path = tempfile.mkdtemp(prefix="gyrojax-tests-jit-")
         os.environ["JAX_COMPILATION_CACHE_DIR"] = path
         _CREATED_CACHE.append(path)

@@ -232,11 +232,12 @@ def test_random_walk_sized_to_fig16_spoils_fig17_but_a_trend_does_not():
     mean over T of K²T/6, so with the 23.3 °/h bias stability of Fig. 16 expected over an
     hour it has σ(1 s) = 23.3·√(2/T) = 0.55 °/h before any white noise, and its curve
     rises past 1 s (no floor near the paper's 0.22 °/h).
-    A linear trend of the same bias stability on Fig. 17's 0.766 °/h/√Hz of white noise
-    keeps σ(1 s) at 0.766 (the trend adds 0.0047·1/√2 there) and makes the minimum where
-    N/√τ meets Rτ/√2: τ* = (N√2/R)^(2/3) ≈ 10 s, σ ≈ 0.30 °/h. Tolerances: the white
-    part's σ(1 s) has ~7000 edf (1 % sd: 5 %); the minimum's location and value are those
-    of a flat bottom, within a factor 1.5 and ±15 %.
+    A linear trend of the same bias stability (slope R = 23.3·√12/T) on Fig. 17's 0.766
+    °/h/√Hz of white noise N keeps σ(1 s) at 0.766 (the trend adds R·1 s/√2 = 0.016 in
+    quadrature) and puts the minimum of σ² = N²/τ + R²τ²/2 at τ* = (N/R)^(2/3) ≈ 11 s,
+    σ* = √1.5·N^(2/3)R^(1/3) ≈ 0.29 °/h. Tolerances: σ(1 s) of the white part has ~7000
+    edf (1 % sd: 5 %); at the flat bottom the grid (10 per decade) and the ~250 edf of the
+    white half (≤ 4.5 % sd) put the argmin within a factor 2 and the value within 15 %.
     """
     rng = np.random.default_rng(16)
     fs, T, bs = 10.0, 3600.0, 23.3
@@ -262,8 +263,9 @@ def test_random_walk_sized_to_fig16_spoils_fig17_but_a_trend_does_not():
     r = overlapping_adev(y, fs, taus=np.logspace(0, 3, 31))
     assert r.adev[0] == pytest.approx(paper.ARW_DPH_RTHZ, rel=0.05)
     slope = bs * np.sqrt(12.0) / T  # °/h per s of the trend
-    tau_star = (paper.ARW_DPH_RTHZ * np.sqrt(2.0) / slope) ** (2.0 / 3.0)
+    N = paper.ARW_DPH_RTHZ
+    tau_star = (N / slope) ** (2.0 / 3.0)
     i = int(np.argmin(r.adev))
-    assert tau_star / 1.5 < r.taus[i] < tau_star * 1.5, (r.taus[i], tau_star)
-    floor = np.hypot(paper.ARW_DPH_RTHZ / np.sqrt(tau_star), slope * tau_star / np.sqrt(2.0))
+    assert tau_star / 2.0 < r.taus[i] < tau_star * 2.0, (r.taus[i], tau_star)
+    floor = np.sqrt(1.5) * N ** (2.0 / 3.0) * slope ** (1.0 / 3.0)
     assert r.adev[i] == pytest.approx(floor, rel=0.15), (r.adev[i], floor)

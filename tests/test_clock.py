@@ -55,8 +55,8 @@ def test_fit_of_a_fast_clock_lands_where_the_exponents_say(fast_clock_fit):
     truth["gain"] = DEVICE.gain
     for name, t in truth.items():
         expected = t * (1 + EPS) ** -CLOCK_EXPONENT.get(name, 0)
-        # Within 4σ of the fit (the noise); the second-order terms are ε² ~ 4e-8
-        # relative, far inside.
+        # Within 4σ of the fit (the noise): the mapping is exact in ε (the same samples,
+        # another reading of the time axis), and `expected` takes the exact powers.
         assert abs(r.value(name) - expected) < 4 * r.std(name), (name, r.value(name), expected)
     # The shift of f is real (the test is not vacuous): ~0.69 Hz, thousands of std.
     assert abs(r.value("f_hz") - DEVICE.f_hz) > 1000 * r.std("f_hz")
@@ -77,7 +77,7 @@ def test_clock_uncertainty_covers_the_clock_error(fast_clock_fit):
     w = with_clock_uncertainty(r, 1e6 * EPS)
     err = r.value("f_hz") - DEVICE.f_hz
     assert abs(err) < 1.1 * w.std("f_hz")  # |err| = f·ε/(1+ε): 1σ of a 1σ statement
-    assert abs(r.value("gain") - DEVICE.gain) < 2.1 * w.std("gain")
+    assert abs(r.value("gain") - DEVICE.gain) < 1.1 * w.std("gain")  # |err| = g(1-(1+ε)^-2)
     for name in ("Q", "phase_delay_deg"):
         assert w.std(name) == pytest.approx(r.std(name), rel=1e-12)
     assert any("ppm" in n for n in w.notes)

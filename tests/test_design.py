@@ -412,8 +412,7 @@ def test_refinement_derivative_matches_central_differences():
 # --- the command --------------------------------------------------------------------------------
 
 
-def test_cli_quick_writes_dataset_table_summary_and_plots(tmp_path, capsys, monkeypatch):
-    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "cache"))
+def test_cli_quick_writes_dataset_table_summary_and_plots(tmp_path, capsys):
     out = tmp_path / "quick"
     assert main(["design", "--quick", "--out", str(out), "--no-progress"]) == 0
     text = capsys.readouterr().out
@@ -441,9 +440,8 @@ def test_cli_quick_writes_dataset_table_summary_and_plots(tmp_path, capsys, monk
 
 
 @pytest.mark.slow
-def test_cli_refine_improves_the_recommended_setting(small_toml, tmp_path, capsys, monkeypatch):
+def test_cli_refine_improves_the_recommended_setting(small_toml, tmp_path, capsys):
     """`--refine`: gradient steps from the recommended grid point, then its evaluation."""
-    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "cache"))
     out = tmp_path / "refined"
     assert main(["design", "--config", str(small_toml), "--refine", "--out", str(out)]) == 0
     assert "refined (" in capsys.readouterr().out

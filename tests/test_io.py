@@ -559,8 +559,9 @@ def test_make_data_regenerates_the_chirp(tmp_path, capsys):
     last bit; the 20-bit ADC's rounding then flips a code wherever x + noise lies within that
     bit of a half-LSB boundary. Up to the first flip the rows are identical (the codes are);
     after it the difference is the flip's impulse response plus the narrow IIR's amplified
-    round-off (measured 1e-6 LSB). The bound allows two flips inside one LPF response; a stale
-    file (a change to the chain) differs from the first rows on, or by more than 2 flips.
+    round-off (measured 1e-6 LSB). The test allows three flips, none larger than two
+    overlapping; a stale file (a change to the chain beyond its last bits) differs from the
+    first rows, in many places, or by other amounts.
     """
     make_data = _make_data()
     assert make_data.main(["--out-dir", str(tmp_path), "--only", "chirp_20s"]) == 0
@@ -571,16 +572,31 @@ def test_make_data_regenerates_the_chirp(tmp_path, capsys):
     if new.read_bytes() == shipped.read_bytes():
         return
     a, b = read_sweep(new), read_sweep(shipped)
+    np.testing.assert_array_equal(a.time_s, b.time_s)
     np.testing.assert_array_equal(a.freq_hz, b.freq_hz)
     diff = np.abs((a.d_i - b.d_i) + 1j * (a.d_q - b.d_q))
-    first = int(np.argmax(diff > 0))
-    # A flip needs the carrier amplitude ~ the noise far exceeded: not in the first rows.
-    assert first > 100, f"{shipped} differs from row {first}: stale data (see data/README.md)"
     peak = _one_code_flip_peak(b.config)
-    assert diff.max() <= 2 * peak, (
-        f"{shipped} is not what `python data/make_data.py` writes now: largest difference "
-        f"{diff.max():.3g} LSB, more than two ADC code flips ({2 * peak:.3g} LSB): stale data"
-    )
+    # Where the rows differ by more than a tenth of a flip (round-off, amplified by the
+    # narrow IIR, is ~1e-6 LSB, 1/300 of one; the LPF's undershoot after a flip 6 % of
+    # it), each stretch must be a flip's burst: its largest difference the flip's
+    # response (at least a quarter of the peak: a row lands within 0.8-1 of it) and no
+    # more than two overlapping. A change below a tenth of a flip (3e-5 LSB, 1e-3 of the
+    # noise) is not seen.
+    off = diff > 0.1 * peak
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], off.astype(int), [0]])))
+    stretches = list(zip(edges[::2], edges[1::2], strict=True))
+    stale = f"{shipped} is not what `python data/make_data.py` writes now: stale data"
+    assert stretches, f"{stale}? Its values differ only by {diff.max():.3g} LSB"
+    assert stretches[0][0] > 100, f"{stale} (differs from row {stretches[0][0]})"
+    # Three flips at most (a CPU that rounds x + noise differently in its last bit flips a
+    # code where that lands within the bit of a half-LSB: one in 4 M samples was seen).
+    assert len(stretches) <= 3, f"{stale} ({len(stretches)} stretches of differences)"
+    for lo, hi in stretches:
+        worst = diff[lo:hi].max()
+        assert 0.25 * peak <= worst <= 2 * peak, (
+            f"{stale}: rows {lo}-{hi} differ by up to {worst:.3g} LSB, not one or two ADC "
+            f"code flips ({peak:.3g} LSB each)"
+        )
 
 
 def test_make_data_help(capsys):

@@ -90,7 +90,7 @@ def _zro_record(sizes, seed, compensation, folder, progress, on_chunk, label):
             "and rises from there, above the paper's Allan minimum of 0.22 "
             "°/h (BI 0.338 × 0.664); a slow trend of the same 23.3 °/h (a linear ramp, e.g. "
             "a warm-up) on 0.77 °/h/√Hz of white noise gives 0.77 at 1 s and a minimum of "
-            "0.30 °/h at 11 s (BI 0.46). So the paper's raw bias stability is most likely a "
+            "0.29 °/h at 11 s (BI 0.44). So the paper's raw bias stability is most likely a "
             "warm-up trend, which this model does not have (docs/design.md §9)"
         )
     try:
