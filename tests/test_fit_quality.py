@@ -381,11 +381,8 @@ def test_mismatch_is_flagged_and_its_widened_std_covers(mismatch_runs, name):
         assert np.all((err < -0.25 * drift) & (err > -drift)), (err, drift)
         # Stated as the clock's uncertainty (`--clock-ppm`, its 0.1 ppm), f is covered.
         ppm = 1e6 * MISMATCHES[name][1]
-        z_f = [
-            (with_clock_uncertainty(r, ppm).value("f_hz") - rec.truth["f_hz"])
-            / with_clock_uncertainty(r, ppm).std("f_hz")
-            for rec, r in runs
-        ]
+        stated = [(rec, with_clock_uncertainty(r, ppm)) for rec, r in runs]
+        z_f = [(w.value("f_hz") - rec.truth["f_hz"]) / w.std("f_hz") for rec, w in stated]
         assert np.sum(np.abs(z_f) <= 2.0) >= MIN_WITHIN_2SIGMA, z_f
 
 
