@@ -4,7 +4,9 @@ r"""Identify $f$, $Q$, loop delay and drive gain from closed-loop telemetry (doc
 setpoint, or any run where the lock phase moves, such as the compensator switching on)
 by differentiating the closed-loop simulator (`fitting.closed_loop_model`) through the
 recorded locked frequency, drive level, $D_I$, $D_Q$ (and $\varphi_0$, $D_{ref}$ when the
-compensator runs), transients included.
+compensator runs): every row from the drive loops' first lock (`first_lock_row`; the
+acquisition from rest switches the loops' limits, so it is simulated but not fitted),
+the transients after each setpoint step included.
 
 **Estimator.** Weighted least squares, each channel scaled by its noise level
 $\sigma_c$ (`channel_noise`: the robust spread of the data at a 25-row lag, fixed before
@@ -48,7 +50,7 @@ from gyrojax.errors import FitNotConverged, NotIdentified
 from gyrojax.params import DriveMode
 
 from .closed_loop_model import ClosedLoopModel, noise_realisations
-from .closed_loop_start import SettledLevel, pf_start
+from .closed_loop_start import SettledLevel, first_lock_row, pf_start
 from .parameters import RESONATOR, ParameterReference
 from .result import FitResult
 
@@ -74,6 +76,12 @@ MISMATCH_P = 1e-3
 
 DEFAULT_ATOL = 0.1
 """Stop when the Gauss–Newton step is shorter than this, in standard deviations."""
+
+ROUNDOFF = 1e-8
+"""A residual below this fraction of every channel's spread is the model's own round-off
+(measured ~1e-10 of $|D_I|$ after 1e6 steps, 5e-9 of the drive level's spread): a
+noise-free, ideal-ADC recording of the model itself, where the std-scaled step test
+cannot end (its std are round-off too), so the fit stops there."""
 
 DEFAULT_NOISE_RUNS = 32
 r"""Simulated noise realisations for the covariance: a second moment over K runs has a
@@ -139,6 +147,9 @@ class ClosedLoopQuality:
       (a cross-check of the simulated noise: ~1 within the Newey–West's own ~20 %).
     - `level_chi2`, `level_dof`, `level_p`: the settled-level test.
     - `std_inflation`: the factor the std were widened by (1 unless a mismatch).
+    - `noise_runs`: the simulated realisations behind the covariance (0: Newey–West).
+    - `fit_from_s`: the first fitted row's time (`first_lock_row`); the rows before it,
+      the acquisition, are simulated but not fitted.
     """
 
     channels: tuple[str, ...]
@@ -152,6 +163,7 @@ class ClosedLoopQuality:
     level_p: float
     std_inflation: float
     noise_runs: int
+    fit_from_s: float = 0.0
 
     @property
     def mismatch(self) -> bool:
@@ -210,6 +222,7 @@ class ClosedLoopQuality:
             "level_p": float(self.level_p),
             "mismatch": bool(self.mismatch),
             "std_inflation": float(self.std_inflation),
+            "fit_from_s": float(self.fit_from_s),
         }
 
 
@@ -256,6 +269,7 @@ class _Evaluation(NamedTuple):
     residual: np.ndarray  # (C, N), whitened by the channel scales
     jacobian: np.ndarray  # (C, N, p), likewise
     chi2: float
+    exact: bool = False  # the data are the model to round-off (`ROUNDOFF`)
 
     @property
     def hessian(self) -> np.ndarray:
@@ -309,7 +323,7 @@ def _solve(evaluate, theta, *, max_steps, atol, bar, name):
         cov, _ = _hac_covariance(ev)
         step_sigma = float(np.sqrt(max(gn @ np.linalg.solve(cov, gn), 0.0)))
         bar.set_postfix(chi2=f"{ev.chi2:.4g}", step_sigma=f"{step_sigma:.3g}")
-        if step_sigma < atol:
+        if step_sigma < atol or ev.exact:
             return ev.theta + gn, ev, evaluations, step_sigma
         if evaluations >= max_steps:
             raise FitNotConverged(
@@ -369,14 +383,27 @@ def fit_closed_loop(
     ref = ParameterReference.of(start_device)
     model = ClosedLoopModel(recording.params, recording.config, ref)
     channels = model.channels
-    data = np.stack([np.asarray(recording[c], float) for c in channels])
+    recorded = np.stack([np.asarray(recording[c], float) for c in channels])
+    # The rows from the first lock on (`first_lock_row`): the acquisition is simulated,
+    # not fitted.
+    window = slice(first_lock_row(recording), None)
+    data = recorded[:, window]
     sigma = channel_noise(data)
     name = str(recording.path) if recording.path is not None else "<memory>"
 
+    spread = np.std(data, axis=1)
+
     def evaluate(th):
         pred, jac = model.predict_and_jacobian(th)
-        res = (pred - data) / sigma[:, None]
-        return _Evaluation(np.asarray(th), res, jac / sigma[:, None, None], float(np.sum(res**2)))
+        res = (pred[:, window] - data) / sigma[:, None]
+        rms = np.sqrt(np.mean((res * sigma[:, None]) ** 2, axis=1))
+        return _Evaluation(
+            np.asarray(th),
+            res,
+            jac[:, window] / sigma[:, None, None],
+            float(np.sum(res**2)),
+            exact=bool(np.all(rms <= ROUNDOFF * spread)),
+        )
 
     theta0 = np.asarray(RESONATOR.from_device(start_device, ref))
     with tqdm(total=max_steps, unit="eval", desc="closed-loop fit", disable=not progress) as bar:
@@ -386,7 +413,8 @@ def fit_closed_loop(
         )
     # The residual at the final point (one primal run) with the last Jacobian: within
     # `atol` std the model is linear far below the noise.
-    res = (model.predict(theta) - data) / sigma[:, None]
+    predicted = model.predict(theta)
+    res = (predicted[:, window] - data) / sigma[:, None]
     hac, bw = _hac_covariance(ev, res)
     a_inv = np.linalg.inv(ev.hessian)
     naive = a_inv * float(np.sum(res**2)) / max(res.size - len(theta), 1)
@@ -399,13 +427,13 @@ def fit_closed_loop(
             runs = tqdm(total=noise_runs, unit="run", desc="noise runs", disable=not progress)
             with runs:
                 realisations = noise_realisations(model, cfg, theta, keys, on_batch=runs.update)
-        elif np.shape(realisations)[1:] != data.shape:
+        elif np.shape(realisations)[1:] != recorded.shape:
             raise ValueError(
                 f"realisations have shape {np.shape(realisations)}, expected (K, "
-                f"{data.shape[0]}, {data.shape[1]}) for this recording"
+                f"{recorded.shape[0]}, {recorded.shape[1]}) for this recording"
             )
         noise_runs = int(np.shape(realisations)[0])
-        realisations = np.asarray(realisations) / sigma[None, :, None]
+        realisations = np.asarray(realisations)[:, :, window] / sigma[None, :, None]
         cov, ratio = _simulated_covariance(ev, res, realisations, a_inv)
         # The level test then reads the noise as scaled to the data, as the covariance.
         realisations = realisations * np.sqrt(ratio)[None, :, None]
@@ -423,7 +451,7 @@ def fit_closed_loop(
                     else ""
                 )
             )
-    time_s = np.asarray(recording["time_s"])
+    time_s = np.asarray(recording["time_s"])[window]
     stat, dof, p = _level_test(res, channels, time_s, levels, bw, realisations)
     widen = math.sqrt(stat / dof) if (p < MISMATCH_P and dof) else 1.0
     cov = cov * widen**2
@@ -439,10 +467,12 @@ def fit_closed_loop(
         level_p=p,
         std_inflation=widen,
         noise_runs=0 if realisations is None else noise_runs,
+        fit_from_s=float(time_s[0]),
     )
     notes = [
         f"closed-loop fit: {len(levels)} settled levels, {data.shape[1]} rows of "
-        f"{', '.join(channels)}; std from {method}",
+        f"{', '.join(channels)} from t = {time_s[0]:.3g} s (the first lock; the acquisition "
+        f"before it is simulated, not fitted); std from {method}",
         *notes,
         *quality.notes(),
     ]
@@ -465,7 +495,7 @@ def fit_closed_loop(
         input=name,
         wall_s=time.perf_counter() - t0,
         notes=tuple(notes),
-        residual_rows=(res * sigma[:, None]).T,
+        residual_rows=(predicted - recorded).T,
         final_step_sigma=step_sigma,
         quality=quality,
     )

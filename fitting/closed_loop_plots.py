@@ -74,12 +74,16 @@ def plot_closed_loop_fit(recording, result: FitResult, path=None):
         f"{recording.path}\nclosed-loop fit: f = {f:.6f} ± {result.std('f_hz'):.2g} Hz, "
         f"Q = {q:.1f}, phi_e = {phi:.4f} ± {result.std('phase_delay_deg'):.2g} deg"
     )
+    # The residual over the fitted rows only: the acquisition before the first lock is
+    # simulated but not fitted (`fitting.closed_loop_start.first_lock_row`).
+    fitted = t >= result.quality.fit_from_s
     for ax, c, k in zip(axes[1:], channels, range(n), strict=True):
+        ax.axvspan(t[0], result.quality.fit_from_s, color="0.9", label="acquisition (not fitted)")
         ax.plot(t, data[:, k], color="k", lw=1.5, label="data")
         ax.plot(t, model[:, k], color="tab:orange", lw=0.8, label="model")
         ax.set_ylabel(f"{c} ({UNITS.get(c, '')})")
         tw = ax.twinx()
-        tw.plot(t, -result.residual_rows[:, k], color="tab:red", lw=0.4, alpha=0.6)
+        tw.plot(t[fitted], -result.residual_rows[fitted, k], color="tab:red", lw=0.4, alpha=0.6)
         tw.set_ylabel("data - model", color="tab:red", fontsize=8)
     axes[1].legend(loc="upper right", fontsize=8)
     axes[-1].set_xlabel("time (s)")

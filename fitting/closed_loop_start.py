@@ -48,6 +48,62 @@ DRIVE_SCALE = 3e-4
 3 s dwell after a 30° step its level is still 2e-4 from the relation."""
 
 
+LOCK_PHASE_DEG = 2.0
+"""`first_lock_row`: the drive PLL's phase error is within this (the design studies'
+lock criterion, docs/design.md §14) ..."""
+
+LOCK_AMPLITUDE_FRACTION = 0.02
+"""... and the amplitude within this fraction of the AGC's setpoint ..."""
+
+LOCK_HOLD_S = 0.25
+"""... for this long, with the AGC's drive below its limit and the PLL inside its range:
+the loops are in lock and small-signal from there on (0.25 s: a few of the 2 Hz loops'
+time constants, so a crossing of the bounds on the way in does not count)."""
+
+
+def first_lock_row(recording) -> int:
+    r"""The first row at which the drive loops hold lock: where the fit's rows begin.
+
+    The acquisition from rest passes through the loops' nonlinear elements: the AGC's
+    drive limit and its anti-windup hold, the PLL's range, the lock detector, the
+    phase detector's wrap at ±180°. Where those switch moves in steps with the device,
+    so the model's rows before lock are not a smooth function of $\theta$ and the loss
+    over them has local minima (measured: a device 5.4 Hz below the controller's centre
+    with Q = 12 000 stopped 12σ from the truth in Q with the acquisition fitted; from
+    lock on the loss is quadratic along that line to 1e-3). Lock, read from the data:
+    $|\mathrm{atan2}(D_I, -D_Q) + \varphi_s|$ within `LOCK_PHASE_DEG`, $|D|$ within
+    `LOCK_AMPLITUDE_FRACTION` of $A_\mathrm{ref}$, the drive level below the limit and
+    the frequency inside the PLL's range, all for `LOCK_HOLD_S`.
+
+    Raises `NotIdentified` if the recording never holds lock that long.
+    """
+    t = np.asarray(recording["time_s"], float)
+    d_i = np.asarray(recording["d_i"], float)
+    d_q = np.asarray(recording["d_q"], float)
+    ctl = recording.params.controller
+    error = np.angle(np.exp(1j * (np.arctan2(d_i, -d_q) + setpoint_column(recording) * DEG)))
+    a_ref = float(ctl.amplitude_ref)
+    locked = (
+        (np.abs(error) <= LOCK_PHASE_DEG * DEG)
+        & (np.abs(np.hypot(d_i, d_q) - a_ref) <= LOCK_AMPLITUDE_FRACTION * a_ref)
+        & (np.asarray(recording["drive_amplitude"], float) < float(ctl.drive_limit))
+        & (
+            np.abs(np.asarray(recording["drive_freq_hz"], float) - float(ctl.f_center_hz))
+            < float(ctl.pll_range_hz)
+        )
+    )
+    # The first run of locked rows that lasts LOCK_HOLD_S.
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], locked.astype(np.int8), [0]])))
+    for a, b in zip(edges[::2], edges[1::2], strict=True):
+        if t[b - 1] - t[a] >= LOCK_HOLD_S:
+            return int(a)
+    raise NotIdentified(
+        f"{recording.path}: the drive loops never hold lock for {LOCK_HOLD_S} s (phase "
+        f"error within {LOCK_PHASE_DEG} deg, amplitude within "
+        f"{100 * LOCK_AMPLITUDE_FRACTION:g} % of the AGC setpoint, drive below its limit)"
+    )
+
+
 @dataclass(frozen=True)
 class SettledLevel:
     """The mean of one dwell's tail: where the lock sat and how hard the AGC drove."""

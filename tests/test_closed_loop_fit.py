@@ -233,6 +233,42 @@ def test_fit_of_a_device_unlike_the_default(tmp_path, capsys):
     assert "closed-loop telemetry" in capsys.readouterr().out
 
 
+def test_device_far_from_the_controller_centre_fits_to_round_off(tmp_path):
+    """A device the controller was not designed for, noise off and an ideal ADC.
+
+    fx 5.4 Hz below the controller's centre, Q +48 %, delay 3.4 µs: the PLL pulls in
+    through ±60° of phase error with the AGC at its limit. The recording is the model's
+    own output, so the fit must return the truth to round-off (the fit stops at 1e-8 of
+    each channel's spread, `ROUNDOFF`; the chain's round-off is ~1e-10): |ΔQ/Q| < 1e-8.
+    With the acquisition fitted as well, this case stopped at a local minimum with
+    ΔQ/Q = −1.5e-4 (12 reported σ at noise on), which is why the fit starts at lock.
+    """
+    from gyrojax.telemetry import telemetry_sidecar
+
+    # The scenario's 24 s (3 s dwells): where the local minimum was found (the 8 s
+    # sweep, with its shorter dwells, happens to miss it).
+    sc = build_scenario("pf-sweep", noise=False)
+    meta = telemetry_sidecar(sc.params, sc.config, seed=0, scenario=sc.name)
+    meta["resonator"].update(fx_hz=meta["resonator"]["fx_hz"] - 5.38, Qx=12000.0)
+    meta["electronics"]["loop_delay_s"] = 3.4e-6
+    meta["controller"]["adc_bits"] = None
+    (tmp_path / "far.json").write_text(json.dumps(meta))
+    stem = tmp_path / "far_run"
+    assert (
+        main(["simulate", "closed-loop", "--like", str(tmp_path / "far.json"), "--out", str(stem)])
+        == 0
+    )
+    truth = json.loads(stem.with_suffix(".json").read_text())["truth"]
+    rec = read_telemetry(f"{stem}.csv")
+    r = fit_closed_loop(rec)
+    assert r.value("Q") == pytest.approx(truth["Q"], rel=1e-8)
+    # f: 1e-8 of the locked frequency's ~0.1 Hz spread over the setpoints.
+    assert r.value("f_hz") == pytest.approx(truth["f_hz"], abs=1e-9)
+    assert r.value("loop_delay_s") == pytest.approx(truth["loop_delay_s"], rel=1e-8)
+    assert r.value("gain") == pytest.approx(truth["gain"], rel=1e-8)
+    assert r.quality.fit_from_s > 1.0  # the acquisition (|phase error| > 2°) is not fitted
+
+
 @pytest.mark.slow
 def test_coverage_over_seeds(short_sweep, tmp_path):
     """The reported std are honest: 20 seeds of the short pf-sweep.
