@@ -271,6 +271,44 @@ def test_small_study_metrics(small):
     assert np.all(np.abs(ds["scale_factor_error_ppm"].values) < 1e4)
 
 
+def test_settled_scale_factor_error_follows_eq17():
+    """Noise off, ideal ADC, the nominal device, 8 s: the scale-factor error is Eq. 17's.
+
+    Eq. 17 (`analytic.ftr_rate_output`): V_Ω per Ω is 2 A_x ω_d sin φx* / (k_y sinc(f_d/fs))
+    with A_x held by the AGC, against the nominal 2 A_x ω_x / (k_y sinc(f_x/fs)); so the
+    error is (f_d/f_x)(−sin φx*) sinc(f_x/fs)/sinc(f_d/fs) − 1, φx* the resonator's phase
+    at the locked f_d (the compensator's bias: −0.16 ppm at 80 Hz, −4.8 ppm at 160 Hz).
+    Measured agreement 0.01 ppm; the 0.1 ppm bound is 200× below what an unsettled 4 s
+    run reads (−20 ppm of loop transient, docs/design.md §14).
+    """
+    study = study_from_dict(
+        {
+            "study": {
+                "name": "sf",
+                "duration_s": 8.0,
+                "chunk_s": 4.0,
+                "noise": False,
+                "adc_bits": 0,
+            },
+            "design": {"compensation_on_s": 0.8},
+            "axes": {"reference_offset_hz": [80.0, 160.0]},
+            "devices": {"count": 0},
+            "metrics": {"window_s": 2.0, "arw": False, "applied_rate_dps": 5.0},
+        }
+    )
+    ds = run_study(study).dataset
+    params = paper_params(LoopConfig())
+    fx, q = float(params.resonator.fx_hz), float(params.resonator.Qx)
+    fs = study.sample_rate_hz
+    for off in (80.0, 160.0):
+        point = ds.sel(reference_offset_hz=off)
+        fd = float(point["drive_freq_hz"].values.ravel()[0])
+        phi = np.radians(float(analytic.resonator_phase_deg(fd, fx, q)))
+        expected = (fd / fx * -np.sin(phi) * np.sinc(fx / fs) / np.sinc(fd / fs) - 1.0) * 1e6
+        got = float(point["scale_factor_error_ppm"].values.ravel()[0])
+        assert got == pytest.approx(expected, abs=0.1), (off, got, expected)
+
+
 def test_chunked_metrics_equal_one_unchunked_run(small):
     """The study's chunk-accumulated metrics of one trajectory against one `run_closed_loop`.
 
