@@ -284,7 +284,7 @@ def test_coverage_over_seeds(short_sweep, tmp_path):
 
     truth = truth_block(short_sweep.params, short_sweep.config)
     names = ("f_hz", "Q", "loop_delay_s", "gain", "phase_delay_deg")
-    shared, z = None, []
+    shared, start, z = None, None, []
     for seed in range(100, 120):
         rec = _record(tmp_path, short_sweep, seed, f"s{seed}")
         if shared is None:
@@ -294,7 +294,13 @@ def test_coverage_over_seeds(short_sweep, tmp_path):
             keys = jax.random.split(jax.random.PRNGKey(7), 32)
             theta = RESONATOR.from_device(dev, ref)
             shared = noise_realisations(model, rec.config, theta, keys)
-        r = fit_closed_loop(rec, realisations=shared)
+        # Seeds after the first start from the first one's estimate, ~1σ from their own
+        # optimum: two Jacobians instead of three, and the same estimator (the fit ends
+        # at a Gauss–Newton step under 0.1σ whatever the start; the P-F start is tested
+        # by the acceptance case above).
+        r = fit_closed_loop(rec, realisations=shared, start=start)
+        if start is None:
+            start = DriveMode(*(r.value(n) for n in ("f_hz", "Q", "loop_delay_s", "gain")))
         assert r.quality.noise_runs == 32
         z.append([(r.value(n) - truth[n]) / r.std(n) for n in names])
     z = np.abs(np.asarray(z))
