@@ -420,6 +420,15 @@ def fit_closed_loop(
     naive = a_inv * float(np.sum(res**2)) / max(res.size - len(theta), 1)
     cfg = recording.config
     notes = []
+    limited = _rows_at_a_limit(recording, window)
+    if limited.size:
+        t_lim = np.asarray(recording["time_s"])[window][limited]
+        notes.append(
+            f"the drive loops reach a limit (AGC drive limit or PLL range) in {limited.size} "
+            f"fitted rows, t = {t_lim[0]:.3g} .. {t_lim[-1]:.3g} s: the model is not smooth "
+            f"there and the fit may stop off the optimum; keep the setpoint program inside "
+            f"what the drive limit can hold"
+        )
     given = realisations is not None
     if given or (noise_runs > 0 and cfg.noise):
         if not given:
@@ -499,6 +508,17 @@ def fit_closed_loop(
         final_step_sigma=step_sigma,
         quality=quality,
     )
+
+
+def _rows_at_a_limit(recording, window) -> np.ndarray:
+    """Fitted rows where the AGC's drive sits at its limit or the PLL at its range."""
+    ctl = recording.params.controller
+    drive = np.asarray(recording["drive_amplitude"], float)[window]
+    freq = np.asarray(recording["drive_freq_hz"], float)[window]
+    at = (drive >= float(ctl.drive_limit)) | (
+        np.abs(freq - float(ctl.f_center_hz)) >= float(ctl.pll_range_hz)
+    )
+    return np.flatnonzero(at)
 
 
 NOISE_RATIO_RANGE = (0.5, 2.0)

@@ -341,3 +341,23 @@ def test_old_sidecars_read_with_setpoint_zero(short_recording):
 
     with pytest.raises(RecordingError, match="controller.phase_setpoint"):
         config_from_telemetry_sidecar(meta, "bad.json")
+
+
+def test_rows_at_a_loop_limit_are_found(short_recording):
+    """The fit notes fitted rows where the AGC sits at its drive limit or the PLL at its
+    range (there the model is not smooth in θ): found by row, none in a normal sweep."""
+    from fitting.closed_loop_fit import _rows_at_a_limit
+
+    window = slice(100, None)
+    assert _rows_at_a_limit(short_recording, window).size == 0
+
+    class Clipped:
+        params, path = short_recording.params, short_recording.path
+
+        def __getitem__(self, name):
+            col = np.array(short_recording[name], float)
+            if name == "drive_amplitude":
+                col[5000:5010] = float(self.params.controller.drive_limit)
+            return col
+
+    assert np.array_equal(_rows_at_a_limit(Clipped(), window), np.arange(4900, 4910))
