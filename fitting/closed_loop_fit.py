@@ -50,7 +50,7 @@ from gyrojax.errors import FitNotConverged, NotIdentified
 from gyrojax.params import DriveMode
 
 from .closed_loop_model import ClosedLoopModel, noise_realisations
-from .closed_loop_start import SettledLevel, first_lock_row, pf_start
+from .closed_loop_start import SettledLevel, at_a_loop_limit, first_lock_row, pf_start
 from .parameters import RESONATOR, ParameterReference
 from .result import FitResult
 
@@ -389,20 +389,19 @@ def fit_closed_loop(
     window = slice(first_lock_row(recording), None)
     data = recorded[:, window]
     sigma = channel_noise(data)
-    name = str(recording.path) if recording.path is not None else "<memory>"
-
     spread = np.std(data, axis=1)
+    name = str(recording.path) if recording.path is not None else "<memory>"
 
     def evaluate(th):
         pred, jac = model.predict_and_jacobian(th)
-        res = (pred[:, window] - data) / sigma[:, None]
-        rms = np.sqrt(np.mean((res * sigma[:, None]) ** 2, axis=1))
+        diff = pred[:, window] - data
+        res = diff / sigma[:, None]
         return _Evaluation(
             np.asarray(th),
             res,
             jac[:, window] / sigma[:, None, None],
             float(np.sum(res**2)),
-            exact=bool(np.all(rms <= ROUNDOFF * spread)),
+            exact=bool(np.all(np.sqrt(np.mean(diff**2, axis=1)) <= ROUNDOFF * spread)),
         )
 
     theta0 = np.asarray(RESONATOR.from_device(start_device, ref))
@@ -511,14 +510,8 @@ def fit_closed_loop(
 
 
 def _rows_at_a_limit(recording, window) -> np.ndarray:
-    """Fitted rows where the AGC's drive sits at its limit or the PLL at its range."""
-    ctl = recording.params.controller
-    drive = np.asarray(recording["drive_amplitude"], float)[window]
-    freq = np.asarray(recording["drive_freq_hz"], float)[window]
-    at = (drive >= float(ctl.drive_limit)) | (
-        np.abs(freq - float(ctl.f_center_hz)) >= float(ctl.pll_range_hz)
-    )
-    return np.flatnonzero(at)
+    """Fitted rows (indices within `window`) where a drive loop sits at a limit."""
+    return np.flatnonzero(at_a_loop_limit(recording)[window])
 
 
 NOISE_RATIO_RANGE = (0.5, 2.0)

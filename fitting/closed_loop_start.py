@@ -61,6 +61,16 @@ the loops are in lock and small-signal from there on (0.25 s: a few of the 2 Hz 
 time constants, so a crossing of the bounds on the way in does not count)."""
 
 
+def at_a_loop_limit(recording) -> np.ndarray:
+    """Per row: the AGC's drive at its limit or the PLL's frequency at its range."""
+    ctl = recording.params.controller
+    drive = np.asarray(recording["drive_amplitude"], float)
+    freq = np.asarray(recording["drive_freq_hz"], float)
+    return (drive >= float(ctl.drive_limit)) | (
+        np.abs(freq - float(ctl.f_center_hz)) >= float(ctl.pll_range_hz)
+    )
+
+
 def first_lock_row(recording) -> int:
     r"""The first row at which the drive loops hold lock: where the fit's rows begin.
 
@@ -86,11 +96,7 @@ def first_lock_row(recording) -> int:
     locked = (
         (np.abs(error) <= LOCK_PHASE_DEG * DEG)
         & (np.abs(np.hypot(d_i, d_q) - a_ref) <= LOCK_AMPLITUDE_FRACTION * a_ref)
-        & (np.asarray(recording["drive_amplitude"], float) < float(ctl.drive_limit))
-        & (
-            np.abs(np.asarray(recording["drive_freq_hz"], float) - float(ctl.f_center_hz))
-            < float(ctl.pll_range_hz)
-        )
+        & ~at_a_loop_limit(recording)
     )
     # The first run of locked rows that lasts LOCK_HOLD_S.
     edges = np.flatnonzero(np.diff(np.concatenate([[0], locked.astype(np.int8), [0]])))

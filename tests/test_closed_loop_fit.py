@@ -237,7 +237,7 @@ def test_device_far_from_the_controller_centre_fits_to_round_off(tmp_path):
     """A device the controller was not designed for, noise off and an ideal ADC.
 
     fx 5.4 Hz below the controller's centre, Q +48 %, delay 3.4 µs: the PLL pulls in
-    through ±60° of phase error with the AGC at its limit. The recording is the model's
+    through −85° of phase error with the AGC at its limit. The recording is the model's
     own output, so the fit must return the truth to round-off (the fit stops at 1e-8 of
     each channel's spread, `ROUNDOFF`; the chain's round-off is ~1e-10): |ΔQ/Q| < 1e-8.
     With the acquisition fitted as well, this case stopped at a local minimum with
