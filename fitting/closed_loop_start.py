@@ -25,10 +25,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float
 
 from gyrojax.errors import NotIdentified
 from gyrojax.params import DriveMode, loop_delay_from_phase, phase_delay_deg
+
+from .solver import ResidualProblem, solve
 
 DEG = np.pi / 180.0
 
@@ -175,22 +181,77 @@ def setpoint_column(recording) -> np.ndarray:
 
 
 def locked_state(fx_hz, Q, tau_s, gain, level: SettledLevel, *, fs, trim_deg, amplitude_ref):
-    """Locked frequency and drive level of the P-F relations at one settled level.
+    """Locked frequency and drive level of the P-F relations at a settled level.
+
+    Array-generic: `level` needs only `control_phase_deg`, a number or an array of them
+    (then every level at once; jax.numpy, so it is differentiable).
 
     The lock condition is solved by fixed-point iteration on $\\varphi_e(f)$ (it moves
     by 360° f τ per Hz, ~1e-5 of a degree per mHz, so three passes reach round-off).
     """
-    wx = 2.0 * np.pi * fx_hz
+    import jax.numpy as jnp
+
+    wx = 2.0 * jnp.pi * fx_hz
     f = fx_hz
     for _ in range(4):
         psi = (phase_delay_deg(f, tau_s, fs) + trim_deg + level.control_phase_deg) * DEG
         # Q(ω² − ωx²)/(ω ωx) = tan ψ, a quadratic in ω: ω² − (ωx tanψ/Q) ω − ωx² = 0.
-        b = wx * np.tan(psi) / Q
-        w = 0.5 * (b + np.sqrt(b * b + 4.0 * wx * wx))
-        f = w / (2.0 * np.pi)
-    h = 1.0 / np.hypot(wx * wx - w * w, w * wx / Q)
-    drive = 2.0 * amplitude_ref / (gain * h * np.sinc(f / fs))
+        b = wx * jnp.tan(psi) / Q
+        w = 0.5 * (b + jnp.sqrt(b * b + 4.0 * wx * wx))
+        f = w / (2.0 * jnp.pi)
+    h = 1.0 / jnp.hypot(wx * wx - w * w, w * wx / Q)
+    drive = 2.0 * amplitude_ref / (gain * h * jnp.sinc(f / fs))
     return f, drive
+
+
+class _Levels(eqx.Module):
+    control_phase_deg: Float[Array, " levels"]
+
+
+class _PFStartProblem(ResidualProblem):
+    """The settled levels' P-F relations about a grid start, relative units.
+
+    $\theta = (\\Delta f_x, \\Delta\\log Q, \\Delta\tau/1\\,\\mu s, \\Delta\\log g)$ about `base`;
+    the frequency residual in units of `FREQ_SCALE` of each level's frequency, the drive
+    level's in `DRIVE_SCALE`.
+    """
+
+    theta0: Float[Array, " 4"]
+    scale: Float[Array, " 4"]
+    base: Float[Array, " 4"]
+    level: _Levels
+    freq_hz: Float[Array, " levels"]
+    drive: Float[Array, " levels"]
+    fs: float = eqx.field(static=True)
+    trim_deg: float = eqx.field(static=True)
+    amplitude_ref: float = eqx.field(static=True)
+
+    def residual_theta(self, x):
+        fx, Q, tau, g = self.base
+        fm, am = locked_state(
+            fx + x[0],
+            Q * jnp.exp(x[1]),
+            tau + 1e-6 * x[2],
+            g * jnp.exp(x[3]),
+            self.level,
+            fs=self.fs,
+            trim_deg=self.trim_deg,
+            amplitude_ref=self.amplitude_ref,
+        )
+        rf = (fm - self.freq_hz) / (FREQ_SCALE * self.freq_hz)
+        ra = (am / self.drive - 1.0) / DRIVE_SCALE
+        return jnp.stack([rf, ra], axis=1).reshape(-1)
+
+
+PF_ATOL = 1e-3
+"""The P-F start's solve stops at a Gauss–Newton step of 1e-3 of the relations' stated
+scatter (`FREQ_SCALE`, `DRIVE_SCALE`; the residual is in those units, so its noise is 1):
+cheap, a few levels, and two levels are as many equations as unknowns."""
+
+
+@eqx.filter_jit
+def _solve_pf(problem: _PFStartProblem):
+    return solve(problem, max_steps=100, atol=PF_ATOL, noise=1.0)
 
 
 def pf_start(recording) -> tuple[DriveMode, list[SettledLevel]]:
@@ -199,8 +260,6 @@ def pf_start(recording) -> tuple[DriveMode, list[SettledLevel]]:
     Raises `NotIdentified` when fewer than two levels with distinct control phases
     exist: one settled lock gives two equations for four unknowns.
     """
-    from scipy.optimize import least_squares
-
     levels = settled_levels(recording)
     phases = np.array([lv.control_phase_deg for lv in levels])
     if len(levels) < 2 or np.ptp(phases) < 0.5:
@@ -240,19 +299,24 @@ def pf_start(recording) -> tuple[DriveMode, list[SettledLevel]]:
     wx = 2.0 * np.pi * fx
     gain = 2.0 * a_ref * wx * 2.0 * np.pi / (Q * k * np.sinc(fx / fs))
 
-    def residual(x):
-        fx_, Q_, tau_, g_ = fx + x[0], Q * np.exp(x[1]), tau + 1e-6 * x[2], gain * np.exp(x[3])
-        out = []
-        for lv in levels:
-            fm, am = locked_state(fx_, Q_, tau_, g_, lv, fs=fs, trim_deg=trim, amplitude_ref=a_ref)
-            out += [
-                (fm - lv.freq_hz) / (FREQ_SCALE * lv.freq_hz),
-                (am / lv.drive_amplitude - 1.0) / DRIVE_SCALE,
-            ]
-        return np.asarray(out)
-
-    sol = least_squares(residual, np.zeros(4), x_scale="jac", method="lm", xtol=1e-12)
-    x = sol.x
+    problem = _PFStartProblem(
+        theta0=jnp.zeros(4),
+        scale=jnp.ones(4),
+        base=jnp.array([fx, Q, tau, gain]),
+        level=_Levels(jnp.array(phases)),
+        freq_hz=jnp.array(f),
+        drive=jnp.array(a),
+        fs=fs,
+        trim_deg=trim,
+        amplitude_ref=a_ref,
+    )
+    out = jax.device_get(_solve_pf(problem))
+    if not bool(out.successful):
+        raise NotIdentified(
+            f"{recording.path}: the settled levels' P-F relations did not converge from the "
+            f"grid start (last Gauss-Newton step {float(out.final_step_sigma):.3g} std)"
+        )
+    x = np.asarray(out.theta)
     device = DriveMode(
         f_hz=fx + x[0], Q=Q * np.exp(x[1]), loop_delay_s=tau + 1e-6 * x[2], gain=gain * np.exp(x[3])
     )

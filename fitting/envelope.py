@@ -37,16 +37,20 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
 import scipy.fft
-import scipy.optimize
 import scipy.signal
+from jaxtyping import Array, Complex, Float
 
 from gyrojax.dsp import block_filter
 from gyrojax.io import SweepRecording
 from gyrojax.params import DriveMode, loop_delay_from_phase
 from gyrojax.sweep import SweepConfig
 
+from .solver import ResidualProblem, solve
 from .steady_state import StartEstimate
 
 __all__ = ["EnvelopeFit", "EnvelopeModel", "fit_envelope", "row_impulse_response"]
@@ -157,6 +161,82 @@ def _profile(model: EnvelopeModel, data: np.ndarray, f0: float, Q: float):
     return data - c * w, c
 
 
+class _EnvelopeProblem(ResidualProblem):
+    r"""The profiled envelope residual over $(\Delta f_0/w, \Delta\log Q)$, relative to $|D|$.
+
+    `EnvelopeModel.basis` in jax.numpy (the row recursion as a scan, the LPF by FFT) with
+    its parameter-independent factors as arrays, so recordings of one configuration
+    share the compiled solve; $C$ is solved in closed form at each point (variable
+    projection).
+    """
+
+    theta0: Float[Array, " 2"]
+    scale: Float[Array, " 2"]
+    data: Complex[Array, " rows"]
+    start: Float[Array, " 4"]  # |D|'s norm, the grid's best f0 and Q, the f0 unit w
+    rot_start: Complex[Array, " rows"]
+    rot_end: Complex[Array, " rows"]
+    rot_block: Complex[Array, " rows"]
+    omega: Float[Array, " rows"]
+    zoh: Float[Array, " rows"]
+    lpf_fft: Complex[Array, " n"]
+    h: float = eqx.field(static=True)
+    amplitude: float = eqx.field(static=True)
+    demod_rot: complex = eqx.field(static=True)
+
+    @classmethod
+    def of(cls, model: EnvelopeModel, data, norm, f_best, q_best, width):
+        return cls(
+            theta0=jnp.zeros(2),
+            scale=jnp.ones(2),
+            data=jnp.asarray(data),
+            start=jnp.array([norm, f_best, q_best, width], dtype=float),
+            rot_start=jnp.asarray(model.rot_start),
+            rot_end=jnp.asarray(model.rot_end),
+            rot_block=jnp.asarray(model.rot_block),
+            omega=jnp.asarray(model.omega),
+            zoh=jnp.asarray(model.zoh),
+            lpf_fft=jnp.asarray(model.lpf_fft),
+            h=float(model.h),
+            amplitude=float(model.amplitude),
+            demod_rot=complex(model.demod_rot),
+        )
+
+    def basis(self, f0_hz, Q):
+        w0 = 2.0 * jnp.pi * f0_hz
+        wd = w0 * jnp.sqrt(jnp.maximum(1.0 - 0.25 / Q**2, 1e-12))
+        p = -0.5 * w0 / Q + 1j * wd
+        alpha = jnp.exp(p * self.h)
+        beta = self.rot_start * ((self.rot_block - alpha) / (1j * self.omega - p))
+
+        def step(y, b):
+            y = alpha * y + b
+            return y, y
+
+        _, y = jax.lax.scan(step, jnp.zeros((), beta.dtype), beta)
+        b = -self.amplitude * self.zoh / (4.0 * wd)
+        d = 1j * self.demod_rot * b * y * self.rot_end
+        n = d.shape[0]
+        return jnp.fft.ifft(jnp.fft.fft(d, self.lpf_fft.shape[0]) * self.lpf_fft)[:n]
+
+    def residual_theta(self, x):
+        norm, f_best, q_best, width = self.start
+        w = self.basis(f_best + x[0] * width, q_best * jnp.exp(x[1]))
+        c = jnp.vdot(w, self.data) / jnp.vdot(w, w).real
+        r = self.data - c * w
+        return jnp.concatenate([r.real, r.imag]) / norm
+
+
+ENVELOPE_ATOL = 1e-3
+"""The envelope refinement stops at a Gauss–Newton step of 1e-3 σ of its own residual (its
+σ is the envelope model's misfit, not noise, so 0.1 σ would leave the start loose)."""
+
+
+@eqx.filter_jit
+def _solve_envelope(problem: _EnvelopeProblem):
+    return solve(problem, max_steps=100, atol=ENVELOPE_ATOL)
+
+
 def fit_envelope(recording: SweepRecording, start: StartEstimate) -> EnvelopeFit:
     """Fit the envelope model to a recording, starting from the data-derived estimate.
 
@@ -187,14 +267,12 @@ def fit_envelope(recording: SweepRecording, start: StartEstimate) -> EnvelopeFit
                 best = (loss, f0, q)
     _, f_best, q_best = best
 
-    def resid(x):
-        r, _ = _profile(model, data, f_best + x[0] * width, q_best * math.exp(x[1]))
-        return np.concatenate([r.real, r.imag]) / norm
-
-    sol = scipy.optimize.least_squares(resid, np.zeros(2), method="lm", xtol=1e-10, ftol=1e-12)
-    n_eval += sol.nfev
-    f0 = f_best + sol.x[0] * width
-    q = q_best * math.exp(sol.x[1])
+    problem = _EnvelopeProblem.of(model, data, norm, f_best, q_best, width)
+    out = jax.device_get(_solve_envelope(problem))
+    n_eval += int(out.num_steps)
+    x = np.asarray(out.theta) if bool(out.successful) else np.zeros(2)
+    f0 = f_best + float(x[0]) * width
+    q = q_best * math.exp(float(x[1]))
     r, c = _profile(model, data, f0, q)
     fs = cfg.sample_rate_hz
     gain = abs(c)

@@ -1,74 +1,44 @@
-r"""The least-squares machinery shared by every fit: problem, solver, Jacobian, covariance.
+r"""The one least-squares solver of every fit, built from optimistix's parts.
 
-A `ResidualProblem` maps the solver's coordinates $y$ to a residual vector through
-$\theta = \theta_0 + s\odot y$, where $\theta$ is the O(1) parameter vector of
-`fitting.model` and $s$ a per-parameter scale (a multiple of a nominal standard
-deviation).
-
-`solve` is a Levenberg–Marquardt written for a residual computed from millions of
-controller steps and whitened by a filter of large dynamic range (`fitting.noise`):
-
-- **One forward pass per trial point.** `ResidualProblem.residual_and_jacobian` gives the
-  residual and the full (rows × p) Jacobian together (`TimeDomainProblem`: three
-  tangents through the chain, primal shared); every trial point, accepted or not, costs
-  one such pass and `num_steps` counts them.
-- **Marquardt scaling.** The damping is $\lambda D^2$ with $D$ the running maximum of the
-  Jacobian's column norms (MINPACK), and the p×p systems are solved equilibrated, so the
-  iteration does not depend on the solver units. optimistix's $\lambda I$ did: on the
-  stepped 6012.5 Hz recording of the issue (6.5 M steps, 4th-order 10 Hz LPF at 1 kHz
-  rows) the units taken from the steady-state Jacobian, whose frequency steps whitening
-  amplifies, were ~5e5 times too small, and the trust region needed 18 accepted steps of
-  growth before the first useful one.
-- **Statistical termination.** Stop when the Gauss–Newton step from the last accepted
-  point is shorter than `atol` = 0.1 standard deviations in the Mahalanobis metric,
-  $L = \lVert J\delta\rVert/\hat\sigma$ (which bounds every marginal); then one undamped
-  Gauss–Newton step, without a loss comparison and without another evaluation.
-- **Acceptance that round-off cannot decide.** The whitened residual carries the model's
-  round-off amplified by the whitener (up to 1.4e8 at the row Nyquist frequency for that
-  LPF) and it is not smooth in $\theta$. Measured on the issue's two recordings, the
-  loss $r^\top r$ at points 1e-6 σ apart differs from its quadratic model by 3.3e3 rms
-  (6012.5 Hz: $\hat\sigma^2$ = 104, i.e. $\Delta\chi^2 \approx 30$; the whitened
-  round-off is 0.16 σ per row) and by 0.43 (4480 Hz chirp: $\Delta\chi^2$ = 0.05),
-  while a Gauss–Newton step of length $L$ predicts a decrease of $L^2$ in $\chi^2$. A
-  trust region's accept/reject is therefore a coin toss for every step inside ~5 σ
-  (6012.5 Hz) or ~0.2 σ (4480 Hz) of the optimum: optimistix's rejected the steps from
-  0.24 σ with loss changes of +4e3 to +1.2e4 against a predicted −6, shrank the trust
-  region and, on the same recording with ±1e-6 LSB jitter, stopped 4 times in 5 on its
-  Cauchy test (steps below 0.1 solver units) without success: `FitNotConverged` at the
-  truth whatever `max_steps`. The Gauss–Newton step itself is not jittery ($J^\top r$
-  projects the round-off onto smooth columns): pure Gauss–Newton iterates at the optimum
-  scatter by 5e-4 σ (6012.5 Hz) and 5e-5 σ (4480 Hz). So within `LINEAR_SIGMA` = 10 σ a
-  trial point is also accepted when its own Gauss–Newton step is shorter than the
-  accepted point's: there $\chi^2 - \chi^2_\min = L^2$ to relative accuracy ~$L/\ell$,
-  $\ell$ the scale of the model's curvature in standard deviations, which is > 100
-  wherever $Q$ is identified to 1 % (the check `fit_sweep` applies). Far from the
-  optimum, where predicted decreases dwarf the jitter, the classical ratio test decides.
-  On those recordings the solver now takes 3 evaluations (optimistix: 25, or a failure),
-  the same recording with ±1e-6 LSB jitter always converges, and the answers move by
-  less than 3e-3 σ (the exact likelihood's own sensitivity to that jitter; 2e-5 σ with
-  the whitener's floor, `fitting.noise`).
-- **Final Gauss–Newton step.** From within 0.1 σ, where the model is linear far beyond
-  the noise, the undamped step lands at the round-off floor (a test re-evaluates the
-  returned point). The Jacobian of the last accepted point gives the covariance;
-  `SolveOutput.final_step_sigma` reports the length of that final step.
+`StatisticalLevenbergMarquardt` is an `optx.AbstractGaussNewton` whose descent,
+`MarquardtDescent`, damps the Gauss–Newton step by $\lambda D^2$ ($D$ the running maximum
+of the Jacobian's column norms) and whose search, `StatisticalSearch`, accepts a trial
+point by the classical ratio test far from the optimum and, within `LINEAR_SIGMA`
+standard deviations of it, by a shorter Gauss–Newton step (the loss comparison is decided
+by round-off there). It stops at a Gauss–Newton step under `atol` standard deviations and
+`postprocess` takes that final undamped step. `solve(problem)` runs it through
+`optx.least_squares` on a `ResidualProblem`, whose `residual_and_jacobian` (one forward
+pass per trial point) enters as the residual's custom JVP; `covariance_from_jacobian` is
+the Gauss–Newton covariance. docs/design.md §11 explains every choice.
 """
 
 from __future__ import annotations
 
 import abc
+from collections.abc import Callable
 from typing import NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, Int
+import optimistix as optx
+from jaxtyping import Array, Bool, Float, Int, PyTree, Scalar
 
-__all__ = ["ResidualProblem", "SolveOutput", "covariance_from_jacobian", "solve"]
+__all__ = [
+    "MarquardtDescent",
+    "ResidualProblem",
+    "SolveOutput",
+    "StatisticalLevenbergMarquardt",
+    "StatisticalSearch",
+    "covariance_from_jacobian",
+    "gauss_newton_model",
+    "solve",
+]
 
 DEFAULT_ATOL = 0.1
-"""Levenberg–Marquardt stops when the Gauss–Newton step from its accepted point is shorter
-than this, in standard deviations (Mahalanobis); the final Gauss–Newton step takes the rest."""
+"""The solver stops when the Gauss–Newton step from its accepted point is shorter than
+this, in standard deviations (Mahalanobis); the final Gauss–Newton step takes the rest."""
 
 LINEAR_SIGMA = 10.0
 """Within this many standard deviations of the optimum (Gauss–Newton step length) a trial
@@ -111,11 +81,6 @@ class ResidualProblem(eqx.Module):
     def residual(self, y: Float[Array, " p"]) -> Float[Array, " n"]:
         return self.residual_theta(self.theta(y))
 
-    def residual_size(self) -> int:
-        """Length of the residual vector (static). Traced once by default; subclasses
-        that know it say so, and `solve` then traces the residual only inside its loop."""
-        return jax.eval_shape(self.residual, jnp.zeros_like(self.theta0)).shape[0]
-
     def residual_and_jacobian(self, y: Float[Array, " p"]):
         """`(r, ∂r/∂y)` in one forward pass (`jax.jacfwd`, all tangents at once).
 
@@ -125,28 +90,39 @@ class ResidualProblem(eqx.Module):
         return r, jac
 
 
-class SolveOutput(NamedTuple):
-    """What `solve` returns (arrays; batched along a leading axis under `vmap`).
+@eqx.filter_custom_jvp
+def problem_residual(y, problem: ResidualProblem):
+    """`problem.residual(y)`, differentiated by `problem.residual_and_jacobian`.
 
-    - `y`: solution in solver coordinates; `theta`: the parameter vector.
-    - `successful`: the Gauss–Newton step from the last accepted point was shorter than
-      `atol` standard deviations and everything is finite; `num_steps`: residual and
-      Jacobian evaluations (accepted or rejected trial points).
-    - `residual`, `jacobian`: residual vector and $\\partial r/\\partial\\theta$ at the solution.
-    - `final_step_sigma`: length of the final Gauss–Newton step, in standard deviations
-      (Mahalanobis).
+    The solver linearises this function once per trial point: the custom JVP makes that
+    one structured forward pass (`TimeDomainProblem`: three tangents through the chain),
+    and the linear map it leaves is the stored Jacobian. Tangents of the problem's own
+    arrays (the recording, the design values) go through `jax.jvp` of the residual, so
+    the solution is differentiable in them (`optx.ImplicitAdjoint`).
     """
-
-    y: Float[Array, " p"]
-    theta: Float[Array, " p"]
-    successful: Array
-    num_steps: Int[Array, ""]
-    residual: Float[Array, " n"]
-    jacobian: Float[Array, "n p"]
-    final_step_sigma: Float[Array, ""]
+    return problem.residual(y)
 
 
-class _Local(NamedTuple):
+@problem_residual.def_jvp
+def _problem_residual_jvp(primals, tangents):
+    y, problem = primals
+    t_y, t_problem = tangents
+    r, jac = problem.residual_and_jacobian(y)
+    t_out = jnp.zeros_like(r) if t_y is None else jac @ t_y
+    if any(leaf is not None for leaf in jax.tree_util.tree_leaves(t_problem)):
+        dynamic, static = eqx.partition(problem, eqx.is_inexact_array)
+        t_dynamic = jax.tree_util.tree_map(
+            lambda p, t: jnp.zeros_like(p) if t is None else t,
+            dynamic,
+            t_problem,
+            is_leaf=lambda x: x is None,
+        )
+        _, t_args = jax.jvp(lambda d: eqx.combine(d, static).residual(y), (dynamic,), (t_dynamic,))
+        t_out = t_out + t_args
+    return r, t_out
+
+
+class GaussNewtonModel(eqx.Module):
     """The Gauss–Newton model at one point: $g = J^\\top r$, $H = J^\\top J$, step, length."""
 
     loss: Float[Array, ""]
@@ -174,129 +150,257 @@ def _safe_diag(hess):
     return jnp.where(d > 0, d, 1.0)
 
 
-def _local_model(jac, residual) -> _Local:
+def gauss_newton_model(jac, residual, noise=None) -> GaussNewtonModel:
     r"""Gauss–Newton step $\delta = -(J^\top J)^{-1}J^\top r$ and its length in std units.
 
     The length is $\lVert J\delta\rVert/\hat\sigma = \sqrt{g^\top H^{-1}g}/\hat\sigma$,
-    $\hat\sigma^2 = r^\top r/N$: the distance to the optimum of the local linear model in
-    the metric of the parameters' covariance, which bounds every marginal (and any
-    derived quantity) in its standard deviations. Its square is the decrease of
-    $\chi^2 = r^\top r/\hat\sigma^2$ the step predicts.
+    $\hat\sigma^2 = r^\top r/N$ (or `noise`² where the residual's scale is known): the
+    distance to the optimum of the local linear model in the metric of the parameters'
+    covariance, which bounds every marginal (and any derived quantity) in its standard
+    deviations. Its square is the decrease of $\chi^2 = r^\top r/\hat\sigma^2$ the step
+    predicts.
     """
     loss = jnp.sum(residual**2)
     grad = jac.T @ residual
     hess = jac.T @ jac
     step = -_equilibrated_solve(hess, grad, _safe_diag(hess), 0.0)
-    sigma2 = loss / residual.size
+    sigma2 = loss / residual.size if noise is None else jnp.asarray(noise) ** 2
     length = jnp.sqrt(jnp.maximum(-(grad @ step), 0.0) / sigma2)
-    return _Local(loss, grad, hess, step, length)
+    return GaussNewtonModel(loss, grad, hess, step, length)
 
 
-class _State(NamedTuple):
-    y: Float[Array, " p"]  # last accepted point
-    residual: Float[Array, " n"]
-    jac: Float[Array, "n p"]
-    local: _Local
-    diag: Float[Array, " p"]  # Marquardt scaling: running max of column norms of J
-    damping: Float[Array, ""]
-    y_eval: Float[Array, " p"]  # next trial point
-    num_steps: Int[Array, ""]
-    num_accepted: Int[Array, ""]
-    done: Array
+def _model_of(f_info: optx.FunctionInfo.ResidualJac, noise) -> GaussNewtonModel:
+    return gauss_newton_model(f_info.jac.as_matrix(), f_info.residual, noise)
+
+
+def _unit_model(p: int, dtype) -> GaussNewtonModel:
+    inf = jnp.asarray(jnp.inf, dtype)
+    zeros = jnp.zeros(p, dtype)
+    return GaussNewtonModel(inf, zeros, jnp.eye(p, dtype=dtype), zeros, inf)
 
 
 def _where(pred, a, b):
     return jax.tree_util.tree_map(lambda x, z: jnp.where(pred, x, z), a, b)
 
 
-def solve(problem: ResidualProblem, *, max_steps: int = 64, atol: float = DEFAULT_ATOL):
-    r"""Levenberg–Marquardt on `problem` from $y = 0$, then one Gauss–Newton step.
+class _MarquardtState(eqx.Module):
+    model: GaussNewtonModel  # at the last accepted point
+    diag: Float[Array, " p"]  # running maximum of the accepted Jacobians' column norms
+
+
+class MarquardtDescent(optx.AbstractDescent):
+    r"""Levenberg–Marquardt's damped step $-(H + \lambda D^2)^{-1}g$ with MINPACK's scaling.
+
+    $D$ is the running maximum of the accepted Jacobians' column norms, so the iteration
+    does not depend on the solver's units (optimistix's `DampedNewtonDescent` damps by
+    $\lambda I$). The step size the search passes is $1/\lambda$.
+
+    **Arguments:** `noise`, the residual's known standard deviation per entry (None:
+    estimated from the residual; `gauss_newton_model`).
+    """
+
+    noise: float | None = None
+
+    def init(self, y, f_info_struct) -> _MarquardtState:
+        del f_info_struct
+        return _MarquardtState(_unit_model(y.shape[0], y.dtype), jnp.zeros_like(y))
+
+    def query(self, y, f_info, state: _MarquardtState) -> _MarquardtState:
+        model = _model_of(f_info, self.noise)
+        diag = jnp.maximum(state.diag, jnp.sqrt(jnp.diagonal(model.hess)))
+        return _MarquardtState(model, diag)
+
+    def step(self, step_size: Scalar, state: _MarquardtState):
+        safe = jnp.where(state.diag > 0, state.diag, 1.0)
+        damping = 1.0 / step_size
+        step = -_equilibrated_solve(state.model.hess, state.model.grad, safe, damping)
+        return step, optx.RESULTS.successful
+
+
+class _SearchState(eqx.Module):
+    damping: Float[Array, ""]
+    accepted: GaussNewtonModel  # the Gauss–Newton model of the last accepted point
+
+
+class StatisticalSearch(optx.AbstractSearch):
+    r"""Accept a trial point by loss far from the optimum, by step length near it.
+
+    Far from the optimum the classical ratio of actual to predicted reduction decides
+    (against the Gauss–Newton model of the accepted point). Within `linear_sigma`
+    standard deviations (the accepted point's Gauss–Newton step length) a trial is also
+    accepted when its own Gauss–Newton step is shorter: there the loss is decided by the
+    whitened round-off while the step is not (docs/design.md §11). The step size it
+    returns is $1/\lambda$ for `MarquardtDescent`.
+    """
+
+    initial_damping: float = INITIAL_DAMPING
+    linear_sigma: float = LINEAR_SIGMA
+    noise: float | None = None
+
+    def init(self, y, f_info_struct) -> _SearchState:
+        del f_info_struct
+        damping = jnp.asarray(self.initial_damping, y.dtype)
+        return _SearchState(damping, _unit_model(y.shape[0], y.dtype))
+
+    def step(self, first_step: Bool[Array, ""], y, y_eval, f_info, f_eval_info, state):
+        del f_info
+        trial = _model_of(f_eval_info, self.noise)
+        jac = f_eval_info.jac.as_matrix()
+        finite = jnp.isfinite(trial.loss) & jnp.all(jnp.isfinite(jac)) & jnp.isfinite(trial.length)
+        last = state.accepted
+        d = y_eval - y
+        predicted = 2.0 * (last.grad @ d) + d @ last.hess @ d  # <= 0
+        actual = trial.loss - last.loss
+        ratio = jnp.where(predicted < 0, actual / jnp.where(predicted < 0, predicted, -1.0), 0.0)
+        by_loss = (predicted < 0) & (ratio >= _ACCEPT_RATIO)
+        by_length = (last.length < self.linear_sigma) & (trial.length < last.length)
+        accept = finite & (first_step | by_loss | by_length)
+        good = by_length | (ratio > _GOOD_RATIO)
+        damping = jnp.where(
+            accept,
+            jnp.where(good & ~first_step, state.damping * _RELAX, state.damping),
+            state.damping * _TIGHTEN,
+        )
+        damping = jnp.clip(damping, _MIN_DAMPING, _MAX_DAMPING)
+        accepted = _where(accept, trial, last)
+        return 1.0 / damping, accept, optx.RESULTS.successful, _SearchState(damping, accepted)
+
+
+class StatisticalLevenbergMarquardt(optx.AbstractGaussNewton):
+    r"""Levenberg–Marquardt with statistical acceptance and termination.
+
+    `MarquardtDescent` and `StatisticalSearch` in optimistix's Gauss–Newton loop; it
+    terminates when the accepted point's Gauss–Newton step is shorter than `atol`
+    standard deviations, and `postprocess` takes that undamped step, with the residual
+    its linear prediction $r + J\delta$ (exact to second order within `atol`) and the
+    Jacobian of the accepted point. A first evaluation that is not finite ends the solve
+    (`RESULTS.nonlinear_divergence`).
+
+    **Arguments:**
+
+    - `atol`: the Gauss–Newton step length at which the solve stops, in standard
+      deviations (`DEFAULT_ATOL`).
+    - `initial_damping`, `linear_sigma`: those of `StatisticalSearch`.
+    - `noise`: the residual's standard deviation per entry where it is known (a residual
+      already in units of its noise: 1.0); None estimates it as $r^\top r/N$, which a
+      problem whose residual can vanish (as many equations as unknowns, or noise-free
+      data) never lets fall below `atol`.
+    """
+
+    rtol: float
+    atol: float
+    norm: Callable[[PyTree], Scalar]
+    descent: MarquardtDescent
+    search: StatisticalSearch
+    verbose: Callable[..., None]
+
+    def __init__(
+        self,
+        atol: float = DEFAULT_ATOL,
+        initial_damping: float = INITIAL_DAMPING,
+        linear_sigma: float = LINEAR_SIGMA,
+        noise: float | None = None,
+    ):
+        self.rtol = 0.0
+        self.atol = atol
+        self.norm = optx.max_norm
+        self.descent = MarquardtDescent(noise=noise)
+        self.search = StatisticalSearch(
+            initial_damping=initial_damping, linear_sigma=linear_sigma, noise=noise
+        )
+        self.verbose = lambda **kw: None
+
+    def terminate(self, fn, y, args, options, state, tags):
+        del fn, y, args, options, tags
+        model = state.descent_state.model
+        accepted = state.num_accepted_steps >= 1
+        failed = (state.num_steps >= 1) & ~accepted
+        done = (accepted & (model.length < self.atol)) | failed
+        result = optx.RESULTS.where(
+            failed, optx.RESULTS.nonlinear_divergence, optx.RESULTS.successful
+        )
+        return done, result
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        del fn, args, options, tags, result
+        model = state.descent_state.model
+        jac = state.f_info.jac.as_matrix()
+        stats = {
+            "residual": state.f_info.residual + jac @ model.step,
+            "jacobian": jac,
+            "final_step_sigma": model.length,
+            "num_accepted": state.num_accepted_steps,
+        }
+        return y + model.step, aux, stats
+
+
+class SolveOutput(NamedTuple):
+    """What `solve` returns (arrays; batched along a leading axis under `vmap`).
+
+    - `y`: solution in solver coordinates; `theta`: the parameter vector.
+    - `successful`: the Gauss–Newton step from the last accepted point was shorter than
+      `atol` standard deviations and everything is finite; `num_steps`: residual and
+      Jacobian evaluations (accepted or rejected trial points).
+    - `residual`, `jacobian`: residual vector and $\\partial r/\\partial\\theta$ at the solution.
+    - `final_step_sigma`: length of the final Gauss–Newton step, in standard deviations
+      (Mahalanobis).
+    """
+
+    y: Float[Array, " p"]
+    theta: Float[Array, " p"]
+    successful: Array
+    num_steps: Int[Array, ""]
+    residual: Float[Array, " n"]
+    jacobian: Float[Array, "n p"]
+    final_step_sigma: Float[Array, ""]
+
+
+def solve(
+    problem: ResidualProblem,
+    *,
+    max_steps: int = 64,
+    atol: float = DEFAULT_ATOL,
+    noise: float | None = None,
+    adjoint: optx.AbstractAdjoint | None = None,
+) -> SolveOutput:
+    r"""`StatisticalLevenbergMarquardt` on `problem` from $y = 0$, through `optx.least_squares`.
 
     jit-compatible and `vmap`-able (a batch runs until its last member stops; members
-    that stopped keep their state).
+    that stopped keep their state), and differentiable in the problem's arrays by the
+    implicit function theorem (`optx.ImplicitAdjoint`, the default `adjoint`).
 
     **Arguments:**
 
     - `problem`: a `ResidualProblem`.
     - `max_steps`: most residual-and-Jacobian evaluations (accepted or rejected trials).
-    - `atol`: Levenberg–Marquardt's Gauss–Newton-step tolerance, in standard deviations.
+    - `atol`: the Gauss–Newton-step tolerance, in standard deviations.
+    - `noise`: the residual's known standard deviation per entry, or None
+      (`StatisticalLevenbergMarquardt`).
+    - `adjoint`: optimistix's adjoint (default `optx.ImplicitAdjoint()`).
 
     **Returns:** a `SolveOutput`. Failure is a value (`successful` false), never an
     exception, so a batch of fits runs to the end.
     """
-    p = problem.theta0.shape[0]
-    dtype = problem.theta0.dtype
-    y0 = jnp.zeros(p, dtype)
-    n = problem.residual_size()
-    zero_r = jnp.zeros(n, dtype)
-    zero_j = jnp.zeros((n, p), dtype)
-    inf = jnp.asarray(jnp.inf, dtype)
-    init = _State(
-        y=y0,
-        residual=zero_r,
-        jac=zero_j,
-        local=_Local(inf, jnp.zeros(p, dtype), jnp.eye(p, dtype=dtype), jnp.zeros(p, dtype), inf),
-        diag=jnp.zeros(p, dtype),
-        damping=jnp.asarray(INITIAL_DAMPING, dtype),
-        y_eval=y0,
-        num_steps=jnp.asarray(0),
-        num_accepted=jnp.asarray(0),
-        done=jnp.asarray(False),
+    y0 = jnp.zeros_like(problem.theta0)
+    sol = optx.least_squares(
+        problem_residual,
+        StatisticalLevenbergMarquardt(atol, noise=noise),
+        y0,
+        args=problem,
+        max_steps=max_steps,
+        adjoint=optx.ImplicitAdjoint() if adjoint is None else adjoint,
+        throw=False,
     )
-
-    def body(s: _State) -> _State:
-        r, jac = problem.residual_and_jacobian(s.y_eval)
-        trial = _local_model(jac, r)
-        finite = jnp.isfinite(trial.loss) & jnp.all(jnp.isfinite(jac)) & jnp.isfinite(trial.length)
-        first = s.num_accepted == 0
-        # Classical trust-region test against the Gauss–Newton model of the accepted point.
-        d = s.y_eval - s.y
-        predicted = 2.0 * (s.local.grad @ d) + d @ s.local.hess @ d  # <= 0
-        actual = trial.loss - s.local.loss
-        ratio = jnp.where(predicted < 0, actual / jnp.where(predicted < 0, predicted, -1.0), 0.0)
-        by_loss = (predicted < 0) & (ratio >= _ACCEPT_RATIO)
-        # Statistical test: within LINEAR_SIGMA of the optimum, closer in the Mahalanobis
-        # metric of the local model (robust to the loss's round-off; module docstring).
-        by_length = (s.local.length < LINEAR_SIGMA) & (trial.length < s.local.length)
-        accept = finite & (first | by_loss | by_length)
-        good = by_length | (ratio > _GOOD_RATIO)
-        damping = jnp.where(
-            accept, jnp.where(good & ~first, s.damping * _RELAX, s.damping), s.damping * _TIGHTEN
-        )
-        damping = jnp.clip(damping, _MIN_DAMPING, _MAX_DAMPING)
-        y = jnp.where(accept, s.y_eval, s.y)
-        residual = jnp.where(accept, r, s.residual)
-        jac_acc = jnp.where(accept, jac, s.jac)
-        local = _where(accept, trial, s.local)
-        diag = jnp.where(accept, jnp.maximum(s.diag, jnp.sqrt(jnp.diagonal(trial.hess))), s.diag)
-        num_accepted = s.num_accepted + accept.astype(s.num_accepted.dtype)
-        num_steps = s.num_steps + 1
-        safe = jnp.where(diag > 0, diag, 1.0)
-        y_eval = y - _equilibrated_solve(local.hess, local.grad, safe, damping)
-        converged = (num_accepted >= 1) & (local.length < atol)
-        done = converged | (num_steps >= max_steps) | (num_accepted == 0)
-        new = _State(
-            y, residual, jac_acc, local, diag, damping, y_eval, num_steps, num_accepted, done
-        )
-        return _where(s.done, s, new)
-
-    s = jax.lax.while_loop(lambda s: ~s.done, body, init)
-    # The final step is within `atol` standard deviations, where the model is linear to
-    # far better than the noise: its residual is the linear prediction r + J·δ (exact to
-    # second order in δ) and the Jacobian is the one at the last accepted point.
-    step = s.local.step
-    length = s.local.length
-    y = s.y + step
-    r = s.residual + s.jac @ step
-    ok = (s.num_accepted >= 1) & (length < atol) & jnp.all(jnp.isfinite(r))
+    r = sol.stats["residual"]
+    ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(r))
     return SolveOutput(
-        y=y,
-        theta=problem.theta(y),
+        y=sol.value,
+        theta=problem.theta(sol.value),
         successful=ok,
-        num_steps=s.num_steps,
+        num_steps=sol.stats["num_steps"],
         residual=r,
-        jacobian=s.jac / problem.scale,
-        final_step_sigma=length,
+        jacobian=sol.stats["jacobian"] / problem.scale,
+        final_step_sigma=sol.stats["final_step_sigma"],
     )
 
 

@@ -35,7 +35,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.optimize
+from jaxtyping import Array, Float
 
 from gyrojax.io import SweepRecording
 from gyrojax.params import DriveMode, loop_delay_from_phase
@@ -45,7 +45,7 @@ from .errors import FitNotConverged, RecordingTooShort, ResonanceNotInSweep
 from .model import recording_rows, steady_state_response
 from .parameters import ParameterReference, ParameterSpace
 from .result import FitResult
-from .solver import covariance_from_jacobian
+from .solver import ResidualProblem, covariance_from_jacobian, solve
 
 __all__ = [
     "StartEstimate",
@@ -53,6 +53,9 @@ __all__ = [
     "fit_steady_state",
     "steady_state_jacobian",
 ]
+
+MAX_STEADY_STEPS = 400
+"""Most residual-and-Jacobian evaluations of the steady-state solve."""
 
 EDGE_FRACTION = 0.01
 """A peak within this fraction of the rows from either end is 'at the edge'."""
@@ -182,14 +185,35 @@ def _steady_jacobian(freq_hz, theta, ref, config, space):
     return jax.jacfwd(_steady_rows, argnums=1)(freq_hz, theta, ref, config, space)
 
 
-@eqx.filter_jit
-def _steady_residual_and_jacobian(theta, freq_hz, data, ref, config, space):
-    def resid(t):
-        r = (_steady_rows(freq_hz, t, ref, config, space) - data).reshape(-1)
-        return r, r
+class SteadyStateProblem(ResidualProblem):
+    """Unweighted residual of the steady-state model against every row (LSB).
 
-    jac, r = jax.jacfwd(resid, has_aux=True)(theta)
-    return r, jac
+    **Arguments:** `theta0` (the start), `scale` (solver units, ones: the Marquardt
+    scaling makes the iteration independent of them), `freq_hz`, `data` (rows, 2), the
+    `ParameterReference` `ref`, the sweep `config` and the `ParameterSpace` `space`.
+    """
+
+    theta0: Float[Array, " p"]
+    scale: Float[Array, " p"]
+    freq_hz: Float[Array, " rows"]
+    data: Float[Array, "rows 2"]
+    ref: ParameterReference
+    config: SweepConfig = eqx.field(static=True)
+    space: ParameterSpace = eqx.field(static=True)
+
+    def residual_theta(self, theta):
+        rows = _steady_rows(self.freq_hz, theta, self.ref, self.config, self.space)
+        return (rows - self.data).reshape(-1)
+
+
+STEADY_ATOL = 1e-3
+"""The steady-state solve stops at a Gauss–Newton step of 1e-3 σ (not 0.1 σ): one evaluation
+costs microseconds, so it ends where the answer no longer moves at the scale of its std."""
+
+
+@eqx.filter_jit
+def _solve_steady(problem: SteadyStateProblem, max_steps: int):
+    return solve(problem, max_steps=max_steps, atol=STEADY_ATOL)
 
 
 def fit_steady_state(
@@ -200,8 +224,8 @@ def fit_steady_state(
 ) -> FitResult:
     """The steady-state (Lorentzian with delay) baseline fit of every row.
 
-    Unweighted least squares by `scipy.optimize.least_squares` (Levenberg–Marquardt,
-    MINPACK) with the exact Jacobian by forward-mode autodiff of a jitted model; the
+    Unweighted least squares by the project's solver (`fitting.solver.solve`, optimistix)
+    with the exact Jacobian by forward-mode autodiff of the model; the
     model is cheap (one complex number per row), so this is the quick coarse stage of
     the time-domain fit as well as the baseline.
 
@@ -226,47 +250,39 @@ def fit_steady_state(
     ref = ParameterReference.of(start.device)
     theta0 = np.asarray(space.from_device(start.device, ref))
 
-    def fun(theta):
-        r, _ = _steady_residual_and_jacobian(jnp.asarray(theta), freq, data, ref, cfg, space)
-        return np.asarray(r)
-
-    def jac(theta):
-        _, j = _steady_residual_and_jacobian(jnp.asarray(theta), freq, data, ref, cfg, space)
-        return np.asarray(j)
-
-    # x_scale="jac": MINPACK's own column scaling; tolerances far below any std.
-    sol = scipy.optimize.least_squares(
-        fun,
-        theta0,
-        jac=jac,
-        method="lm",
-        x_scale="jac",
-        xtol=1e-12,
-        ftol=1e-12,
-        gtol=1e-12,
-        max_nfev=400,
+    problem = SteadyStateProblem(
+        theta0=jnp.asarray(theta0),
+        scale=jnp.ones_like(jnp.asarray(theta0)),
+        freq_hz=freq,
+        data=data,
+        ref=ref,
+        config=cfg,
+        space=space,
     )
-    if not sol.success or not np.all(np.isfinite(sol.x)):
+    out = jax.device_get(_solve_steady(problem, MAX_STEADY_STEPS))
+    if not bool(out.successful) or not np.all(np.isfinite(out.theta)):
         raise FitNotConverged(
-            f"{recording.name}: steady-state fit did not converge ({sol.message}, "
-            f"{sol.nfev} evaluations)"
+            f"{recording.name}: steady-state fit did not converge in {int(out.num_steps)} "
+            f"evaluations (last Gauss-Newton step {float(out.final_step_sigma):.3g} std)"
         )
-    cov, _ = covariance_from_jacobian(sol.jac, sol.fun)
+    residual = np.asarray(out.residual)
+    cov, _ = covariance_from_jacobian(out.jacobian, residual)
     return FitResult.from_theta(
         model="steady-state",
-        theta=sol.x,
+        theta=out.theta,
         theta_cov=cov,
         ref=ref,
         sample_rate_hz=cfg.sample_rate_hz,
         space=space,
         converged=True,
-        iterations=int(sol.nfev),
-        residual_rms=float(np.sqrt(np.mean(sol.fun**2))),
+        iterations=int(out.num_steps),
+        residual_rms=float(np.sqrt(np.mean(residual**2))),
         noise_lsb=None,
         start=start.device,
         input=recording.name,
         wall_s=time.perf_counter() - t0,
-        residual_rows=sol.fun.reshape(-1, 2),
+        residual_rows=residual.reshape(-1, 2),
+        final_step_sigma=float(out.final_step_sigma),
         notes=(
             "steady-state model: ignores the sweep transient and the LPF dynamics; "
             "std assumes independent rows",
