@@ -12,5 +12,6 @@ COMMAND_MODULES = (
     "gyrojax.commands.simulate",
     "gyrojax.commands.design",
     "gyrojax.commands.reproduce",
+    "gyrojax.commands.allan",
 )
 """Modules that each add one top-level subcommand, in the order `--help` lists them."""
