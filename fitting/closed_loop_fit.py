@@ -10,9 +10,10 @@ the transients after each setpoint step included.
 
 **Estimator.** Weighted least squares, each channel scaled by its noise level
 $\sigma_c$ (`channel_noise`: the robust spread of the data at a 25-row lag, fixed before
-the fit so that the objective does not move under the solver), solved by a
-Levenberg–Marquardt on the host (one forward-mode Jacobian per trial point; every
-evaluation shows in a tqdm bar) from the P-F start (`fitting.closed_loop_start`).
+the fit so that the objective does not move under the solver), solved by the project's
+optimistix solver stepped from the host (`fitting.solver.solve_stepwise`: one
+forward-mode Jacobian per trial point; every evaluation shows in a tqdm bar) from the
+P-F start (`fitting.closed_loop_start`).
 
 **Uncertainty.** The telemetry's noise is filtered by the loops and the demodulator
 LPFs: the residuals are correlated over tens of rows (the LPF), over the resonator's
@@ -44,7 +45,10 @@ import time
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float
 
 from gyrojax.errors import FitNotConverged, NotIdentified
 from gyrojax.params import DriveMode
@@ -53,6 +57,7 @@ from .closed_loop_model import ClosedLoopModel, noise_realisations
 from .closed_loop_start import SettledLevel, at_a_loop_limit, first_lock_row, pf_start
 from .parameters import RESONATOR, ParameterReference
 from .result import FitResult
+from .solver import ResidualProblem, solve_stepwise
 
 __all__ = ["ClosedLoopQuality", "fit_closed_loop", "hac_bandwidth", "long_run_covariance"]
 
@@ -76,12 +81,6 @@ MISMATCH_P = 1e-3
 
 DEFAULT_ATOL = 0.1
 """Stop when the Gauss–Newton step is shorter than this, in standard deviations."""
-
-ROUNDOFF = 1e-8
-"""A residual below this fraction of every channel's spread is the model's own round-off
-(measured ~1e-10 of $|D_I|$ after 1e6 steps, 5e-9 of the drive level's spread): a
-noise-free, ideal-ADC recording of the model itself, where the std-scaled step test
-cannot end (its std are round-off too), so the fit stops there."""
 
 DEFAULT_NOISE_RUNS = 32
 r"""Simulated noise realisations for the covariance: a second moment over K runs has a
@@ -269,7 +268,6 @@ class _Evaluation(NamedTuple):
     residual: np.ndarray  # (C, N), whitened by the channel scales
     jacobian: np.ndarray  # (C, N, p), likewise
     chi2: float
-    exact: bool = False  # the data are the model to round-off (`ROUNDOFF`)
 
     @property
     def hessian(self) -> np.ndarray:
@@ -307,38 +305,31 @@ def _check_identified(ev: _Evaluation, name: str) -> None:
         )
 
 
-def _solve(evaluate, theta, *, max_steps, atol, bar, name):
-    """Levenberg–Marquardt on the host, one Jacobian per trial point; Marquardt scaling.
+class ClosedLoopProblem(ResidualProblem):
+    """The closed-loop residual from the first lock on, each channel in units of its noise.
 
-    Stops when the Gauss–Newton step is shorter than `atol` std (the sandwich of the
-    current point, `_hac_covariance`), then takes that step.
-
-    **Returns:** `(theta, last_evaluation, evaluations, step_sigma)`.
+    **Arguments:** `model` (the `ClosedLoopModel`), `data` (C, rows) from the first lock
+    row `start_row` on, `sigma` (C,) the channels' noise levels (`channel_noise`),
+    `theta0` (the P-F start) and `scale` (ones: the Marquardt scaling makes the
+    iteration independent of the units).
     """
-    ev = evaluate(theta)
-    evaluations, damping = 1, 1e-3
-    while True:
-        _check_identified(ev, name)
-        gn = -np.linalg.solve(ev.hessian, ev.gradient)
-        cov, _ = _hac_covariance(ev)
-        step_sigma = float(np.sqrt(max(gn @ np.linalg.solve(cov, gn), 0.0)))
-        bar.set_postfix(chi2=f"{ev.chi2:.4g}", step_sigma=f"{step_sigma:.3g}")
-        if step_sigma < atol or ev.exact:
-            return ev.theta + gn, ev, evaluations, step_sigma
-        if evaluations >= max_steps:
-            raise FitNotConverged(
-                f"{name}: the closed-loop fit did not converge in {max_steps} evaluations "
-                f"(last Gauss-Newton step {step_sigma:.3g} std)"
-            )
-        # Trial points until one lowers the loss (or the evaluations run out).
-        damped = ev.hessian + damping * np.diag(np.diag(ev.hessian))
-        trial = evaluate(ev.theta - np.linalg.solve(damped, ev.gradient))
-        evaluations += 1
-        bar.update(1)
-        if np.isfinite(trial.chi2) and trial.chi2 <= ev.chi2:
-            ev, damping = trial, max(damping / 10.0, 1e-9)
-        else:
-            damping *= 10.0
+
+    model: ClosedLoopModel
+    data: Float[Array, "C rows"]
+    sigma: Float[Array, " C"]
+    theta0: Float[Array, " p"]
+    scale: Float[Array, " p"]
+    start_row: int = eqx.field(static=True)
+
+    def residual_theta(self, theta):
+        values, _ = self.model.values_and_jacobian(theta)
+        return ((values[:, self.start_row :] - self.data) / self.sigma[:, None]).reshape(-1)
+
+    def residual_and_jacobian(self, y):
+        values, jac = self.model.values_and_jacobian(self.theta(y))
+        r = (values[:, self.start_row :] - self.data) / self.sigma[:, None]
+        j = jac[:, self.start_row :] / self.sigma[:, None, None] * self.scale
+        return r.reshape(-1), j.reshape(-1, j.shape[-1])
 
 
 def fit_closed_loop(
@@ -389,27 +380,35 @@ def fit_closed_loop(
     window = slice(first_lock_row(recording), None)
     data = recorded[:, window]
     sigma = channel_noise(data)
-    spread = np.std(data, axis=1)
     name = str(recording.path) if recording.path is not None else "<memory>"
 
-    def evaluate(th):
-        pred, jac = model.predict_and_jacobian(th)
-        diff = pred[:, window] - data
-        res = diff / sigma[:, None]
-        return _Evaluation(
-            np.asarray(th),
-            res,
-            jac[:, window] / sigma[:, None, None],
-            float(np.sum(res**2)),
-            exact=bool(np.all(np.sqrt(np.mean(diff**2, axis=1)) <= ROUNDOFF * spread)),
-        )
-
     theta0 = np.asarray(RESONATOR.from_device(start_device, ref))
+    problem = ClosedLoopProblem(
+        model=model,
+        data=jnp.asarray(data),
+        sigma=jnp.asarray(sigma),
+        theta0=jnp.asarray(theta0),
+        scale=jnp.ones(len(theta0)),
+        start_row=window.start,
+    )
+    # The residual is in units of each channel's noise, so the solver's step lengths are
+    # read against noise 1 (it also ends a noise-free recording of the model itself,
+    # whose residual is round-off).
     with tqdm(total=max_steps, unit="eval", desc="closed-loop fit", disable=not progress) as bar:
-        bar.update(1)
-        theta, ev, evaluations, step_sigma = _solve(
-            evaluate, theta0, max_steps=max_steps, atol=atol, bar=bar, name=name
+        out = solve_stepwise(
+            problem, max_steps=max_steps, atol=atol, noise=1.0, on_step=lambda n: bar.update(1)
         )
+    evaluations = int(out.num_steps)
+    jac_final = np.asarray(out.jacobian).reshape(len(channels), -1, len(theta0))
+    ev = _Evaluation(np.asarray(out.theta), np.zeros(data.shape), jac_final, float("nan"))
+    _check_identified(ev, name)
+    if not bool(out.successful):
+        raise FitNotConverged(
+            f"{name}: the closed-loop fit did not converge in {evaluations} evaluations "
+            f"(last Gauss-Newton step {float(out.final_step_sigma):.3g} std)"
+        )
+    theta = np.asarray(out.theta)
+    step_sigma = float(out.final_step_sigma)
     # The residual at the final point (one primal run) with the last Jacobian: within
     # `atol` std the model is linear far below the noise.
     predicted = model.predict(theta)

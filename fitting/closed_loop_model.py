@@ -127,18 +127,22 @@ class ClosedLoopModel(eqx.Module):
         """The channels at $\\theta$, shape (C, rows)."""
         return np.asarray(_primal(self.params_at(theta), self.config, self.channels))
 
-    def predict_and_jacobian(self, theta) -> tuple[np.ndarray, np.ndarray]:
-        """The channels (C, rows) and their derivatives along $\\theta$ (C, rows, p)."""
+    def values_and_jacobian(self, theta):
+        """The channels (C, rows) and their derivatives along $\theta$ (C, rows, p), traceable."""
         theta = jnp.asarray(theta, float)
-        p = len(theta)
-        basis = jnp.eye(p)
+        basis = jnp.eye(theta.shape[0])
         # Tangents of the LoopParams along each θ direction (a cheap jvp of params_at),
         # then one forward-mode run of the loop carrying all of them.
         tangents = jax.vmap(lambda e: jax.jvp(self.params_at, (theta,), (e,))[1])(basis)
         # Leaves that θ does not move have zero tangents: floats, so `jvp` accepts them.
         values, jac = _with_tangents(self.params_at(theta), self.config, self.channels, tangents)
         # `jac` is (k, N, C) from stacking (k, N) channels on the last axis.
-        return np.asarray(values), np.transpose(np.asarray(jac), (2, 1, 0))
+        return values, jnp.transpose(jac, (2, 1, 0))
+
+    def predict_and_jacobian(self, theta) -> tuple[np.ndarray, np.ndarray]:
+        """`values_and_jacobian` on the host (numpy arrays)."""
+        values, jac = self.values_and_jacobian(theta)
+        return np.asarray(values), np.asarray(jac)
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2))

@@ -34,6 +34,7 @@ __all__ = [
     "covariance_from_jacobian",
     "gauss_newton_model",
     "solve",
+    "solve_stepwise",
 ]
 
 DEFAULT_ATOL = 0.1
@@ -391,17 +392,77 @@ def solve(
         adjoint=optx.ImplicitAdjoint() if adjoint is None else adjoint,
         throw=False,
     )
-    r = sol.stats["residual"]
-    ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(r))
+    return _output(problem, sol.value, sol.result, sol.stats)
+
+
+def _output(problem: ResidualProblem, sol_value, result, stats) -> SolveOutput:
+    r = stats["residual"]
+    ok = (result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(r))
     return SolveOutput(
-        y=sol.value,
-        theta=problem.theta(sol.value),
+        y=sol_value,
+        theta=problem.theta(sol_value),
         successful=ok,
-        num_steps=sol.stats["num_steps"],
+        num_steps=stats["num_steps"],
         residual=r,
-        jacobian=sol.stats["jacobian"] / problem.scale,
-        final_step_sigma=sol.stats["final_step_sigma"],
+        jacobian=stats["jacobian"] / problem.scale,
+        final_step_sigma=stats["final_step_sigma"],
     )
+
+
+def _fn(y, problem):
+    return problem_residual(y, problem), None
+
+
+@eqx.filter_jit
+def _init(solver, y, problem):
+    f_struct, aux_struct = jax.eval_shape(lambda: _fn(y, problem))
+    state = solver.init(_fn, y, problem, {}, f_struct, aux_struct, frozenset())
+    return state
+
+
+@eqx.filter_jit
+def _step(solver, y, problem, state):
+    y, state, _ = solver.step(_fn, y, problem, {}, state, frozenset())
+    done, result = solver.terminate(_fn, y, problem, {}, state, frozenset())
+    return y, state, done, result
+
+
+@eqx.filter_jit
+def _finish(solver, y, problem, state, result):
+    y, _, stats = solver.postprocess(_fn, y, None, problem, {}, state, frozenset(), result)
+    return y, stats
+
+
+def solve_stepwise(
+    problem: ResidualProblem,
+    *,
+    max_steps: int = 64,
+    atol: float = DEFAULT_ATOL,
+    noise: float | None = None,
+    on_step: Callable[[int], None] | None = None,
+) -> SolveOutput:
+    """`solve`, stepped from Python: one jitted solver step (one evaluation) at a time.
+
+    The same `StatisticalLevenbergMarquardt` and the same iterates; for problems whose
+    evaluation takes seconds (the closed loop), so that a progress bar moves
+    (`on_step(n)` after the n-th evaluation) and an interrupt lands between steps. Not
+    `vmap`-able or differentiable (use `solve`). Every step reuses one compiled program.
+    """
+    solver = StatisticalLevenbergMarquardt(atol, noise=noise)
+    y = jnp.zeros_like(problem.theta0)
+    state = _init(solver, y, problem)
+    result = optx.RESULTS.nonlinear_max_steps_reached
+    n = 0
+    while n < max_steps:
+        y, state, done, step_result = _step(solver, y, problem, state)
+        n += 1
+        if on_step is not None:
+            on_step(n)
+        if bool(done):
+            result = step_result
+            break
+    y, stats = _finish(solver, y, problem, state, result)
+    return _output(problem, y, result, {**stats, "num_steps": jnp.asarray(n)})
 
 
 def covariance_from_jacobian(jacobian, residual, n_params: int | None = None, n_effective=None):
