@@ -8,19 +8,97 @@ its parser and sets `func`; heavy imports (JAX, matplotlib) happen inside `func`
 Failures reach this layer as typed exceptions (`gyrojax.errors`, and
 `gyrojax.commands.options.UsageError` for options); the table of
 `gyrojax.commands.exit_codes` turns each into one line on stderr and a documented exit
-code. Anything else is a bug and keeps its traceback.
+code. Anything else is a bug and keeps its traceback. SIGINT at any moment is one line
+and exit 130 (`install_interrupt_handler`; docs/design.md, "Interrupts").
 """
 
 from __future__ import annotations
 
-import argparse
-import importlib
-import os
+import signal
 import sys
-from importlib import metadata
 
-from gyrojax.commands import COMMAND_MODULES
-from gyrojax.commands.exit_codes import EXIT_CODES, exit_code_help, exit_code_of
+# Before anything slower is imported: a Ctrl-C during the imports is one line too.
+_INTERRUPT_RETRY_S = 0.02
+"""How soon an interrupt that arrived where Python would swallow it is raised again."""
+_SWALLOWING = ("_xla_gc_callback", "__del__")
+"""Functions in which a raised `KeyboardInterrupt` is printed as "Exception ignored"
+and dropped (a garbage-collector callback, a finaliser): JAX's `_xla_gc_callback` runs
+at every collection, so a Ctrl-C of a fit often lands there."""
+_EARLY_GRACE_S = 0.5
+"""An interrupt between this module's import and `main` is acted on by `main`, or raised
+after this long when no `main` runs (the module imported as a library)."""
+_pending = False
+_in_main = False
+
+
+def _swallowed_here(frame) -> bool:
+    """Whether `frame` or a caller is a finaliser or a garbage-collector callback."""
+    import gc
+
+    callbacks = {getattr(cb, "__code__", None) for cb in gc.callbacks}
+    while frame is not None:
+        if frame.f_code.co_name in _SWALLOWING or frame.f_code in callbacks:
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _on_interrupt(signum, frame):
+    """Raise `KeyboardInterrupt`, or, inside a frame that would drop it, again shortly."""
+    global _pending
+    if _swallowed_here(frame):
+        _pending = True
+        signal.setitimer(signal.ITIMER_REAL, _INTERRUPT_RETRY_S)
+        return
+    _pending = False
+    raise KeyboardInterrupt
+
+
+def _on_retry(signum, frame):
+    if _pending:
+        _on_interrupt(signal.SIGINT, frame)
+
+
+def _before_main(signum, frame):
+    """Until `main` runs: note the interrupt (the entry script's own code is between)."""
+    global _pending
+    _pending = True
+    signal.setitimer(signal.ITIMER_REAL, _EARLY_GRACE_S)
+
+
+def install_interrupt_handler() -> None:
+    """SIGINT raises `KeyboardInterrupt` in the main thread, never where it is dropped.
+
+    Python's own handler raises it in whatever Python code runs when the signal comes,
+    including a garbage-collector callback, where the interpreter prints it and carries
+    on (the command then finishes and writes its output). This handler sees such a
+    frame and raises it again `_INTERRUPT_RETRY_S` later, from a SIGALRM timer.
+    """
+    import threading
+
+    if (
+        not hasattr(signal, "setitimer")
+        or threading.current_thread() is not threading.main_thread()
+    ):
+        return
+    if signal.getsignal(signal.SIGALRM) in (signal.SIG_DFL, _on_retry):
+        signal.signal(signal.SIGALRM, _on_retry)
+        signal.signal(signal.SIGINT, _on_interrupt if _in_main else _before_main)
+
+
+try:
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        install_interrupt_handler()
+    import argparse
+    import importlib
+    import os
+    from importlib import metadata
+
+    from gyrojax.commands import COMMAND_MODULES
+    from gyrojax.commands.exit_codes import EXIT_CODES, exit_code_help, exit_code_of
+except KeyboardInterrupt:
+    print("interrupted", file=sys.stderr)
+    sys.exit(130)
 
 
 def _version() -> str:
@@ -86,10 +164,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    enable_compilation_cache()
+    global _in_main
+    _in_main = True
+    install_interrupt_handler()
+    command = "?"
     try:
+        if _pending:
+            raise KeyboardInterrupt
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        command = args.command
+        enable_compilation_cache()
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
@@ -99,7 +184,7 @@ def main(argv=None) -> int:
         if code is None:
             raise
         label = "error" if code == 2 else f"{type(e).__name__}"
-        print(f"gyrojax {args.command}: {label}: {e}", file=sys.stderr)
+        print(f"gyrojax {command}: {label}: {e}", file=sys.stderr)
         return code
 
 
