@@ -23,21 +23,32 @@ _INTERRUPT_RETRY_S = 0.02
 _SWALLOWING = ("_xla_gc_callback", "__del__")
 """Functions in which a raised `KeyboardInterrupt` is printed as "Exception ignored"
 and dropped (a garbage-collector callback, a finaliser): JAX's `_xla_gc_callback` runs
-at every collection, so a Ctrl-C of a fit often lands there."""
+at every collection, so a Ctrl-C of a fit often lands there. An import in progress is
+waited for too: a C extension whose initialisation is interrupted prints its own
+traceback and raises `ImportError`."""
 _EARLY_GRACE_S = 0.5
 """An interrupt between this module's import and `main` is acted on by `main`, or raised
 after this long when no `main` runs (the module imported as a library)."""
 _pending = False
 _in_main = False
+_raised = False
+"""Set once a `KeyboardInterrupt` was raised: code it lands in may turn it into another
+exception (a C extension's import gives `ImportError`), which is then the interrupt."""
 
 
 def _swallowed_here(frame) -> bool:
-    """Whether `frame` or a caller is a finaliser or a garbage-collector callback."""
+    """Whether `frame` or a caller is a finaliser, a garbage-collector callback or an
+    import."""
     import gc
 
     callbacks = {getattr(cb, "__code__", None) for cb in gc.callbacks}
     while frame is not None:
-        if frame.f_code.co_name in _SWALLOWING or frame.f_code in callbacks:
+        code = frame.f_code
+        if (
+            code.co_name in _SWALLOWING
+            or code in callbacks
+            or code.co_filename.startswith("<frozen importlib")
+        ):
             return True
         frame = frame.f_back
     return False
@@ -45,12 +56,13 @@ def _swallowed_here(frame) -> bool:
 
 def _on_interrupt(signum, frame):
     """Raise `KeyboardInterrupt`, or, inside a frame that would drop it, again shortly."""
-    global _pending
+    global _pending, _raised
     if _swallowed_here(frame):
         _pending = True
         signal.setitimer(signal.ITIMER_REAL, _INTERRUPT_RETRY_S)
         return
     _pending = False
+    _raised = True
     raise KeyboardInterrupt
 
 
@@ -180,6 +192,9 @@ def main(argv=None) -> int:
         print("interrupted", file=sys.stderr)
         return 130
     except Exception as e:
+        if _raised:
+            print("interrupted", file=sys.stderr)
+            return 130
         code = exit_code_of(e)
         if code is None:
             raise

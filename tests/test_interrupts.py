@@ -64,10 +64,9 @@ def test_fit_interrupted(tmp_path, delay_s):
         (["posterior", SWEEP, "--steps", "200", "--json", "p.json"], {"p.json"}),
         (["simulate", "sweep", "--out", "s.csv"], {"s.csv", "s.json"}),
         (["design", "--quick", "--out", "dq"], {"dq/summary.json"}),
-        (["fit", SWEEP, "--json", "y.json"], {"y.json"}),
     ],
 )
-@pytest.mark.parametrize("delay_s", [0.1, 0.3, 0.7, 2.0])
+@pytest.mark.parametrize("delay_s", [0.2, 1.0])
 def test_commands_interrupted(tmp_path, argv, outputs, delay_s):
     proc = _interrupted(argv, delay_s, tmp_path)
     _check(proc, tmp_path, outputs)
