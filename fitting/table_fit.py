@@ -135,6 +135,7 @@ def fit_response_table(
     loss: str = "huber",
     reference_freq_hz: float | None = None,
     max_evaluations: int = 2000,
+    conjugate: bool | None = None,
 ) -> ResponseFit:
     """Fit the steady-state resonator model to a frequency-response table.
 
@@ -154,6 +155,10 @@ def fit_response_table(
     - `reference_freq_hz`: $f_\\mathrm{ref}$ of the reference phase; default the table
       frequency with the largest response.
     - `max_evaluations`: the solver's budget of model evaluations (per pass).
+    - `conjugate`: `True` fits the complex conjugate of the table (an instrument whose
+      phase convention is $e^{+i\\omega t}$), `False` the table as it is, `None`
+      (default) decides from the sense in which the response circles with frequency
+      (module docstring) and says so in a note when it conjugates.
 
     **Returns:** a `ResponseFit`.
 
@@ -170,6 +175,9 @@ def fit_response_table(
         raise ConfigError(f"max_evaluations must be >= 1, got {max_evaluations}")
     if fit_delay not in (None, True, False):
         raise ConfigError(f"fit_delay must be True, False or None, got {fit_delay!r}")
+    if conjugate not in (None, True, False):
+        raise ConfigError(f"conjugate must be True, False or None, got {conjugate!r}")
+    table = _with_convention(table, conjugate)
     if reference_freq_hz is not None and not (
         isinstance(reference_freq_hz, int | float)
         and math.isfinite(reference_freq_hz)
@@ -210,6 +218,50 @@ def fit_response_table(
                 ),
             )
     return replace(result, wall_s=time.perf_counter() - t0)
+
+
+def circle_sense(freq_hz, response) -> float:
+    """The signed area (shoelace) of the response's path in frequency order, closed,
+    in units of the largest $|z - \bar z|^2$: negative for this model's convention
+    (the circle is traversed clockwise as $f$ rises), positive for $e^{+i\\omega t}$."""
+    f = np.asarray(freq_hz, dtype=np.float64)
+    z = np.asarray(response, dtype=np.complex128)
+    fu, inv = np.unique(f, return_inverse=True)
+    zu = np.zeros(fu.size, dtype=np.complex128)
+    np.add.at(zu, inv, z)
+    zu /= np.bincount(inv)
+    zc = zu - np.mean(zu)
+    scale = float(np.max(np.abs(zc)) ** 2)
+    if not scale > 0:
+        return 0.0
+    area = 0.5 * float(np.sum((np.conj(zc) * np.roll(zc, -1)).imag))
+    return area / scale
+
+
+def _with_convention(table: ResponseTable, conjugate: bool | None) -> ResponseTable:
+    r"""The table in this model's $e^{-i\omega t}$ convention, with a note if conjugated."""
+    if conjugate is None:
+        conjugate = circle_sense(table.freq_hz, table.response) > 0.0
+        why = (
+            "the response circles counter-clockwise as the frequency rises (its phase rises "
+            "through the resonance): the instrument's phase convention is e^{+i omega t}, "
+            "so the fit is of the table's complex conjugate (detected from the circle's sense; "
+            "conjugate=False, CLI --no-conjugate, fits the table as it is)"
+        )
+    else:
+        why = (
+            "the fit is of the table's complex conjugate, as conjugate=True (CLI --conjugate) says"
+        )
+    if not conjugate:
+        return table
+    return replace(
+        table,
+        response=np.conj(table.response),
+        notes=(
+            *table.notes,
+            why + "; reference_phase_deg and background_im are those of the conjugate",
+        ),
+    )
 
 
 def _fit_once(

@@ -123,13 +123,16 @@ def starting_point(f, z, rows, name, lay: Layout, reference_freq_hz) -> Start:
         w0 = 2.0 * math.pi * f0
         for q in q_hp * np.exp(np.linspace(-1.5, 1.5, 13)):
             h = 1.0 / ((w0 - wk) * (w0 + wk) + 1j * wk * w0 / q)
-            a = np.stack([h, np.ones_like(h)], axis=-1) if lay.fit_background else h[:, None]
+            # In units of its peak: |h| ~ Q/w0^2 is below lstsq's rank cutoff at MHz-GHz.
+            h_unit = float(np.max(np.abs(h)))
+            hn = h / h_unit
+            a = np.stack([hn, np.ones_like(hn)], axis=-1) if lay.fit_background else hn[:, None]
             coef, *_ = np.linalg.lstsq(a, zk, rcond=None)
             cost = float(np.sum(np.abs(a @ coef - zk) ** 2))
             if best is None or cost < best[0]:
-                best = (cost, f0, q, coef, h)
-    _, f0, q, coef, h = best
-    c = complex(coef[0])
+                best = (cost, f0, q, coef, h, h_unit)
+    _, f0, q, coef, h, h_unit = best
+    c = complex(coef[0]) / h_unit
     b = complex(coef[1]) if lay.fit_background else 0j
     if c == 0:
         raise ResonanceNotInSweep(f"{name}: no resonant response found in the table")

@@ -450,7 +450,7 @@ MALFORMED = [
     ("", {}, ["no header row"]),
     ("# only\n% comments\n\n", {}, ["no header row"]),
     ("# c\n% c\nfreq_hz;x;y\n1;2;3\n2;zz;3\n", {}, ["row 5, column 'x'", "'zz'"]),
-    ("f,Amp,Theta\n1,2,3\n", {"columns": {"freq_hz": "f", "phase": "Theta"}}, ["no amplitude"]),
+    ("f,Level,Theta\n1,2,3\n", {"columns": {"freq_hz": "f", "phase": "Theta"}}, ["no amplitude"]),
     ("f,R,T\n1,2,3\n", {"columns": {"freq_hz": "f", "amplitude": "R", "phase": "P"}}, ["'P'"]),
 ]
 
@@ -467,7 +467,7 @@ def test_malformed_tables_name_file_row_and_column(tmp_path, text, kwargs, expec
 
 
 def test_unreadable_files_and_bad_arguments(tmp_path):
-    with pytest.raises(RecordingError, match="file not found"):
+    with pytest.raises(RecordingError, match="absent.csv: does not exist"):
         read_response_table(tmp_path / "absent.csv")
     (tmp_path / "bin.csv").write_bytes(b"freq_hz,x,y\n1,\xff,2\n")
     with pytest.raises(RecordingError, match="not UTF-8"):

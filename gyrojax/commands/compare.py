@@ -89,8 +89,8 @@ def run(args) -> int:
 
     t0 = time.perf_counter()
     progress = show_progress(args)
-    sweep = load_sweep(args.sweep)
-    tel = load_telemetry(args.telemetry)
+    sweep = load_sweep(args.sweep, command="gyrojax compare")
+    tel = load_telemetry(args.telemetry, command="gyrojax compare")
     fs_sweep = sweep.config.sample_rate_hz
     fs_tel = tel.config.sample_rate_hz
     if fs_sweep != fs_tel:

@@ -135,11 +135,14 @@ def register(subparsers) -> None:
     )
     table = parser.add_argument_group(
         "frequency-response tables",
-        "Header names (case-insensitive, a unit in brackets understood): frequency "
-        "freq_hz|frequency|frequency_hz|freq; response x,y or amplitude|r|magnitude with "
-        "phase_deg|phase_rad|phase (plain 'phase' is radians, as Zurich Instruments LabOne "
-        "sweeper exports write it: frequency, x, y, r, phase). Separators , ; or tab; "
-        "# and %% lines are comments.",
+        "Header names (case-insensitive, a unit in brackets or as a last _token understood: "
+        "Hz kHz MHz GHz; dB dBV dBm 'dB re ...'; deg rad mdeg): frequency freq|frequency; "
+        "response x,y or amplitude|r|magnitude|mag with phase (plain 'phase' is radians, as "
+        "Zurich Instruments LabOne sweeper exports write it: frequency, x, y, r, phase). "
+        "Separators , ; tab or spaces; # and %% lines are comments; a preamble before the "
+        "header is skipped. Also read: Touchstone .s1p/.s2p (scikit-rf), Nanonis "
+        "frequency-sweep .dat, and headerless numeric columns with --columns "
+        "freq_hz=N,x=N,y=N (column numbers from 1).",
     )
     table.add_argument(
         "--table",
@@ -156,9 +159,25 @@ def register(subparsers) -> None:
     )
     table.add_argument(
         "--phase-unit",
-        choices=("deg", "rad"),
+        choices=("deg", "rad", "mdeg", "mrad"),
         default=None,
         help="unit of the phase column (default: from its name; plain 'phase' is rad)",
+    )
+    table.add_argument(
+        "--s-param",
+        metavar="Sij",
+        default=None,
+        help="Touchstone files (.s1p, .s2p): the S-parameter to fit (default S21 of a "
+        "two-port, S11 of a one-port); recorded in the result",
+    )
+    table.add_argument(
+        "--conjugate",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="the instrument's phase convention is e^{+i omega t} (the phase rises through "
+        "the resonance): fit the complex conjugate; --no-conjugate: fit the table as it is. "
+        "Default: detected from the sense in which the response circles, with a note when "
+        "it is conjugated",
     )
     table.add_argument(
         "--no-background",
@@ -207,15 +226,24 @@ def with_clock(args, result):
 
 
 def is_table(args, path) -> bool:
-    """Whether `path` is a frequency-response table rather than a sweep recording."""
-    if args.table or args.columns is not None:
-        return True
-    if path is None:
-        return False
-    from gyrojax.table_io import looks_like_response_table
-    from gyrojax.validation import sidecar_path
+    """Whether `path` is a frequency-response table rather than a sweep recording.
 
-    return not sidecar_path(path).exists() and looks_like_response_table(path)
+    `--columns` on a recording whose sidecar says it is a sweep or telemetry is refused,
+    never a silent change of model; `--table` reads it as a table on purpose.
+    """
+    from .inputs import input_kind
+    from .options import UsageError
+
+    if args.table:
+        return True
+    kind = input_kind(path)
+    if kind != "table" and args.columns is not None:
+        raise UsageError(
+            f"{path}: --columns applies to frequency-response tables, and this is a "
+            f"{kind} recording (its sidecar says so); drop --columns to fit it as a {kind}, "
+            f"or add --table to read its columns as a table"
+        )
+    return kind == "table"
 
 
 def fit_table_file(args, path):
@@ -227,8 +255,17 @@ def fit_table_file(args, path):
 
     if args.noise_lsb is not None:
         raise UsageError("--noise-lsb applies to sweep recordings")
-    table = read_response_table(path, columns=args.columns, phase_unit=args.phase_unit)
-    result = fit_response_table(table, fit_background=args.background, robust=args.robust)
+    if args.model != "time-domain":
+        raise UsageError("--model applies to sweep recordings (a table has one model)")
+    table = read_response_table(
+        path, columns=args.columns, phase_unit=args.phase_unit, s_param=args.s_param
+    )
+    result = fit_response_table(
+        table,
+        fit_background=args.background,
+        robust=args.robust,
+        conjugate=args.conjugate,
+    )
     return table, with_clock(args, result)
 
 
@@ -264,16 +301,9 @@ def is_telemetry(path) -> bool:
     """Whether `path` is a closed-loop `gyrojax-telemetry/1` recording (by its sidecar)."""
     if path is None:
         return False
-    import json
+    from .inputs import input_kind
 
-    from gyrojax.validation import sidecar_path
-
-    side = sidecar_path(path)
-    try:
-        meta = json.loads(side.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return False  # no or unreadable sidecar: the sweep reader says why
-    return isinstance(meta, dict) and meta.get("format") == "gyrojax-telemetry/1"
+    return input_kind(path) == "telemetry"
 
 
 def check_telemetry_options(args) -> None:
@@ -289,6 +319,8 @@ def check_telemetry_options(args) -> None:
         ("--columns", args.columns is not None),
         ("--phase-unit", args.phase_unit is not None),
         ("--no-background", not args.background),
+        ("--s-param", args.s_param is not None),
+        ("--conjugate", args.conjugate is not None),
     ):
         if given:
             raise UsageError(f"{flag} does not apply to closed-loop telemetry recordings")
@@ -346,6 +378,8 @@ def check_sweep_options(args) -> None:
         ("--columns", args.columns is not None),
         ("--phase-unit", args.phase_unit is not None),
         ("--no-background", not args.background),
+        ("--s-param", args.s_param is not None),
+        ("--conjugate", args.conjugate is not None),
     ):
         if given:
             raise UsageError(f"{flag} applies to frequency-response tables (see --table)")

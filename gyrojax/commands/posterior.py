@@ -94,7 +94,7 @@ def run(args) -> int:
     from .options import show_progress
 
     t0 = time.perf_counter()
-    recording = load_sweep(args.recording)
+    recording = load_sweep(args.recording, command="gyrojax posterior")
     if args.chain is not None and not args.fresh and args.chain.exists():
         read_chain_fingerprint(args.chain)  # an unreadable chain file fails first, in one line
     print(f"{recording.name}: least-squares fit, then {args.walkers} walkers")
