@@ -367,7 +367,19 @@ def _fit_once(
         cov_theta = k**2 * (float(np.sum(psi**2)) / (n - p)) / m**2 * s_floor**2 * inv
         noise = s_floor * st.scale
 
-    values, cov, names = _reported(theta, cov_theta, lay, st)
+    from .table_quality import assess
+
+    clip_at = OUTLIER_SIGMA * max(_mad_scale(r), PRECISION_FLOOR)
+    cov_widened, quality, _ = assess(f_fit, J, r, cov_theta, p, clip_at)
+    _, cov_unwidened, _ = _reported(theta, cov_theta, lay, st)
+    values, cov, names = _reported(theta, cov_widened, lay, st)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.sqrt(np.diag(cov)) / np.sqrt(np.diag(cov_unwidened))
+    inflation = {
+        nm: float(ratio[i]) if np.isfinite(ratio[i]) else 1.0 for i, nm in enumerate(names)
+    }
+    quality["std_inflation"] = max(inflation[k] for k in ("f_hz", "Q", "gain"))
+    quality["std_inflation_by_parameter"] = inflation
     get = dict(zip(names, values, strict=True))
     f0, q = get["f_hz"], get["Q"]
     lo, hi = f0 - 0.5 * f0 / q, f0 + 0.5 * f0 / q
@@ -412,7 +424,7 @@ def _fit_once(
                 f"{which} more than {OUTLIER_SIGMA:g} robust σ from the model; {they} the "
                 f"residual σ and every std: check {it}, or fit with robust=True (CLI --robust)"
             )
-    notes += _drift_notes(rho_rows, rho_freq, rho_limit, monotone)
+    notes += _drift_notes(rho_rows, rho_freq, rho_limit, monotone, quality)
     if fit_delay:
         i_tau = names.index("delay_slope_s")
         tau, tau_s = get["delay_slope_s"], math.sqrt(max(cov[i_tau, i_tau], 0.0))
@@ -465,6 +477,8 @@ def _fit_once(
         diagnostics=diagnostics,
         start=start,
         input=name,
+        quality=quality,
+        covariance_unwidened=cov_unwidened,
         columns=dict(table.columns),
         phase_unit=table.phase_unit,
         notes=tuple(notes),
@@ -520,13 +534,26 @@ class _Problem:
 
 
 def _solve(problem: _Problem, theta0, loss, f_scale, max_evaluations, name):
+    """The one nonlinear solve of a table fit (`_solve_table`), checked."""
     r0 = problem.residual(theta0)
     if not np.all(np.isfinite(r0)):
         raise FitNotConverged(f"{name}: the model is not finite at the starting point")
-    sol = scipy.optimize.least_squares(
-        problem.residual,
-        theta0,
-        jac=problem.jacobian,
+    sol = _solve_table(problem.residual, problem.jacobian, theta0, loss, f_scale, max_evaluations)
+    if sol.status <= 0 or not np.all(np.isfinite(sol.x)):
+        raise FitNotConverged(
+            f"{name}: least squares stopped after {sol.nfev} evaluations without meeting "
+            f"its tolerance ({sol.message})"
+        )
+    return sol
+
+
+def _solve_table(residual_fn, jac_fn, x0, loss, f_scale, max_evaluations):
+    """The nonlinear least-squares solve, alone (to be swapped for another solver):
+    returns an object with `x`, `fun`, `nfev`, `status` (> 0: converged), `message`."""
+    return scipy.optimize.least_squares(
+        residual_fn,
+        x0,
+        jac=jac_fn,
         method="trf",
         x_scale="jac",
         loss=loss,
@@ -536,12 +563,6 @@ def _solve(problem: _Problem, theta0, loss, f_scale, max_evaluations, name):
         gtol=1e-12,
         max_nfev=max_evaluations,
     )
-    if sol.status <= 0 or not np.all(np.isfinite(sol.x)):
-        raise FitNotConverged(
-            f"{name}: least squares stopped after {sol.nfev} evaluations without meeting "
-            f"its tolerance ({sol.message})"
-        )
-    return sol
 
 
 def _normal_inverse(J: np.ndarray) -> np.ndarray:
@@ -651,10 +672,17 @@ def _lag1(r: np.ndarray) -> float:
     return float(np.sum((np.conj(r[:-1]) * r[1:]).real)) / den
 
 
-def _drift_notes(rho_rows, rho_freq, limit, monotone) -> list[str]:
+def _drift_notes(rho_rows, rho_freq, limit, monotone, quality) -> list[str]:
+    k = quality["std_inflation"]
+    widened = (
+        f"every std is widened ×{k:.3g} (f, Q, gain: the largest; Newey–West in frequency "
+        f"order, the unwidened std kept as std_unwidened)"
+        if quality["flags"]
+        else "the std are not widened"
+    )
+
     def inflation(rho):
-        rho = min(rho, 0.99)
-        return math.sqrt((1.0 + rho) / (1.0 - rho))
+        return f"{k:.3g}"
 
     def stat(rho, order):
         return f"lag-1 correlation {rho:.2f} in {order} order, above the {limit:.2f} of iid noise"
@@ -663,20 +691,18 @@ def _drift_notes(rho_rows, rho_freq, limit, monotone) -> list[str]:
     if monotone and rows_hi:
         return [
             f"the residuals are correlated from one row to the next ({stat(rho_rows, 'row')}): "
-            f"drift between points or a model that does not describe the table; the stds "
-            f"assume independent points and are too small by about {inflation(rho_rows):.2g}×"
+            f"drift between points or a model that does not describe the table; {widened}"
         ]
     notes = []
     if rows_hi:
         notes.append(
             f"the residuals are correlated in acquisition order ({stat(rho_rows, 'row')}): "
-            f"drift between points; the stds assume independent points and are too small by "
-            f"about {inflation(rho_rows):.2g}×"
+            f"drift between points; {widened}"
         )
     if freq_hi:
         notes.append(
             f"the residuals are correlated in frequency order ({stat(rho_freq, 'frequency')})"
             f": the model does not describe the table (a second mode nearby, a background "
-            f"that is not constant?); the stds are too small by about {inflation(rho_freq):.2g}×"
+            f"that is not constant, repeated frequencies that are copies?); {widened}"
         )
     return notes

@@ -84,6 +84,9 @@ class ResponseFit:
     - `start`: the starting values.
     - `input`, `columns`, `phase_unit`: where the table came from and how it was read.
     - `notes`: remarks on the result; `wall_s`: fit time.
+    - `quality`: the verdict (`fitting.table_quality.assess`): flags, noise reference,
+      `chi2_dof`, `std_inflation`; `covariance` is then the widened one and
+      `covariance_unwidened` the iid one.
     - `residual`: data − model per row in file order (complex, for plots).
     """
 
@@ -105,6 +108,8 @@ class ResponseFit:
     phase_unit: str | None = None
     notes: tuple[str, ...] = ()
     wall_s: float = float("nan")
+    quality: dict | None = None
+    covariance_unwidened: np.ndarray | None = field(default=None, repr=False, compare=False)
     residual: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     def index(self, name: str) -> int:
@@ -123,6 +128,12 @@ class ResponseFit:
             return 0.0
         i = self.index(name)
         return float(math.sqrt(max(self.covariance[i, i], 0.0)))
+
+    def std_unwidened(self, name: str) -> float:
+        if self.covariance_unwidened is None or name not in self.names:
+            return self.std(name)
+        i = self.index(name)
+        return float(math.sqrt(max(self.covariance_unwidened[i, i], 0.0)))
 
     def correlation(self) -> np.ndarray:
         d = np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
@@ -151,7 +162,14 @@ class ResponseFit:
             "input": self.input,
             "converged": bool(self.converged),
             "iterations": int(self.iterations),
-            "parameters": {n: {"value": self.value(n), "std": self.std(n)} for n in self.names},
+            "parameters": {
+                n: {
+                    "value": self.value(n),
+                    "std": self.std(n),
+                    "std_unwidened": self.std_unwidened(n),
+                }
+                for n in self.names
+            },
             "units": {n: PARAMETER_UNITS[n] for n in (*self.names, *self.fixed)},
             "fixed": {k: float(v) for k, v in self.fixed.items()},
             "reference_freq_hz": float(self.reference_freq_hz),
@@ -170,23 +188,46 @@ class ResponseFit:
             "start": {k: float(v) for k, v in self.start.items()},
             "wall_s": float(self.wall_s),
             "notes": list(self.notes),
+            "quality": _finite(self.quality),
         }
 
     def table(self, truth: dict | None = None) -> str:
-        """A text table: value ± std per quantity, and truth, error, error/std when known."""
-        head = f"{'parameter':<20} {'unit':<9} {'value':>20} {'std':>11}"
+        """A text table: value ±1σ per quantity (the value to the digits its std supports),
+        truth, error, error/std when known; a last line when the std are widened."""
+        from .sampling import format_at_spread, format_spread
+
+        head = f"{'parameter':<20} {'unit':<9} {'value':>20} {'±1σ':>11}"
         if truth:
             head += f" {'truth':>20} {'error':>11} {'err/std':>8}"
         lines = [head]
         for n in (*self.names, *self.fixed):
             fmt = FORMATS[n]
             v, s = self.value(n), self.std(n)
-            line = f"{n:<20} {PARAMETER_UNITS[n]:<9} {v:>20{fmt}} "
-            line += f"{s:>11.3g}" if n in self.names else f"{'(fixed)':>11}"
+            shown = format_at_spread(v, s) if n in self.names and s > 0 else f"{v:{fmt}}"
+            line = f"{n:<20} {PARAMETER_UNITS[n]:<9} {shown:>20} "
+            line += f"{format_spread(s):>11}" if n in self.names else f"{'(fixed)':>11}"
             if truth and n in truth:
                 t = float(truth[n])
                 err = v - t
                 ratio = f"{err / s:>8.2f}" if s > 0 else f"{'-':>8}"
                 line += f" {t:>20{fmt}} {err:>11.3g} {ratio}"
             lines.append(line)
+        q = self.quality or {}
+        if q.get("flags"):
+            lines.append(
+                f"±1σ widened ×{q['std_inflation']:.3g} ({', '.join(q['flags'])}; see the notes)"
+            )
         return "\n".join(lines)
+
+
+def _finite(obj):
+    """`obj` with non-finite floats as None (JSON has no NaN)."""
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, float | np.floating):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj

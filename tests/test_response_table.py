@@ -500,7 +500,7 @@ def test_json_shape(tmp_path):
     assert obj["converged"] is True and obj["loss"] == "huber"
     params = obj["parameters"]
     for name in ("f_hz", "Q", "gain", "reference_phase_deg", "background_re", "background_im"):
-        assert set(params[name]) == {"value", "std"} and params[name]["std"] > 0
+        assert set(params[name]) == {"value", "std", "std_unwidened"} and params[name]["std"] > 0
     assert obj["fixed"] == {"delay_slope_s": 0.0} and "delay_slope_s" not in params
     assert obj["units"]["delay_slope_s"] == "s" and obj["units"]["f_hz"] == "Hz"
     assert obj["identifies"] == IDENTIFIES and "phi_e" in IDENTIFIES

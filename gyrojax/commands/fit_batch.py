@@ -25,6 +25,9 @@ SUMMARY_COLUMNS = (
     "model",
     *(c for n in SUMMARY_QUANTITIES for c in (n, f"{n}_std")),
     "chi2_dof",
+    "quality_flags",
+    "std_inflation",
+    "notes",
     "wall_s",
     "error",
 )
@@ -67,11 +70,46 @@ def summary_row(path, result, wall_s: float) -> dict:
                 break
         row[name] = "" if entry is None else repr(float(entry["value"]))
         row[f"{name}_std"] = "" if entry is None else repr(float(entry["std"]))
-    quality = doc.get("quality") or {}
-    chi2 = quality.get("chi2_dof")
-    row["chi2_dof"] = "" if chi2 is None or not math.isfinite(chi2) else repr(float(chi2))
+    row.update(quality_columns(doc))
     row["wall_s"] = f"{wall_s:.3f}"
     return row
+
+
+def quality_columns(doc: dict) -> dict:
+    """`chi2_dof`, `quality_flags`, `std_inflation`, `notes` of a summary row, from a
+    `gyrojax-fit/1` object: `chi2_dof` from `quality["chi2_dof"]` (sweeps) or
+    `quality["noise"]["chi2_dof"]` (tables); the notes joined with ` | `."""
+    quality = doc.get("quality") or {}
+    chi2 = quality.get("chi2_dof")
+    if chi2 is None and isinstance(quality.get("noise"), dict):
+        chi2 = quality["noise"].get("chi2_dof")
+    flags = quality.get("flags") or []
+    if not flags and quality.get("widened"):
+        flags = ["widened"]
+    k = quality.get("std_inflation")
+    return {
+        "chi2_dof": "" if chi2 is None or not math.isfinite(chi2) else repr(float(chi2)),
+        "quality_flags": " ".join(str(x) for x in flags),
+        "std_inflation": "" if k is None or not math.isfinite(k) else f"{float(k):.4g}",
+        "notes": " | ".join(str(n).replace("\n", " ") for n in doc.get("notes", [])),
+    }
+
+
+def without_outputs(paths, summary=None) -> tuple[list[str], list[str]]:
+    """`(inputs, skipped)`: earlier runs' outputs (this run's `--summary`, any summary
+    CSV, `gyrojax-fit/1` and other result JSON) are never inputs."""
+    from .inputs import OUTPUT_FORMATS, is_summary_csv, json_format
+
+    keep, skipped = [], []
+    for p in paths:
+        same = summary is not None and Path(p).resolve() == Path(summary).resolve()
+        out = (
+            same
+            or (Path(p).is_file() and is_summary_csv(p))
+            or (p.endswith(".json") and json_format(p) in OUTPUT_FORMATS)
+        )
+        (skipped if out else keep).append(p)
+    return keep, skipped
 
 
 def failure_row(path, error: BaseException, wall_s: float) -> dict:
@@ -106,7 +144,9 @@ def run_batch(args, fit_one) -> int:
 
     from .options import show_progress
 
-    paths = expand_inputs(args.recording)
+    paths, skipped = without_outputs(expand_inputs(args.recording), args.summary)
+    for p in skipped:
+        print(f"{p}: skipped, an output of an earlier run")
     rows = []
     failed = 0
     t_all = time.perf_counter()
@@ -121,6 +161,7 @@ def run_batch(args, fit_one) -> int:
             print(f"{path}: {type(e).__name__}: {e}")
             continue
         row = summary_row(path, result, time.perf_counter() - t0)
+        row["status"] = "ok" if not row["quality_flags"] else "ok-widened"
         rows.append(row)
         phi = row["phase_delay_deg"]
         print(
