@@ -135,6 +135,7 @@ def fit_response_table(
     loss: str = "huber",
     reference_freq_hz: float | None = None,
     max_evaluations: int = 2000,
+    conjugate: bool | None = None,
 ) -> ResponseFit:
     """Fit the steady-state resonator model to a frequency-response table.
 
@@ -154,6 +155,10 @@ def fit_response_table(
     - `reference_freq_hz`: $f_\\mathrm{ref}$ of the reference phase; default the table
       frequency with the largest response.
     - `max_evaluations`: the solver's budget of model evaluations (per pass).
+    - `conjugate`: `True` fits the complex conjugate of the table (an instrument whose
+      phase convention is $e^{+i\\omega t}$), `False` the table as it is, `None`
+      (default) decides from the sense in which the response circles with frequency
+      (module docstring) and says so in a note when it conjugates.
 
     **Returns:** a `ResponseFit`.
 
@@ -170,6 +175,9 @@ def fit_response_table(
         raise ConfigError(f"max_evaluations must be >= 1, got {max_evaluations}")
     if fit_delay not in (None, True, False):
         raise ConfigError(f"fit_delay must be True, False or None, got {fit_delay!r}")
+    if conjugate not in (None, True, False):
+        raise ConfigError(f"conjugate must be True, False or None, got {conjugate!r}")
+    table = _with_convention(table, conjugate)
     if reference_freq_hz is not None and not (
         isinstance(reference_freq_hz, int | float)
         and math.isfinite(reference_freq_hz)
@@ -210,6 +218,50 @@ def fit_response_table(
                 ),
             )
     return replace(result, wall_s=time.perf_counter() - t0)
+
+
+def circle_sense(freq_hz, response) -> float:
+    """The signed area (shoelace) of the response's path in frequency order, closed,
+    in units of the largest $|z - \bar z|^2$: negative for this model's convention
+    (the circle is traversed clockwise as $f$ rises), positive for $e^{+i\\omega t}$."""
+    f = np.asarray(freq_hz, dtype=np.float64)
+    z = np.asarray(response, dtype=np.complex128)
+    fu, inv = np.unique(f, return_inverse=True)
+    zu = np.zeros(fu.size, dtype=np.complex128)
+    np.add.at(zu, inv, z)
+    zu /= np.bincount(inv)
+    zc = zu - np.mean(zu)
+    scale = float(np.max(np.abs(zc)) ** 2)
+    if not scale > 0:
+        return 0.0
+    area = 0.5 * float(np.sum((np.conj(zc) * np.roll(zc, -1)).imag))
+    return area / scale
+
+
+def _with_convention(table: ResponseTable, conjugate: bool | None) -> ResponseTable:
+    r"""The table in this model's $e^{-i\omega t}$ convention, with a note if conjugated."""
+    if conjugate is None:
+        conjugate = circle_sense(table.freq_hz, table.response) > 0.0
+        why = (
+            "the response circles counter-clockwise as the frequency rises (its phase rises "
+            "through the resonance): the instrument's phase convention is e^{+i omega t}, "
+            "so the fit is of the table's complex conjugate (detected from the circle's sense; "
+            "conjugate=False, CLI --no-conjugate, fits the table as it is)"
+        )
+    else:
+        why = (
+            "the fit is of the table's complex conjugate, as conjugate=True (CLI --conjugate) says"
+        )
+    if not conjugate:
+        return table
+    return replace(
+        table,
+        response=np.conj(table.response),
+        notes=(
+            *table.notes,
+            why + "; reference_phase_deg and background_im are those of the conjugate",
+        ),
+    )
 
 
 def _fit_once(
@@ -315,7 +367,19 @@ def _fit_once(
         cov_theta = k**2 * (float(np.sum(psi**2)) / (n - p)) / m**2 * s_floor**2 * inv
         noise = s_floor * st.scale
 
-    values, cov, names = _reported(theta, cov_theta, lay, st)
+    from .table_quality import assess
+
+    clip_at = OUTLIER_SIGMA * max(_mad_scale(r), PRECISION_FLOOR)
+    cov_widened, quality, _ = assess(f_fit, J, r, cov_theta, p, clip_at)
+    _, cov_unwidened, _ = _reported(theta, cov_theta, lay, st)
+    values, cov, names = _reported(theta, cov_widened, lay, st)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.sqrt(np.diag(cov)) / np.sqrt(np.diag(cov_unwidened))
+    inflation = {
+        nm: float(ratio[i]) if np.isfinite(ratio[i]) else 1.0 for i, nm in enumerate(names)
+    }
+    quality["std_inflation"] = max(inflation[k] for k in ("f_hz", "Q", "gain"))
+    quality["std_inflation_by_parameter"] = inflation
     get = dict(zip(names, values, strict=True))
     f0, q = get["f_hz"], get["Q"]
     lo, hi = f0 - 0.5 * f0 / q, f0 + 0.5 * f0 / q
@@ -360,7 +424,7 @@ def _fit_once(
                 f"{which} more than {OUTLIER_SIGMA:g} robust σ from the model; {they} the "
                 f"residual σ and every std: check {it}, or fit with robust=True (CLI --robust)"
             )
-    notes += _drift_notes(rho_rows, rho_freq, rho_limit, monotone)
+    notes += _drift_notes(rho_rows, rho_freq, rho_limit, monotone, quality)
     if fit_delay:
         i_tau = names.index("delay_slope_s")
         tau, tau_s = get["delay_slope_s"], math.sqrt(max(cov[i_tau, i_tau], 0.0))
@@ -413,6 +477,8 @@ def _fit_once(
         diagnostics=diagnostics,
         start=start,
         input=name,
+        quality=quality,
+        covariance_unwidened=cov_unwidened,
         columns=dict(table.columns),
         phase_unit=table.phase_unit,
         notes=tuple(notes),
@@ -468,13 +534,26 @@ class _Problem:
 
 
 def _solve(problem: _Problem, theta0, loss, f_scale, max_evaluations, name):
+    """The one nonlinear solve of a table fit (`_solve_table`), checked."""
     r0 = problem.residual(theta0)
     if not np.all(np.isfinite(r0)):
         raise FitNotConverged(f"{name}: the model is not finite at the starting point")
-    sol = scipy.optimize.least_squares(
-        problem.residual,
-        theta0,
-        jac=problem.jacobian,
+    sol = _solve_table(problem.residual, problem.jacobian, theta0, loss, f_scale, max_evaluations)
+    if sol.status <= 0 or not np.all(np.isfinite(sol.x)):
+        raise FitNotConverged(
+            f"{name}: least squares stopped after {sol.nfev} evaluations without meeting "
+            f"its tolerance ({sol.message})"
+        )
+    return sol
+
+
+def _solve_table(residual_fn, jac_fn, x0, loss, f_scale, max_evaluations):
+    """The nonlinear least-squares solve, alone (to be swapped for another solver):
+    returns an object with `x`, `fun`, `nfev`, `status` (> 0: converged), `message`."""
+    return scipy.optimize.least_squares(
+        residual_fn,
+        x0,
+        jac=jac_fn,
         method="trf",
         x_scale="jac",
         loss=loss,
@@ -484,12 +563,6 @@ def _solve(problem: _Problem, theta0, loss, f_scale, max_evaluations, name):
         gtol=1e-12,
         max_nfev=max_evaluations,
     )
-    if sol.status <= 0 or not np.all(np.isfinite(sol.x)):
-        raise FitNotConverged(
-            f"{name}: least squares stopped after {sol.nfev} evaluations without meeting "
-            f"its tolerance ({sol.message})"
-        )
-    return sol
 
 
 def _normal_inverse(J: np.ndarray) -> np.ndarray:
@@ -599,10 +672,17 @@ def _lag1(r: np.ndarray) -> float:
     return float(np.sum((np.conj(r[:-1]) * r[1:]).real)) / den
 
 
-def _drift_notes(rho_rows, rho_freq, limit, monotone) -> list[str]:
+def _drift_notes(rho_rows, rho_freq, limit, monotone, quality) -> list[str]:
+    k = quality["std_inflation"]
+    widened = (
+        f"every std is widened ×{k:.3g} (f, Q, gain: the largest; Newey–West in frequency "
+        f"order, the unwidened std kept as std_unwidened)"
+        if quality["flags"]
+        else "the std are not widened"
+    )
+
     def inflation(rho):
-        rho = min(rho, 0.99)
-        return math.sqrt((1.0 + rho) / (1.0 - rho))
+        return f"{k:.3g}"
 
     def stat(rho, order):
         return f"lag-1 correlation {rho:.2f} in {order} order, above the {limit:.2f} of iid noise"
@@ -611,20 +691,18 @@ def _drift_notes(rho_rows, rho_freq, limit, monotone) -> list[str]:
     if monotone and rows_hi:
         return [
             f"the residuals are correlated from one row to the next ({stat(rho_rows, 'row')}): "
-            f"drift between points or a model that does not describe the table; the stds "
-            f"assume independent points and are too small by about {inflation(rho_rows):.2g}×"
+            f"drift between points or a model that does not describe the table; {widened}"
         ]
     notes = []
     if rows_hi:
         notes.append(
             f"the residuals are correlated in acquisition order ({stat(rho_rows, 'row')}): "
-            f"drift between points; the stds assume independent points and are too small by "
-            f"about {inflation(rho_rows):.2g}×"
+            f"drift between points; {widened}"
         )
     if freq_hi:
         notes.append(
             f"the residuals are correlated in frequency order ({stat(rho_freq, 'frequency')})"
             f": the model does not describe the table (a second mode nearby, a background "
-            f"that is not constant?); the stds are too small by about {inflation(rho_freq):.2g}×"
+            f"that is not constant, repeated frequencies that are copies?); {widened}"
         )
     return notes
