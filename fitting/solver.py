@@ -151,11 +151,12 @@ def _safe_diag(hess):
     return jnp.where(d > 0, d, 1.0)
 
 
-def gauss_newton_model(jac, residual, noise=None) -> GaussNewtonModel:
+def gauss_newton_model(jac, residual, noise=None, noise_floor=0.0) -> GaussNewtonModel:
     r"""Gauss–Newton step $\delta = -(J^\top J)^{-1}J^\top r$ and its length in std units.
 
     The length is $\lVert J\delta\rVert/\hat\sigma = \sqrt{g^\top H^{-1}g}/\hat\sigma$,
-    $\hat\sigma^2 = r^\top r/N$ (or `noise`² where the residual's scale is known): the
+    $\hat\sigma^2 = \max(r^\top r/N, $ `noise_floor`$^2)$ (or `noise`² where the
+    residual's scale is known; the floor ends a fit of data without noise): the
     distance to the optimum of the local linear model in the metric of the parameters'
     covariance, which bounds every marginal (and any derived quantity) in its standard
     deviations. Its square is the decrease of $\chi^2 = r^\top r/\hat\sigma^2$ the step
@@ -165,13 +166,16 @@ def gauss_newton_model(jac, residual, noise=None) -> GaussNewtonModel:
     grad = jac.T @ residual
     hess = jac.T @ jac
     step = -_equilibrated_solve(hess, grad, _safe_diag(hess), 0.0)
-    sigma2 = loss / residual.size if noise is None else jnp.asarray(noise) ** 2
+    if noise is None:
+        sigma2 = jnp.maximum(loss / residual.size, noise_floor**2)
+    else:
+        sigma2 = jnp.asarray(noise) ** 2
     length = jnp.sqrt(jnp.maximum(-(grad @ step), 0.0) / sigma2)
     return GaussNewtonModel(loss, grad, hess, step, length)
 
 
-def _model_of(f_info: optx.FunctionInfo.ResidualJac, noise) -> GaussNewtonModel:
-    return gauss_newton_model(f_info.jac.as_matrix(), f_info.residual, noise)
+def _model_of(f_info: optx.FunctionInfo.ResidualJac, noise, floor) -> GaussNewtonModel:
+    return gauss_newton_model(f_info.jac.as_matrix(), f_info.residual, noise, floor)
 
 
 def _unit_model(p: int, dtype) -> GaussNewtonModel:
@@ -197,17 +201,18 @@ class MarquardtDescent(optx.AbstractDescent):
     $\lambda I$). The step size the search passes is $1/\lambda$.
 
     **Arguments:** `noise`, the residual's known standard deviation per entry (None:
-    estimated from the residual; `gauss_newton_model`).
+    estimated from the residual), and `noise_floor` (`gauss_newton_model`).
     """
 
     noise: float | None = None
+    noise_floor: float = 0.0
 
     def init(self, y, f_info_struct) -> _MarquardtState:
         del f_info_struct
         return _MarquardtState(_unit_model(y.shape[0], y.dtype), jnp.zeros_like(y))
 
     def query(self, y, f_info, state: _MarquardtState) -> _MarquardtState:
-        model = _model_of(f_info, self.noise)
+        model = _model_of(f_info, self.noise, self.noise_floor)
         diag = jnp.maximum(state.diag, jnp.sqrt(jnp.diagonal(model.hess)))
         return _MarquardtState(model, diag)
 
@@ -237,6 +242,7 @@ class StatisticalSearch(optx.AbstractSearch):
     initial_damping: float = INITIAL_DAMPING
     linear_sigma: float = LINEAR_SIGMA
     noise: float | None = None
+    noise_floor: float = 0.0
 
     def init(self, y, f_info_struct) -> _SearchState:
         del f_info_struct
@@ -245,7 +251,7 @@ class StatisticalSearch(optx.AbstractSearch):
 
     def step(self, first_step: Bool[Array, ""], y, y_eval, f_info, f_eval_info, state):
         del f_info
-        trial = _model_of(f_eval_info, self.noise)
+        trial = _model_of(f_eval_info, self.noise, self.noise_floor)
         jac = f_eval_info.jac.as_matrix()
         finite = jnp.isfinite(trial.loss) & jnp.all(jnp.isfinite(jac)) & jnp.isfinite(trial.length)
         last = state.accepted
@@ -286,6 +292,8 @@ class StatisticalLevenbergMarquardt(optx.AbstractGaussNewton):
       already in units of its noise: 1.0); None estimates it as $r^\top r/N$, which a
       problem whose residual can vanish (as many equations as unknowns, or noise-free
       data) never lets fall below `atol`.
+    - `noise_floor`: a least standard deviation for the estimated one (the model's own
+      round-off in the residual's units), so that noise-free data end too.
     """
 
     rtol: float
@@ -301,13 +309,17 @@ class StatisticalLevenbergMarquardt(optx.AbstractGaussNewton):
         initial_damping: float = INITIAL_DAMPING,
         linear_sigma: float = LINEAR_SIGMA,
         noise: float | None = None,
+        noise_floor: float = 0.0,
     ):
         self.rtol = 0.0
         self.atol = atol
         self.norm = optx.max_norm
-        self.descent = MarquardtDescent(noise=noise)
+        self.descent = MarquardtDescent(noise=noise, noise_floor=noise_floor)
         self.search = StatisticalSearch(
-            initial_damping=initial_damping, linear_sigma=linear_sigma, noise=noise
+            initial_damping=initial_damping,
+            linear_sigma=linear_sigma,
+            noise=noise,
+            noise_floor=noise_floor,
         )
         self.verbose = lambda **kw: None
 
@@ -362,6 +374,7 @@ def solve(
     max_steps: int = 64,
     atol: float = DEFAULT_ATOL,
     noise: float | None = None,
+    noise_floor: float = 0.0,
     adjoint: optx.AbstractAdjoint | None = None,
 ) -> SolveOutput:
     r"""`StatisticalLevenbergMarquardt` on `problem` from $y = 0$, through `optx.least_squares`.
@@ -375,8 +388,8 @@ def solve(
     - `problem`: a `ResidualProblem`.
     - `max_steps`: most residual-and-Jacobian evaluations (accepted or rejected trials).
     - `atol`: the Gauss–Newton-step tolerance, in standard deviations.
-    - `noise`: the residual's known standard deviation per entry, or None
-      (`StatisticalLevenbergMarquardt`).
+    - `noise`, `noise_floor`: the residual's known standard deviation per entry, or None;
+      a least estimated one (`StatisticalLevenbergMarquardt`).
     - `adjoint`: optimistix's adjoint (default `optx.ImplicitAdjoint()`).
 
     **Returns:** a `SolveOutput`. Failure is a value (`successful` false), never an
@@ -385,7 +398,7 @@ def solve(
     y0 = jnp.zeros_like(problem.theta0)
     sol = optx.least_squares(
         problem_residual,
-        StatisticalLevenbergMarquardt(atol, noise=noise),
+        StatisticalLevenbergMarquardt(atol, noise=noise, noise_floor=noise_floor),
         y0,
         args=problem,
         max_steps=max_steps,

@@ -19,7 +19,7 @@ resolves it.
 in Hz, $\ln(Q/Q_s)$, $\ln(g/g_s)$, $\tau$ in µs, $\varphi_\mathrm{ref} - \varphi_s$ in
 degrees, and $b$ in units of the peak response; residuals are in units of the peak too.
 
-**Fit and errors.** `scipy.optimize.least_squares` (trust region, analytic Jacobian) on
+**Fit and errors.** `fitting.solver.solve` (optimistix; a robust loss by reweighting) on
 the $2N$ real residuals $\mathrm{Re}, \mathrm{Im}$ of model − data. The noise is iid per
 real component, estimated from the residual: $\hat\sigma^2 = r^\top r/(2N - p)$, and
 $\mathrm{Cov} = \hat\sigma^2 (J^\top J)^{-1}$. With `robust=True` the loss is Huber's
@@ -63,8 +63,11 @@ import math
 import time
 from dataclasses import replace
 
+import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
-import scipy.optimize
+from jaxtyping import Array, Float
 
 from gyrojax.errors import (
     ConfigError,
@@ -75,6 +78,7 @@ from gyrojax.errors import (
 )
 from gyrojax.table_io import ResponseTable
 
+from .solver import ResidualProblem, solve
 from .table_model import response_model as response_model
 from .table_result import FORMATS
 from .table_result import IDENTIFIES as IDENTIFIES
@@ -538,7 +542,7 @@ def _solve(problem: _Problem, theta0, loss, f_scale, max_evaluations, name):
     r0 = problem.residual(theta0)
     if not np.all(np.isfinite(r0)):
         raise FitNotConverged(f"{name}: the model is not finite at the starting point")
-    sol = _solve_table(problem.residual, problem.jacobian, theta0, loss, f_scale, max_evaluations)
+    sol = _solve_table(problem, theta0, loss, f_scale, max_evaluations)
     if sol.status <= 0 or not np.all(np.isfinite(sol.x)):
         raise FitNotConverged(
             f"{name}: least squares stopped after {sol.nfev} evaluations without meeting "
@@ -547,21 +551,117 @@ def _solve(problem: _Problem, theta0, loss, f_scale, max_evaluations, name):
     return sol
 
 
-def _solve_table(residual_fn, jac_fn, x0, loss, f_scale, max_evaluations):
-    """The nonlinear least-squares solve, alone (to be swapped for another solver):
-    returns an object with `x`, `fun`, `nfev`, `status` (> 0: converged), `message`."""
-    return scipy.optimize.least_squares(
-        residual_fn,
-        x0,
-        jac=jac_fn,
-        method="trf",
-        x_scale="jac",
-        loss=loss,
-        f_scale=f_scale,
-        ftol=1e-12,
-        xtol=1e-12,
-        gtol=1e-12,
-        max_nfev=max_evaluations,
+class _TableProblem(ResidualProblem):
+    r"""`_Problem`'s residual in jax.numpy, each entry weighted by `weights` (IRLS).
+
+    $\theta$ as `Layout` orders it; `start` holds $f_0$, $Q_0$, $g_0$, $\varphi_0$,
+    $f_\mathrm{ref}$ and the peak scale of the `Start`.
+    """
+
+    theta0: Float[Array, " p"]
+    scale: Float[Array, " p"]
+    f: Float[Array, " n"]
+    z: Float[Array, "2 n"]  # real and imaginary parts, in units of the peak
+    weights: Float[Array, " 2n"]
+    start: Float[Array, " 6"]
+    i_tau: int | None = eqx.field(static=True)
+    i_phi: int = eqx.field(static=True)
+    i_b: int | None = eqx.field(static=True)
+
+    @classmethod
+    def of(cls, problem: _Problem, theta0, weights=None):
+        st, lay = problem.st, problem.lay
+        z = problem.z / st.scale
+        n = problem.f.size
+        return cls(
+            theta0=jnp.asarray(theta0, dtype=float),
+            scale=jnp.ones(len(theta0)),
+            f=jnp.asarray(problem.f, dtype=float),
+            z=jnp.stack([jnp.asarray(z.real), jnp.asarray(z.imag)]),
+            weights=jnp.ones(2 * n) if weights is None else jnp.asarray(weights),
+            start=jnp.array(
+                [st.f_hz, st.Q, st.gain, st.phase_deg, st.reference_freq_hz, st.scale], float
+            ),
+            i_tau=lay.i_tau,
+            i_phi=lay.i_phi,
+            i_b=lay.i_b,
+        )
+
+    def residual_theta(self, theta):
+        f0_s, q_s, g_s, phi_s, f_ref, peak = self.start
+        f0 = f0_s + theta[0]
+        q = q_s * jnp.exp(jnp.clip(theta[1], -50.0, 50.0))
+        g = g_s * jnp.exp(jnp.clip(theta[2], -50.0, 50.0))
+        tau = 0.0 if self.i_tau is None else theta[self.i_tau] * 1e-6
+        phi = jnp.deg2rad(phi_s + theta[self.i_phi])
+        w, w0 = 2.0 * jnp.pi * self.f, 2.0 * jnp.pi * f0
+        h = 1.0 / ((w0 - w) * (w0 + w) + 1j * w * w0 / q)
+        zr = g * h * jnp.exp(-1j * (2.0 * jnp.pi * (self.f - f_ref) * tau + phi)) / peak
+        if self.i_b is not None:
+            zr = zr + theta[self.i_b] + 1j * theta[self.i_b + 1]
+        d = jnp.concatenate([zr.real - self.z[0], zr.imag - self.z[1]])
+        return self.weights * d
+
+
+TABLE_NOISE_FLOOR = 1e-12
+"""Least noise the table solve reads its step lengths against, in units of the peak
+response: above the model's own round-off, so a noise-free table ends too."""
+
+TABLE_ATOL = 1e-3
+"""The table solve stops at a Gauss–Newton step of 1e-3 σ (cheap: one evaluation is a
+few hundred complex numbers), then takes the final step."""
+
+IRLS_RTOL = 1e-10
+"""A robust solve's reweighting ends when no weight moves by more than this."""
+
+
+@eqx.filter_jit
+def _solve_weighted(problem: _TableProblem, max_steps: int):
+    return solve(problem, max_steps=max_steps, atol=TABLE_ATOL, noise_floor=TABLE_NOISE_FLOOR)
+
+
+def _robust_weights(r, loss, f_scale):
+    r"""$\sqrt{\rho'(z)}$ at $z = (r/c)^2$: the weights whose least squares has the robust
+    loss's stationary point (scipy's `huber`, `soft_l1` applied to each entry)."""
+    z = (np.asarray(r) / f_scale) ** 2
+    if loss == "huber":
+        dr = np.where(z <= 1.0, 1.0, 1.0 / np.sqrt(np.maximum(z, 1.0)))
+    else:  # soft_l1
+        dr = 1.0 / np.sqrt(1.0 + z)
+    return np.sqrt(dr)
+
+
+def _solve_table(problem: _Problem, x0, loss, f_scale, max_evaluations):
+    """The nonlinear least-squares solve: `fitting.solver.solve` (optimistix), with a robust
+    loss by iteratively reweighted least squares. Returns a namespace with `x`, `fun`
+    (the unweighted residual), `nfev`, `status` (> 0: converged), `message`."""
+    import types
+
+    weights = None
+    x = np.asarray(x0, dtype=np.float64)
+    nfev = 0
+    for _ in range(1 if loss == "linear" else 100):
+        jp = _TableProblem.of(problem, x, weights)
+        out = jax.device_get(_solve_weighted(jp, max_evaluations))
+        nfev += int(out.num_steps)
+        if not bool(out.successful):
+            return types.SimpleNamespace(
+                x=np.asarray(out.theta),
+                fun=None,
+                nfev=nfev,
+                status=0,
+                message=f"no Gauss-Newton step under {TABLE_ATOL:g} std",
+            )
+        x = np.asarray(out.theta)
+        if loss == "linear":
+            break
+        new = _robust_weights(problem.residual(x), loss, f_scale)
+        moved = weights is not None and np.max(np.abs(new - weights)) <= IRLS_RTOL
+        weights = new
+        if moved:
+            break
+    return types.SimpleNamespace(
+        x=x, fun=problem.residual(x), nfev=nfev, status=1, message="converged"
     )
 
 
