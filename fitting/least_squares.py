@@ -528,12 +528,13 @@ def check_recording_values(recording: SweepRecording) -> None:
 def stated_noise_lsb(recording: SweepRecording, noise_lsb: float | None = None) -> float | None:
     r"""The ADC noise a fit's residual level is tested against, quantisation included.
 
-    `noise_lsb` if given, else a synthetic recording's `truth.noise_lsb`;
+    `noise_lsb` if given, else the recording's stated ADC noise (`controller.adc_noise_lsb`;
+    never its `truth`);
     $\sqrt{\sigma^2 + 1/12}$ for a quantised ADC (rounding to integer LSB). None when
     neither is known, or the result is 0 (an ideal ADC without noise).
     """
-    if noise_lsb is None and recording.truth:
-        noise_lsb = recording.truth.get("noise_lsb")
+    if noise_lsb is None:
+        noise_lsb = recording.adc_noise_lsb
     if noise_lsb is None:
         return None
     var = float(noise_lsb) ** 2 + (1.0 / 12.0 if recording.config.adc_bits is not None else 0.0)
@@ -588,7 +589,7 @@ def fit_sweep(
       step 5; `fitting.quality`). Without it they are found and reported (notes,
       `result.quality.outliers`) but fitted.
     - `noise_lsb`: the ADC noise per controller sample, LSB, to test the residual's
-      level against (default: a synthetic recording's `truth.noise_lsb`;
+      level against (default: the sidecar's `controller.adc_noise_lsb`;
       `stated_noise_lsb`).
 
     **Returns:** a `FitResult`; a time-domain one carries its `FitQuality` (`quality`).

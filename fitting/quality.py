@@ -14,7 +14,7 @@ from noise is the *structure* of $w$. `assess` reports, for every fit (`FitQuali
    p-value is below `ALPHA`. The p dimensions the fit removes change $\rho_k$ by $O(p/n)$,
    which is ignored.
 2. **Noise level**, where the ADC noise is stated (a synthetic recording's
-   `truth.noise_lsb`, or `fit_sweep(noise_lsb=...)`): $\chi^2 = \sum w^2/\sigma_0^2$ with
+   `controller.adc_noise_lsb`, or `fit_sweep(noise_lsb=...)`): $\chi^2 = \sum w^2/\sigma_0^2$ with
    $\sigma_0^2$ the stated noise plus the quantisation's $1/12$ LSB² (a quantised ADC),
    against $\chi^2_\nu$, $\nu$ = entries − parameters. Excess white noise is a wrong
    noise figure, not a wrong model; it is noted but not widened for (the fit's

@@ -107,11 +107,16 @@ class SweepRecording:
 
     - `config`: the `SweepConfig` the sidecar describes.
     - `time_s`, `freq_hz`, `d_i`, `d_q`: the CSV columns, one entry per output row.
-    - `truth`: the sidecar's `truth` block (synthetic recordings only), else `None`.
+    - `truth`: the sidecar's `truth` block (synthetic recordings only), else `None`. No
+      fit reads it; it is printed beside the fitted values.
     - `sidecar`: the whole sidecar as read, unknown extra keys included. On write, the
       keys of docs/design.md §5 are regenerated from `config` and `truth`; the others are
       written back unchanged after them.
     - `path`: the CSV file it was read from, if any.
+    - `adc_noise_lsb`: the ADC's stated noise per controller sample, LSB rms, before
+      quantisation (`controller.adc_noise_lsb`; the simulator writes it, a measured
+      recording may state its converter's datasheet value), else `None`. The sweep fit
+      tests its residual's level against it.
     """
 
     config: SweepConfig
@@ -122,6 +127,7 @@ class SweepRecording:
     truth: dict | None = None
     sidecar: dict = field(default_factory=dict)
     path: Path | None = None
+    adc_noise_lsb: float | None = None
 
     @property
     def name(self) -> str:
@@ -211,7 +217,9 @@ def truth_from_sidecar(meta: dict, file: Path) -> dict:
     }
 
 
-def sidecar_from_config(config: SweepConfig, truth: dict | None = None, extra=None) -> dict:
+def sidecar_from_config(
+    config: SweepConfig, truth: dict | None = None, extra=None, adc_noise_lsb=None
+) -> dict:
     """The `gyrojax-sweep/1` sidecar for `config`; `extra` keys follow the standard ones."""
     controller = {
         "sample_rate_hz": config.sample_rate_hz,
@@ -219,6 +227,8 @@ def sidecar_from_config(config: SweepConfig, truth: dict | None = None, extra=No
     }
     if config.adc_bits is not None:
         controller["adc_bits"] = config.adc_bits
+    if adc_noise_lsb is not None:
+        controller["adc_noise_lsb"] = float(adc_noise_lsb)
     meta = {
         "format": SWEEP_FORMAT,
         "controller": controller,
@@ -362,7 +372,16 @@ def read_sweep(path) -> SweepRecording:
         truth=meta.get("truth"),
         sidecar=meta,
         path=path,
+        adc_noise_lsb=adc_noise_key(meta, side),
     )
+
+
+def adc_noise_key(meta: dict, file) -> float | None:
+    """`controller.adc_noise_lsb` of a sweep sidecar (≥ 0), or None where absent."""
+    ctl = meta.get("controller") or {}
+    if ctl.get("adc_noise_lsb") is None:
+        return None
+    return number(ctl, "adc_noise_lsb", "controller", file, check=check_nonnegative)
 
 
 # --- atomic writes ----------------------------------------------------------------
@@ -472,7 +491,7 @@ def write_sweep(stem, recording: SweepRecording) -> tuple[Path, Path]:
                 f"expected ({n},) rows for this config"
             )
     extra = {k: v for k, v in (recording.sidecar or {}).items() if k not in SWEEP_KEYS}
-    meta = sidecar_from_config(recording.config, recording.truth, extra)
+    meta = sidecar_from_config(recording.config, recording.truth, extra, recording.adc_noise_lsb)
     # Both texts are built before anything touches the disk, so a formatting error
     # (a NaN in the sidecar, say) writes nothing.
     files = {csv_file: format_csv(columns), json_file: format_json(meta)}

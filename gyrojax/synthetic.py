@@ -51,7 +51,8 @@ def synthesize_sweep(
     - `seed`: PRNG seed of the noise (same seed, same recording, bit for bit).
     - `model`: a prebuilt `SweepModel(config)` to reuse across many recordings.
 
-    **Returns:** a `SweepRecording` with `truth` filled in.
+    **Returns:** a `SweepRecording` with `truth` filled in and the ADC's stated noise
+    (`adc_noise_lsb`, the sidecar's `controller.adc_noise_lsb`).
     """
     model = SweepModel(config) if model is None else model
     noise = None
@@ -75,4 +76,5 @@ def synthesize_sweep(
         d_i=np.asarray(d_i),
         d_q=np.asarray(d_q),
         truth=truth_block(device, config, noise_lsb),
+        adc_noise_lsb=float(noise_lsb),
     )

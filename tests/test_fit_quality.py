@@ -408,3 +408,18 @@ def test_cli_reports_the_spike_and_fits_robustly(small, tmp_path, capsys):
     assert quality["robust"] is True and [o["row"] for o in quality["outliers"]] == [1001]
     assert main(["fit", str(csv), "--robust", "--noise-lsb", "6"]) == 0
     assert "exceeds" not in capsys.readouterr().out  # 3 LSB is below the stated 6
+
+
+def test_no_fit_reads_truth(small):
+    """Deleting the recording's `truth`, or making it wildly wrong, changes no fitted number,
+    std or quality verdict: the χ² reference is the sidecar's `controller.adc_noise_lsb`."""
+    _, fitter, rec, fit = small
+    wrong = {k: 7.0 * v + 1.0 for k, v in rec.truth.items()}
+    for truth in (None, wrong):
+        other = fitting.fit_sweep(dataclasses.replace(rec, truth=truth), fitter=fitter)
+        np.testing.assert_array_equal(other.values, fit.values)
+        np.testing.assert_array_equal(other.covariance, fit.covariance)
+        assert other.quality.summary() == fit.quality.summary()
+    # The stated noise is what the level test reads: without it there is no level test.
+    unstated = fitting.fit_sweep(dataclasses.replace(rec, adc_noise_lsb=None), fitter=fitter)
+    assert unstated.quality.summary() != fit.quality.summary()

@@ -122,7 +122,7 @@ def register(subparsers) -> None:
         type=positive_float,
         default=None,
         help="sweeps: the ADC noise, LSB rms per controller sample, to test the residual's "
-        "level against (default: the sidecar's truth.noise_lsb, where it has one)",
+        "level against (default: the sidecar's controller.adc_noise_lsb, the ADC's stated noise)",
     )
     parser.add_argument(
         "--clock-ppm",
