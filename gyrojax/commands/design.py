@@ -19,6 +19,7 @@ from pathlib import Path
 
 from .exit_codes import exit_code_help
 from .options import add_progress, add_seed, int_at_least, show_progress
+from .shard import add_distributed, start_distributed
 
 EPILOG = textwrap.fill(exit_code_help("StudyIncomplete"), 88) + textwrap.dedent(
     """
@@ -27,7 +28,13 @@ EPILOG = textwrap.fill(exit_code_help("StudyIncomplete"), 88) + textwrap.dedent(
     [refine], [plot]; every key is documented in data/study_example.toml. Axes that
     change an LPF order or cutoff compile separately; the rest run in one vmapped batch.
     Resume files live in OUT/chunks; a rerun with the same study continues from them
-    (--fresh discards them). Multi-host: see gyrojax.design.sharding.
+    (--fresh discards them), on any number of processes and devices.
+
+    Several processes (one machine or a cluster; README "Running on a cluster"): start
+    the same command once per process, with --coordinator/--num-processes/--process-id
+    or under srun/mpirun; OUT must be on a filesystem every process sees. Each process
+    simulates its share of the blocks and saves its own chunks; process 0 writes the
+    results. The numbers do not depend on the number of processes or devices.
     """
 )
 
@@ -97,8 +104,10 @@ def register(subparsers) -> None:
         help="on a CPU, lay the batch out over N host devices (XLA's "
         "--xla_force_host_platform_device_count; results do not depend on it): one XLA "
         "CPU device keeps ~1.2 cores busy, one per core all of them (benchmarks/README.md). "
-        "Default auto: one per core, unless XLA_FLAGS already sets a count",
+        "Default auto: one per core this process may use (its CPU affinity: under srun, "
+        "the task's cores), unless XLA_FLAGS already sets a count",
     )
+    add_distributed(p)
     add_seed(p, default=None, what="the noise (default: the study's)")
     add_progress(p)
     p.set_defaults(func=run)
@@ -120,6 +129,14 @@ def cpu_devices(text: str) -> int | None:
     return n
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity mask; a scheduler's binding)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
 def configure_cpu_devices(requested: int | None) -> str | None:
     """Set XLA's host device count before JAX starts; a note when it cannot apply.
 
@@ -132,7 +149,7 @@ def configure_cpu_devices(requested: int | None) -> str | None:
     flags = os.environ.get("XLA_FLAGS", "")
     if requested is None and HOST_DEVICE_FLAG in flags:
         return None
-    n = requested if requested is not None else max(1, os.cpu_count() or 1)
+    n = requested if requested is not None else usable_cores()
     if "jax" in sys.modules:
         if requested is not None:
             return f"--cpu-devices {requested} ignored: JAX had already started in this process"
@@ -151,13 +168,14 @@ def run(args) -> int:
     note = configure_cpu_devices(args.cpu_devices)  # before anything imports JAX
     if note:
         print(f"note: {note}")
+    start_distributed(args)  # before the first JAX computation
     from gyrojax.design.study import load_study, quick_study
 
     study = quick_study() if args.quick else load_study(args.config)
     if args.seed is not None:
         study = study.with_(seed=args.seed)
     out = Path(args.out)
-    out.mkdir(exist_ok=True)
+    out.mkdir(exist_ok=True)  # every process: a missing shared folder is an error later
 
     from gyrojax.design.report import refine_recommended, write_report
     from gyrojax.design.runner import run_study

@@ -24,6 +24,7 @@ from .options import (
     output_file,
     positive_float,
 )
+from .shard import add_distributed, add_shard
 
 EPILOG = (
     textwrap.fill(
@@ -95,6 +96,8 @@ def register(subparsers) -> None:
         + "; a failed recording gets its row and the others still run (exit 10 if any "
         "failed)",
     )
+    add_shard(parser)
+    add_distributed(parser)
     add_plot(parser, "plot data against the fitted model")
     parser.add_argument(
         "--model",

@@ -105,12 +105,14 @@ def run_batch(args, fit_one) -> int:
     from gyrojax.io import atomic_write_text
 
     from .options import show_progress
+    from .shard import batch_share
 
     paths = expand_inputs(args.recording)
+    share = batch_share(args, paths)  # --shard, --merge, jax.distributed (.shard)
     rows = []
     failed = 0
     t_all = time.perf_counter()
-    bar = tqdm(paths, unit="recording", desc="fit", disable=not show_progress(args))
+    bar = tqdm(share.paths, unit="recording", desc="fit", disable=not show_progress(args))
     for path in bar:
         t0 = time.perf_counter()
         try:
@@ -128,7 +130,10 @@ def run_batch(args, fit_one) -> int:
             + (f", phi_e {float(phi):.5f} deg" if phi else "")
             + f" ({row['wall_s']} s)"
         )
-    if args.summary:
+    rows = share.combine(rows)
+    failed = sum(row["status"] != "ok" for row in rows)
+    paths = [row["file"] for row in rows]
+    if args.summary and share.writes:
         atomic_write_text(args.summary, format_summary(rows))
         print(f"wrote {args.summary}")
     print(

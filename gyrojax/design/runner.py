@@ -1,32 +1,23 @@
 r"""Running a study: static groups, blocks over devices, chunks in time, resume.
 
-`run_study(study, out_dir)`:
-
-1. groups the grid by static configuration (`static_groups`) and builds each group's
-   trajectories (`group_trajectories`: points × devices × kinds, leaves batched only
-   where they differ);
-2. cuts a group into blocks of `Study.device_batch` trajectories (the last padded with
-   copies of a real one) and runs `jax.device_count()` blocks per compiled call, the
-   batch axis sharded over a one-axis `Mesh` (`gyrojax.design.sharding`; multi-host
-   through `jax.distributed` when the environment says so);
-3. runs each call's scan in chunks of `Study.chunk_s` simulated seconds carrying the
-   loop state (`gyrojax.loop.run.scan_rows` from `initial_state`, the same numbers as
-   one `run_closed_loop`), reducing each chunk's telemetry to statistics on the device
-   (`chunk_statistics`), so memory is O(chunk) however long the run; after every
-   chunk the statistics and the state are saved under `out_dir/chunks`
-   (`ChunkStore`), and a rerun resumes from the finished chunks;
-4. merges each trajectory's statistics into its metrics and assembles the dataset
-   (`gyrojax.design.results.build_dataset`).
-
-A tqdm bar counts chunks (a chunk is one block over one span of time). `max_chunks`
-stops once that many new chunks are done (the last call may finish a few more, one per
-device); the study is then incomplete and resumes on the next call, so a time-limited
-batch job can run a long study in slices.
+`run_study(study, out_dir)` groups the grid by static configuration (`static_groups`),
+builds each group's trajectories (`group_trajectories`), cuts them into blocks of
+`Study.device_batch` and runs one block per device of every process per compiled call
+(`gyrojax.design.sharding`; the last call padded with copies of a real trajectory). Each
+call's scan runs in chunks of `Study.chunk_s` carrying the loop state (`scan_rows`, the
+numbers of one `run_closed_loop`), reduced to statistics on the device
+(`chunk_statistics`); each process saves its own blocks' chunks under `out_dir/chunks`
+(`ChunkStore`) and a rerun, on any number of processes or devices, resumes from them.
+At the end each process turns its trajectories into metrics, they are gathered once
+(`gyrojax.distributed.allgather_bytes`) and the dataset is built (`build_dataset`).
+`max_chunks` stops after that many new chunks (one per block and span of time; the
+last call may finish a few more): the study then resumes on the next call.
 """
 
 from __future__ import annotations
 
 import functools
+import json
 import math
 import time
 from dataclasses import dataclass
@@ -34,6 +25,8 @@ from dataclasses import dataclass
 import jax
 import numpy as np
 
+from ..distributed import agree, allgather_bytes, barrier, broadcast
+from ..errors import ConfigError
 from ..loop import initial_state
 from ..loop.run import scan_rows
 from .batch import Trajectories, group_trajectories
@@ -47,11 +40,12 @@ from .metrics import (
 from .sharding import (
     batch_mesh,
     batch_sharding,
+    from_local,
     is_writer,
+    local_rows,
+    local_slots,
     maybe_initialize_distributed,
     replicated,
-    to_global,
-    to_host,
 )
 from .store import ChunkStore
 from .study import Study, static_groups
@@ -127,6 +121,29 @@ def _trajectory_info(tr: Trajectories) -> list[dict]:
     return [{k: float(v[i]) for k, v in cols.items()} for i in range(n)]
 
 
+def _open_store(study: Study, out_dir, fresh: bool) -> ChunkStore:
+    """The resume files: process 0 opens them first (it may remove them, it writes the
+    manifest), then the others; every process raises if any could not."""
+    folder = f"{out_dir}/chunks"
+    store, error = None, None
+    for owner in (True, False):
+        if owner == is_writer():
+            try:
+                store = ChunkStore(
+                    folder, study.digest(), study.device_batch, fresh=fresh, owner=owner
+                )
+            except ConfigError as e:
+                error = e
+        if owner:
+            barrier("gyrojax-design-store")
+    if not agree(error is None):
+        raise error or ConfigError(
+            f"{folder}: another process of this run could not open the resume files (its "
+            f"message says why)"
+        )
+    return store
+
+
 def run_study(
     study: Study,
     out_dir=None,
@@ -141,11 +158,12 @@ def run_study(
 
     - `study`: the `Study`.
     - `out_dir`: folder for the resume files (`out_dir/chunks`); None keeps nothing.
-    - `progress`: a tqdm bar over chunks on stderr.
+    - `progress`: a tqdm bar over chunks on stderr (process 0's).
     - `max_chunks`: stop once this many new chunks are done (None: run to the end).
     - `fresh`: discard the resume files of a previous run first.
 
-    **Returns:** a `StudyRun`; `dataset` is the `xarray.Dataset` once complete.
+    **Returns:** a `StudyRun`; `dataset` is the `xarray.Dataset` once complete (on
+    every process of a multi-process run).
     """
     from tqdm import tqdm
 
@@ -155,16 +173,9 @@ def run_study(
     maybe_initialize_distributed()
     mesh = batch_mesh()
     n_dev = jax.device_count()
+    slots = local_slots(mesh)
     bs, rep = batch_sharding(mesh), replicated(mesh)
-    store = None
-    if out_dir is not None:
-        store = ChunkStore(
-            f"{out_dir}/chunks",
-            study.digest(),
-            study.device_batch,
-            fresh=fresh,
-            write=is_writer(),
-        )
+    store = _open_store(study, out_dir, fresh) if out_dir is not None else None
     groups = static_groups(study)
     plans = []
     for static, settings in groups:
@@ -174,63 +185,75 @@ def run_study(
         n_blocks = -(-tr.n // study.device_batch)
         plans.append((tr, spec, gpc, n_chunks, n_blocks))
     total = sum(p[3] * p[4] for p in plans)
-    done_before = 0
-    if store is not None:
+    # Finished chunks per block, as process 0 reads them: every process follows one plan.
+    done_all = np.zeros((len(plans), max(p[4] for p in plans)), np.int64)
+    if store is not None and is_writer():
         for g, (_, _, _, n_chunks, n_blocks) in enumerate(plans):
-            done_before += sum(min(store.done(g, b), n_chunks) for b in range(n_blocks))
+            for b in range(n_blocks):
+                done_all[g, b] = min(store.done(g, b), n_chunks)
+    done_all = broadcast(done_all)
+    done_before = int(done_all.sum())
     computed = 0
     complete = True
     db = study.device_batch
-    stats_of: dict = {}  # (group, block) -> [chunk stats of the block]
-    with tqdm(
-        total=total, initial=done_before, unit="chunk", desc="design study", disable=not progress
-    ) as bar:
+    rows = n_dev * db  # trajectories per compiled call
+    mine = slice(slots.start * db, slots.stop * db)  # this process's rows of a call
+    stats_of: dict = {}  # (group, block) -> [chunk stats of the block], own blocks only
+    bar = tqdm(
+        total=total,
+        initial=done_before,
+        unit="chunk",
+        desc="design study",
+        disable=not (progress and is_writer()),
+    )
+    with bar:
         for g, (tr, spec, gpc, n_chunks, n_blocks) in enumerate(plans):
             leaves = jax.tree.leaves(tr.params)
             treedef = jax.tree.structure(tr.params)
             call, start = compiled_chunk(tr.config, spec, gpc, treedef, tr.batched)
             for w0 in range(0, n_blocks, n_dev):
                 blocks = list(range(w0, min(w0 + n_dev, n_blocks)))
-                done = [store.done(g, b) if store else 0 for b in blocks]
+                own = [(i, w0 + i) for i in slots if w0 + i < n_blocks]  # (slot, block)
+                done = [int(done_all[g, b]) for b in blocks]
                 first = done[0] if len(set(done)) == 1 else 0
-                for b in blocks:
+                for _, b in own:
                     stats_of[(g, b)] = [store.load_stats(g, b, c) for c in range(first)]
                 if first >= n_chunks:
                     continue
                 if max_chunks is not None and computed >= max_chunks:
                     complete = False
                     break
-                # The wave's trajectories: every block of db, padded with real copies.
+                # The call's trajectories: every block of db, padded with real copies.
                 idx = np.concatenate([np.arange(b * db, (b + 1) * db) for b in blocks])
-                pad = n_dev * db - len(idx)
-                idx = np.concatenate([idx, np.full(pad, idx[-1])])
-                idx = np.minimum(idx, tr.n - 1)
+                idx = np.concatenate([idx, np.full(rows - len(idx), idx[-1])])
+                idx = np.minimum(idx, tr.n - 1)[mine]
                 glv = [
-                    to_global(leaf[idx], bs) if f else to_global(leaf, rep)
+                    from_local(leaf[idx], bs, rows) if f else from_local(leaf, rep)
                     for leaf, f in zip(leaves, tr.batched, strict=True)
                 ]
-                keys = to_global(tr.keys[idx], bs)
+                keys = from_local(tr.keys[idx], bs, rows)
                 if first == 0:
                     state = start(glv)
                 else:
-                    per_block = [store.load_state(g, b) for b in blocks]
+                    per_slot = []
+                    for i in slots:  # a slot past the last block runs its last trajectory
+                        saved = store.load_state(g, min(w0 + i, n_blocks - 1))
+                        if w0 + i >= n_blocks:
+                            saved = [np.repeat(a[-1:], db, axis=0) for a in saved]
+                        per_slot.append(saved)
                     state_def = jax.tree.structure(jax.eval_shape(start, glv))
-                    host = [np.concatenate(ls, axis=0) for ls in zip(*per_block, strict=True)]
-                    host = [
-                        np.concatenate([h, np.repeat(h[-1:], pad, axis=0)]) if pad else h
-                        for h in host
-                    ]
-                    state = jax.tree.unflatten(state_def, [to_global(h, bs) for h in host])
+                    host = [np.concatenate(ls, axis=0) for ls in zip(*per_slot, strict=True)]
+                    state = jax.tree.unflatten(state_def, [from_local(h, bs, rows) for h in host])
                 for c in range(first, n_chunks):
                     if max_chunks is not None and computed >= max_chunks:
                         complete = False
                         break
-                    g0 = to_global(np.asarray(c * gpc, dtype=np.int64), rep)
+                    g0 = from_local(np.asarray(c * gpc, dtype=np.int64), rep)
                     state, stats = call(glv, keys, state, g0)
-                    host_stats = to_host(stats)
-                    host_state = to_host(jax.tree.leaves(state)) if store else None
-                    for i, b in enumerate(blocks):
-                        sl = slice(i * db, (i + 1) * db)
+                    host_stats = {k: local_rows(v) for k, v in stats.items()}
+                    host_state = [local_rows(s) for s in jax.tree.leaves(state)] if store else None
+                    for i, b in own:
+                        sl = slice((i - slots.start) * db, (i - slots.start + 1) * db)
                         bstats = {k: v[sl] for k, v in host_stats.items()}
                         stats_of[(g, b)].append(bstats)
                         if store is not None:
@@ -243,33 +266,42 @@ def run_study(
                 break
     wall = time.perf_counter() - t0
     n_traj = sum(p[0].n for p in plans)
+    n_proc = jax.process_count()
     if not complete:
-        return StudyRun(
-            study, None, False, computed, total, wall, n_dev, jax.process_count(), n_traj
-        )
-    points = {}
+        return StudyRun(study, None, False, computed, total, wall, n_dev, n_proc, n_traj)
+    # Each process's trajectories -> metrics; gathered once, to every process.
+    local = []
     for g, (tr, spec, _, _, n_blocks) in enumerate(plans):
         info = _trajectory_info(tr)
-        for b in range(n_blocks):
-            chunks = stats_of[(g, b)]
-            for j in range(db):
-                i = b * db + j
-                if i >= tr.n:
-                    break
-                merged = merge_statistics([{k: v[j] for k, v in c.items()} for c in chunks], spec)
-                m = trajectory_metrics(merged, study, spec, info[i])
-                key = (int(tr.setting[i]), int(tr.device[i]))
-                points.setdefault(key, {})[study.kinds[int(tr.kind[i])]] = m
+        for w0 in range(0, n_blocks, n_dev):
+            for b in (w0 + i for i in slots if w0 + i < n_blocks):
+                chunks = stats_of[(g, b)]
+                for j in range(min(db, tr.n - b * db)):
+                    i = b * db + j
+                    merged = merge_statistics(
+                        [{k: v[j] for k, v in c.items()} for c in chunks], spec
+                    )
+                    m = trajectory_metrics(merged, study, spec, info[i])
+                    local.append((int(tr.setting[i]), int(tr.device[i]), int(tr.kind[i]), m))
+    points = {}
+    for part in allgather_bytes(json.dumps(local, default=_json_scalar).encode()):
+        for setting, device, kind, m in json.loads(part):
+            points.setdefault((setting, device), {})[study.kinds[kind]] = m
     metrics = {k: point_metrics(v, study.applied_rate_dps) for k, v in points.items()}
     wall = time.perf_counter() - t0
     meta = {
         "wall_s": wall,
         "devices": n_dev,
-        "processes": jax.process_count(),
+        "processes": n_proc,
         "trajectories": n_traj,
         "chunks_total": total,
         "chunks_computed": computed,
         "static_groups": len(plans),
     }
     ds = build_dataset(study, metrics, plans[0][0].device_table, meta)
-    return StudyRun(study, ds, True, computed, total, wall, n_dev, jax.process_count(), n_traj)
+    return StudyRun(study, ds, True, computed, total, wall, n_dev, n_proc, n_traj)
+
+
+def _json_scalar(value):
+    """numpy scalars (bools, floats) as Python ones; floats round-trip exactly (repr)."""
+    return value.item()

@@ -10,8 +10,9 @@ A chunk's statistics are written before the state that says the chunk is finishe
 (`chunk` in `state.npz`), each atomically, so a study killed at any moment resumes from
 its last finished chunk and never reads a half-written file. Blocks are
 `Study.device_batch` trajectories whatever the number of devices, so a study may
-resume on another device count. A folder holding another study's chunks (another
-digest) is refused.
+resume on another device count or process count: in a multi-process run each process
+writes the blocks it computed and process 0 the manifest (`owner`). A folder holding
+another study's chunks (another digest) is refused.
 """
 
 from __future__ import annotations
@@ -29,6 +30,12 @@ from ..io import atomic_write_bytes, atomic_write_text
 FORMAT = "gyrojax-design-chunks/1"
 
 
+def _process_index() -> int:
+    import jax
+
+    return jax.process_index()
+
+
 def _npz_bytes(arrays: dict) -> bytes:
     buf = io.BytesIO()
     np.savez(buf, **arrays)
@@ -38,16 +45,16 @@ def _npz_bytes(arrays: dict) -> bytes:
 class ChunkStore:
     """Chunk files of one study under `folder` (see the module docstring).
 
-    `fresh` removes what is there first; `write` False (processes other than 0) only
-    reads.
+    `fresh` removes what is there first; only the `owner` (process 0) removes the
+    folder and writes the manifest; the other processes of a run open it afterwards and
+    must find it (`--out` on a filesystem every process sees).
     """
 
-    def __init__(self, folder, digest: str, device_batch: int, *, fresh=False, write=True):
+    def __init__(self, folder, digest: str, device_batch: int, *, fresh=False, owner=True):
         self.folder = Path(folder)
-        self.write = write
         manifest = {"format": FORMAT, "digest": digest, "device_batch": device_batch}
         path = self.folder / "manifest.json"
-        if fresh and write and self.folder.exists():
+        if fresh and owner and self.folder.exists():
             shutil.rmtree(self.folder)
         if path.exists():
             try:
@@ -59,9 +66,14 @@ class ChunkStore:
                     f"{self.folder} holds the chunks of another study (or another "
                     f"device_batch); start over with --fresh, or choose another --out"
                 )
-        elif write:
+        elif owner:
             self.folder.mkdir(parents=True, exist_ok=True)
             atomic_write_text(path, json.dumps(manifest, indent=2) + "\n")
+        else:
+            raise ConfigError(
+                f"{path} is missing on process {_process_index()}: process 0 wrote it, so "
+                f"--out must be a folder every process sees (a shared filesystem)"
+            )
 
     def _block(self, group: int, block: int) -> Path:
         return self.folder / f"g{group:02d}" / f"b{block:04d}"
@@ -85,8 +97,6 @@ class ChunkStore:
 
     def save(self, group: int, block: int, chunk: int, stats: dict, state: list) -> None:
         """Write a finished chunk: its statistics, then the state that marks it done."""
-        if not self.write:
-            return
         folder = self._block(group, block)
         folder.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(folder / f"stats-{chunk:05d}.npz", _npz_bytes(stats))
