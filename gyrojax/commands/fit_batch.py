@@ -112,6 +112,10 @@ def without_outputs(paths, summary=None) -> tuple[list[str], list[str]]:
     return keep, skipped
 
 
+OK_STATUSES = ("ok", "ok-widened")
+"""Row statuses of a fit that succeeded (widened: its std carry a misfit's widening)."""
+
+
 def failure_row(path, error: BaseException, wall_s: float) -> dict:
     row = dict.fromkeys(SUMMARY_COLUMNS, "")
     row.update(
@@ -143,14 +147,16 @@ def run_batch(args, fit_one) -> int:
     from gyrojax.io import atomic_write_text
 
     from .options import show_progress
+    from .shard import batch_share
 
     paths, skipped = without_outputs(expand_inputs(args.recording), args.summary)
     for p in skipped:
         print(f"{p}: skipped, an output of an earlier run")
+    share = batch_share(args, paths)  # --shard, --merge, jax.distributed (.shard)
     rows = []
     failed = 0
     t_all = time.perf_counter()
-    bar = tqdm(paths, unit="recording", desc="fit", disable=not show_progress(args))
+    bar = tqdm(share.paths, unit="recording", desc="fit", disable=not show_progress(args))
     for path in bar:
         t0 = time.perf_counter()
         try:
@@ -169,7 +175,10 @@ def run_batch(args, fit_one) -> int:
             + (f", phi_e {float(phi):.5f} deg" if phi else "")
             + f" ({row['wall_s']} s)"
         )
-    if args.summary:
+    rows = share.combine(rows)
+    failed = sum(row["status"] not in OK_STATUSES for row in rows)
+    paths = [row["file"] for row in rows]
+    if args.summary and share.writes:
         atomic_write_text(args.summary, format_summary(rows))
         print(f"wrote {args.summary}")
     print(
