@@ -8,6 +8,8 @@ Public API (everything else is private to its module):
 - `estimate_start(recording) -> StartEstimate`, `fit_envelope(recording, start)` (the
   coarse transient-aware stage)
 - `plot_fit(recording, result, path)`
+- `sweep_sensitivity(recording, fit) -> SweepSensitivity`: ∂(f, Q, τ, φe, gain) of the fit
+  in its rows and its design values, through the solve (`optx.ImplicitAdjoint`)
 - `TimeDomainFitter(config)`, `TimeDomainModel(config)`, `RowNoiseWhitener.from_config`,
   `solve_time_domain(problem)`, `recording_rows(recording)`
 - the parameter space of fit and posterior: `ParameterSpace` (`.resonator(offsets)`,
@@ -57,6 +59,8 @@ from .posterior import PosteriorResult as PosteriorResult
 from .posterior import sweep_posterior as sweep_posterior
 from .posterior_plots import plot_corner as plot_corner
 from .result import FitResult as FitResult
+from .sensitivity import SweepSensitivity as SweepSensitivity
+from .sensitivity import sweep_sensitivity as sweep_sensitivity
 from .steady_state import StartEstimate as StartEstimate
 from .steady_state import estimate_start as estimate_start
 from .steady_state import fit_steady_state as fit_steady_state
