@@ -1,22 +1,16 @@
 """Identification of a sweep recording: $f$, $Q$, loop delay and gain with honest errors.
 
-Public API (everything else is private to its module):
+Public API (everything else is private to its module; docs/design.md §6, §10, §11):
 
-- `fit_sweep(recording, model=..., fit_offsets=..., fitter=...) -> FitResult`
-- `fit_steady_state(recording) -> FitResult` (the Lorentzian baseline)
-- `fit_many(recordings, ...) -> list[FitResult]` (one `vmap`ped solve)
-- `estimate_start(recording) -> StartEstimate`, `fit_envelope(recording, start)` (the
-  coarse transient-aware stage)
-- `plot_fit(recording, result, path)`
-- `TimeDomainFitter(config)`, `TimeDomainModel(config)`, `RowNoiseWhitener.from_config`,
-  `solve_time_domain(problem)`, `recording_rows(recording)`
-- the parameter space of fit and posterior: `ParameterSpace` (`.resonator(offsets)`,
-  `.with_noise()`), `Parameter`, `Derived`, `ParameterReference`, `Prior`, `PriorContext`
+- fits: `fit_sweep`, `fit_steady_state` (the Lorentzian baseline), `fit_many` (one
+  `vmap`ped solve), `estimate_start`, `fit_envelope`, `plot_fit`, `FitResult`
+- models: `TimeDomainFitter`, `TimeDomainModel`, `RowNoiseWhitener`, `solve_time_domain`,
+  `recording_rows`
+- parameter space: `ParameterSpace`, `Parameter`, `Derived`, `ParameterReference`,
+  `Prior`, `PriorContext`
 - errors: `FitError`, `ResonanceNotInSweep`, `RecordingTooShort`, `FitNotConverged`,
-  `NotIdentified` (alias `ParameterNotIdentified`), `ChainNotConverged`,
-  `SurrogateMismatch`
-- posterior: `sweep_posterior(recording, n_walkers=..., n_steps=..., chain_path=...)
-  -> PosteriorResult`, `plot_corner(post, path)`
+  `NotIdentified` (alias `ParameterNotIdentified`), `ChainNotConverged`, `SurrogateMismatch`
+- posterior: `sweep_posterior`, `PosteriorResult`, `plot_corner`
 - comparison with the online compensator: `online_reading`, `posterior_draws`,
   `compare_online`, `predict_online_phase`, `plot_compare`
 """

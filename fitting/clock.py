@@ -1,27 +1,13 @@
 r"""The recording's frequency reference: what an error of the instrument's clock does to a fit.
 
-Every fit reads frequencies and times in the units of the instrument that made the
-recording: the controller's sample clock for sweeps and telemetry (the drive NCO, the
-sample period, the LPFs), the lock-in's or network analyser's time base for tables. If
-that clock runs at $(1 + \varepsilon)$ of its nominal rate, the recording is exactly the
-nominal chain's recording of another device, and the fit returns that device:
+A clock running at $(1+\varepsilon)$ of nominal makes the recording the nominal chain's
+recording of another device: $f/(1+\varepsilon)$, $(1+\varepsilon)\tau$,
+$g/(1+\varepsilon)^2$, with $Q$, $\varphi_e$ and every phase unchanged; no residual sees it.
 
-$$f_\mathrm{fit} = \frac{f}{1+\varepsilon}, \qquad
-\tau_\mathrm{fit} = (1+\varepsilon)\,\tau, \qquad
-g_\mathrm{fit} = \frac{g}{(1+\varepsilon)^2},$$
+Public names: `CLOCK_EXPONENT` (the power of $(1+\varepsilon)$ of each reported quantity),
+`with_clock_uncertainty` (adds a stated `--clock-ppm` to the covariance).
 
-with $Q$, $\varphi_e$ and every phase unchanged (a phase at the resonance is the same in
-either time unit; $g$ carries $\omega^2$, `fitting.parameters.GAIN`). No residual can see
-$\varepsilon$: it is a change of the parameters, not a misfit (`fitting.quality`). A
-clock that drifts during the record acts like a constant $\varepsilon$ between 0 and its
-largest excursion (the resonance is read where it is crossed).
-
-So $f$ and its std are relative to the recording's frequency reference, and
-`with_clock_uncertainty` adds a stated clock uncertainty: $\Sigma + (10^{-6}P)^2 vv^\top$
-with $v_i = n_i x_i$, $n_i$ the power of $(1+\varepsilon)$ of quantity $i$ above
-(`CLOCK_EXPONENT`; first order in $\varepsilon$, exact to $\varepsilon^2 \sim 10^{-12}$
-for a crystal). `tests/test_clock.py` checks the exponents against a recording made with
-a clock that is off.
+docs/design.md §11 ("The clock") derives it; `tests/test_clock.py` checks the exponents.
 """
 
 from __future__ import annotations

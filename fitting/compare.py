@@ -1,31 +1,18 @@
-r"""The online compensator held against the sweep posterior (docs/design.md §1 item 3).
+r"""The online compensator held against the sweep posterior (docs/design.md §1 item 3, §11).
 
-The question: "my FPGA compensator says $\varphi_0 = X$; how sure am I of the true phase
-delay, and is the online estimate biased?"
+"My FPGA compensator says $\varphi_0 = X$; how sure am I of the true phase delay, and is
+the online estimate biased?"
 
-- **Online reading**: $\varphi_0$ from a `gyrojax-telemetry/1` log, its mean and std over
-  the settled window and the settling time after the integrator is switched on.
-- **Posterior**: $\varphi_e(f_d) = -360^\circ f_d(\tau + T_s/2)$ at the logged drive
-  frequency $f_d$, for every posterior draw of the sweep.
-- **Predicted systematic error of the P-F method**: the compensator nulls $D_{ref}$ (Eq.
-  27) at $\varphi_0 = \varphi_e(f_r) + \varepsilon$ (Eqs. 25, 29), not at
-  $\varphi_e(f_d)$ as Eq. 30 assumes. The bias is
-  $b = \varepsilon + [\varphi_e(f_r) - \varphi_e(f_d)]$: the resonator's residual phase at
-  $f_r = f_d + \Delta f_r$ (Eq. 28 takes it as $0^\circ$/$-180^\circ$; Eq. 5 gives
-  $\varepsilon = \varphi_r^* + 180^\circ$) plus the dispersion of the delay between $f_d$ and
-  $f_r$, $-360^\circ\Delta f_r(\tau + T_s/2)$. Evaluated per posterior draw, so it
-  carries the posterior's uncertainty. The bias-corrected online estimate is
-  $\varphi_0 - b$.
-- **z-scores**: the raw and bias-corrected z-scores combine the reading's scatter with the
-  posterior's and assume the delay did not change between the sweep and the log. A
-  delay that drifts (temperature, ageing; the simulated `paper` scenario has a
-  Gauss–Markov drift of 58 ns rms, ≈0.07° at 3.4 kHz) shows up there as a large |z|;
-  the posterior predictive below runs the drift model of the telemetry sidecar and is
-  the comparison that accounts for it.
-- **Posterior predictive** (`predict_online_phase`): the closed-loop simulator run
-  `vmap`ped over posterior draws with the compensator configuration of the telemetry
-  sidecar, so loop interactions the formula leaves out (the reference tone leaking
-  through the drive-loop filters, the PLL's lock point) are predicted as well.
+- `online_reading`: $\varphi_0$ from a `gyrojax-telemetry/1` log, settled window, settling
+  time after switch-on.
+- `posterior_draws`, `compare_online`: $\varphi_e(f_d)$ per posterior draw, the P-F
+  method's predicted bias $b = \varepsilon + [\varphi_e(f_r) - \varphi_e(f_d)]$ per draw,
+  the bias-corrected estimate $\varphi_0 - b$, raw and corrected z-scores.
+- `predict_online_phase`: the posterior predictive, the closed loop run `vmap`ped over
+  posterior draws with the sidecar's compensator and drift model.
+
+Why the bias has that form and what the z-scores assume: docs/design.md §11 ("The
+comparison").
 """
 
 from __future__ import annotations

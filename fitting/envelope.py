@@ -1,35 +1,15 @@
 r"""A fast transient-aware approximation of the sweep: the complex envelope at the row rate.
 
-This is the coarse stage of the time-domain fit. It keeps what the steady-state model
-throws away (the resonator's ring-up and ring-down during the sweep, the LPF's lag) and
-drops what only matters at the last digits (the counter-rotating term, $O(1/Q)$; the
-variation of the drive frequency inside one output row; the $2f$ mixer ripple).
+The coarse stage of the time-domain fit: the resonator's ring-up and ring-down and the
+LPF's lag at the row rate (a first-order complex recursion per output row, the LPF's
+exact row-rate impulse response by FFT convolution), without the counter-rotating term,
+the within-row frequency change or the $2f$ ripple. For fixed $(f_0, Q)$ the complex
+factor $g\,e^{-j\omega_0(\tau + T_s/2)}$ is solved in closed form (variable projection).
 
-**Model.** The resonator's positive-frequency response $y$ to the delayed, held drive
-obeys $\dot y = p\,y + b\,e^{j\theta(t)}$ with the pole $p = -\omega_0/2Q + j\omega_d$,
-$\omega_d = \omega_0\sqrt{1 - 1/4Q^2}$, and $b = -a\,\mathrm{sinc}(fT_s)
-e^{-j\omega(\tau + T_s/2)}/(4\omega_d)$; $x \approx 2\,\mathrm{Re}\,y$. Over one output
-block of $D$ samples, with the DDS frequency $\omega_n$ held at the block's mean,
+Public names: `fit_envelope`, `EnvelopeModel`, `EnvelopeFit`, `row_impulse_response`.
 
-$y_{n+1} = e^{ph}y_n + b\,e^{j\theta_n}\,(e^{j\omega_n h} - e^{ph})/(j\omega_n - p)$,
-$h = DT_s$,
-
-an LTI first-order recursion (`scipy.signal.lfilter`). The demodulated output is
-$D_I + jD_Q = j\,g\,e^{-j\varphi_0}\,y\,e^{-j\theta}$ (Eqs. 18–21), low-pass filtered by
-the LPF's exact block response to an input held over each block: the row-rate system
-$(A^D, \sum_j M_j, c, \sum_j k_j)$ of `gyrojax.dsp.block_filter`, applied as its impulse
-response (iterated from the block filter, as the chain iterates it, until it has decayed
-below 1e-17 of its peak) by FFT convolution. A transfer-function or SOS form would need
-the poles of $A^D$ from an eigen-decomposition, which is ill-conditioned for narrow,
-high-order LPFs: for a 6th-order 5 Hz LPF at 500 kHz, decimation 500, it returned a pole
-of modulus 1.0066 for the true 0.9919, and the filtered basis overflowed to inf over
-the recording's rows (`tests/test_fit_model.py`).
-
-**Fit.** For fixed $(f_0, Q)$ the output is linear in the complex factor
-$C = g\,e^{-j\omega_0(\tau + T_s/2)}$, which is solved in closed form (variable
-projection); the profiled residual is minimised over $(f_0, \log Q)$ from the best point
-of a coarse grid, then $g = |C|$ and $\tau$ from $\arg C$ on the branch of
-`fitting.steady_state`.
+docs/design.md §11 ("The time-domain fit", *The envelope start*) has the equations and
+why the LPF is applied as an impulse response rather than through its poles.
 """
 
 from __future__ import annotations

@@ -1,40 +1,17 @@
 r"""Identify $f$, $Q$, loop delay and gain from a sweep by fitting the exact signal chain.
 
-The residual is $r(\theta) = W\,(D_\mathrm{model}(\theta) - D_\mathrm{data})$, with
-$D_\mathrm{model}$ the noise-free `TimeDomainModel` (resonator transient, delayed ZOH,
-mixers, LPF from zero state, decimation: everything that made the recording) and $W$ the
-`RowNoiseWhitener` of the recording's LPF and decimation, which turns the strongly
-correlated row noise into independent innovations. The sum of squares is then the exact
-Gaussian negative log-likelihood up to the ADC noise $\sigma$, estimated from the
-whitened residual, and the Gauss–Newton covariance $\hat\sigma^2(J^\top J)^{-1}$ is the
-honest one (tests: coverage over seeded recordings).
+The residual is the whitened difference of `TimeDomainModel` and the data
+(`RowNoiseWhitener`), so its sum of squares is the exact Gaussian negative
+log-likelihood up to $\sigma$ and $\hat\sigma^2(J^\top J)^{-1}$ is the honest covariance.
+`fit_sweep(..., model="time-domain")`: `estimate_start`, `fit_envelope`, the solver on the
+whitened residual, the delay-branch refit, goodness of fit (`fitting.quality`; spikes
+profiled out with `robust=True`), and the checks (`MAX_RELATIVE_STD_Q`, $f$ in the sweep).
 
-Pipeline of `fit_sweep(..., model="time-domain")`:
+Public names: `TimeDomainFitter`, `fit_sweep`, `solve_time_domain`, `fit_whitener`,
+`check_result`, `check_recording_values`, `MAX_RELATIVE_STD_Q`, `SOLVER_UNIT`.
 
-1. `estimate_start`: peak, half-power width and phase of $|D|$ (fails loudly when the
-   resonance is not inside the sweep or the response has not rung down).
-2. `fit_envelope`: the row-rate complex-envelope model (ring-up, ring-down and LPF lag
-   included; `fitting.envelope`), a grid and a variable-projection refinement over
-   $(f_0, \log Q)$. It lands within ~1e-4 of the bandwidth of the optimum, also on
-   sweeps that cross the resonance much faster than it rings down, where the
-   steady-state model is useless as a start.
-3. Levenberg–Marquardt on the whitened time-domain residual, solver coordinates in
-   units of nominal standard deviations (from the steady-state model's Jacobian).
-4. Delay branch: a sweep sees $\tau$ modulo $1/f$. If the fit lands outside the
-   reported branch $[-T_s/2, 1/f - T_s/2)$ (its start can be pushed across the wrap
-   by the chirp's phase lag), it is refitted once from $\tau \pm 1/f$ and the better
-   likelihood is kept.
-5. Goodness of fit (`fitting.quality`): whiteness of the whitened residual (Ljung–Box),
-   its level against a stated ADC noise, isolated spikes (the additive-outlier test);
-   where the residual is not white every std is widened to bound the bias of the misfit.
-   With `robust=True` the spikes are profiled out (an additive amplitude each: exactly the
-   likelihood of the other rows) and the fit repeated until the set of spikes is stable.
-6. Checks: solver success; the fitted $f$ inside the sweep; $Q$ identified (relative
-   standard deviation below `MAX_RELATIVE_STD_Q`, the widened one where widened).
-
-Before all of it the recorded values are checked (`check_recording_values`): a value the
-ADC and LPF cannot produce (beyond full scale times the LPF's peak gain) is a
-`RecordingError` naming the row, not a fit failure.
+docs/design.md §11 ("The time-domain fit", "Goodness of fit") explains each stage;
+§12 the refusals.
 """
 
 from __future__ import annotations

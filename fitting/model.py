@@ -1,45 +1,16 @@
 r"""What a fit compares: the two sweep models, and the recorded rows in their layout.
 
-`TimeDomainModel` is the exact signal chain of `gyrojax.sweep.SweepModel`
-(delayed-ZOH resonator with its transient, DDS, mixers, LPF from zero state, decimation),
-written for a fit: the same recurrences in the same order, with two changes that cost
-nothing in accuracy and much in time.
+`TimeDomainModel` is the exact chain of `gyrojax.sweep.SweepModel` written for a fit: the
+same recurrences in the same order, with the drive mode's discretisation in closed form
+(`discretize_drive`) and the demodulator's block kernels as matrix products; it agrees
+with `SweepModel` to round-off. `steady_state_response` is the Lorentzian with delay and
+ZOH a user would otherwise fit (no transient, no LPF dynamics). Both give `(rows, 2)` =
+$[D_I, D_Q]$, the layout of `recording_rows`.
 
-- *The drive mode's discretisation in closed form* (`discretize_drive`). `SweepModel`
-  takes $e^{At}$ and $\int_0^t e^{A\sigma}d\sigma\,B$ from a balanced Padé `expm` of the
-  3×3 Van Loan matrix; for $A = [[0, 1], [-\omega^2, -\omega/Q]]$ both have a closed form
-  (below), a few dozen scalar operations against the `expm`'s hundreds (five Padé orders,
-  an LU solve, 16 conditional squarings), whose forward-mode derivative made up half of
-  the fit's XLA compile time (measured on the 20 s chirp: ~5 s of ~9 s on 2 loaded
-  cores) and a third of its tracing. The two agree to 2e-15 of the largest entry over
-  $f$ 100 Hz–25 kHz, $Q$ 1–1e7, $\tau$ 0–30 µs, $f_s$ 100–500 kHz (tests: 1e-14).
-- *The demodulator's block kernels as matrix products*: `SweepModel.demodulate`'s
-  `einsum("jq,jnc->nqc")` lowers on XLA:CPU to a dot whose layout costs ~40× a plain
-  `(q, D) @ (D, rows)` product per channel (176 ms against 4.6 ms per evaluation of the
-  20 s chirp).
+Public names: `TimeDomainModel`, `discretize_drive`, `steady_state_response`,
+`recording_rows`. The parameter vector is `fitting.parameters`.
 
-The outputs agree with `SweepModel` to round-off (~1e-15 of $\max|D|$; tests: 1e-12),
-far below what moves a fit (a relative error $\epsilon$ in $A_d$ moves $f$ by
-~$\epsilon f_s/2\pi$, 3e-12 Hz at 200 kHz for $\epsilon$ = 1e-16, against the bundled
-chirp's $\sigma_f$ = 1.3e-8 Hz).
-
-**Closed form.** With $a = \omega/2Q$, $b^2 = \omega^2 - a^2$, $c = \cos bt$,
-$s = \sin(bt)/b$ (cosh, sinh for $b^2 < 0$; $s = t$ at $b = 0$):
-$e^{At} = e^{-at}\begin{bmatrix} c + as & s\\ -\omega^2 s & c - as\end{bmatrix}$,
-$\Gamma(t) = \int_0^t e^{A\sigma}d\sigma\,B = [\gamma_x, e^{-at}s]^\top$ with
-$\omega^2\gamma_x = 1 - e^{-at}(c + as) = -\mathrm{expm1}(-at) - a e^{-at}s + 2e^{-at}\sin^2(bt/2)$
-(no cancellation of $1 - c$). Then $A_d = e^{At_0}e^{At_1}$, $\Gamma_0 = \Gamma(t_0)$,
-$\Gamma_1 = e^{At_0}\Gamma(t_1)$, $t_0 = (1-\alpha)T_s$, $t_1 = \alpha T_s$, as in
-`gyrojax.plant.discretize`.
-
-`steady_state_response` is the Lorentzian-with-delay a user would otherwise fit,
-$D_I + jD_Q = \tfrac12 a\,g\,H(f)\,\mathrm{sinc}(fT_s)\,e^{-j2\pi f(\tau+T_s/2)}e^{-j\varphi_0}$,
-$H(f) = 1/(\omega_0^2-\omega^2+j\omega\omega_0/Q)$ (Eqs. 18–21 with the resonator's
-steady state), which ignores the sweep's transient and the LPF's dynamics. Both give
-`(rows, 2)` = $[D_I, D_Q]$ per row, the layout of `recording_rows`.
-
-What the fit moves, the parameter vector $\theta$ and its transforms, is
-`fitting.parameters`.
+docs/design.md §11 ("The time-domain fit") gives the closed form and why.
 """
 
 from __future__ import annotations

@@ -1,55 +1,16 @@
 r"""Exact whitening of the row noise of a demodulated, low-pass filtered, decimated sweep.
 
-White ADC noise $n_k$ (variance $\sigma^2$ per controller sample, quantisation's
-$1/12$ LSB² included) is mixed with $\sin(\theta_k+\varphi_0)$ and $\cos(\theta_k+\varphi_0)$,
-filtered by the LPF from zero state and read at the end of each block of $D$ samples
-(DESIGN Sec. 3). Averaged over a carrier period each mixer output is white with variance
-$\sigma^2/2$ and the two are uncorrelated (their cross term $\tfrac12\sigma^2\sin 2\theta$
-oscillates at twice the drive frequency, far above the LPF). With the decimated filter of
-`gyrojax.dsp.block_filter`, $y_n = c\cdot q_n + \sum_j k_j v_{n,j}$,
-$q_{n+1} = A_L q_n + \sum_j M_j v_{n,j}$, $q_0 = 0$, the noise of each channel is therefore
-a linear Gaussian state-space process with process noise covariance
-$\tfrac{\sigma^2}{2}M^\top M$, measurement variance $\tfrac{\sigma^2}{2}k^\top k$ and
-cross-covariance $\tfrac{\sigma^2}{2}M^\top k$. A Kalman filter run once (it does not
-depend on the fitted parameters, nor, up to the scale $\sigma^2$, on the data) gives
-one-step predictors whose innovations are independent; applying it to a residual vector
-is a linear recurrence that maps strongly correlated rows to white innovations. Their
-sum of squares is the exact Gaussian log-likelihood up to $\sigma$.
+The mixed, filtered, decimated ADC noise of each channel is a linear Gaussian state-space
+process; a Kalman filter run once per configuration (in square-root form) gives
+innovations that are independent, so whitening a residual is a linear recurrence over
+rows and the sum of squared innovations is the exact log-likelihood up to $\sigma$.
 
+Public names: `RowNoiseWhitener` (`from_config(config, floor=κ)`, `degrees_of_freedom`,
+`estimate_sigma`), `FIT_FLOOR`, `whiten_rows`, `row_noise_covariance` (the dense oracle).
 
-**Conditioning.** The whitener is the inverse of the noise's spectral factor, so its gain
-follows the LPF's stopband as it folds into the row rate: for a 4th-order 10 Hz LPF at
-1 kHz rows it is 23 at DC, 2.2e5 at 100 Hz and 1.4e8 at 500 Hz (per unit $\sigma$;
-3rd-order 15 Hz: 20 and 7.4e5). Anything in the rows that is not in the noise model is
-amplified by that much: the model's own round-off (~1e-12 of $|D|$ after millions of
-steps) whitens to 0.16 σ per row on the issue's 6012.5 Hz recording ($\hat\sigma$ 1.7 %
-high; the loss jitters by $\Delta\chi^2 \approx 30$ between nearby points, see
-`fitting.solver`), and ±1e-6 LSB of jitter on the data (CSV rounding) to 2.3 σ per row
-($\hat\sigma$ 10.2 → 25.5 LSB, every reported std 2.5 times larger; on the 4480 Hz chirp
-0.05 σ). At order 6 and cutoff/row rate 0.005 the row covariance's condition number is
-4e22 and the innovation standard deviation 2e-13 of the state's: the covariance-form
-Riccati recursion returned negative innovation variances (NaN gains), and even with
-accurate gains the predictor's closed loop $A - Kc$ comes out unstable in float64
-(spectral radius 1.3): the exact likelihood cannot be evaluated there, and a 25 kHz,
-Q = 1e5 chirp fitted with it ends with $\hat\sigma$ ~4e3 σ.
-
-Two remedies, both here. The gains are propagated in square-root (array) form
-(`_kalman_gains`): positive variances and accurate gains wherever float64 can represent
-them (the covariance form loses them first). And
-`RowNoiseWhitener.from_config(config, floor=κ)` adds white noise of standard deviation
-$κ\sigma$ to every row of the model, which caps the whitener's gain at ~$1/κ$ times
-the noise's, turns sub-noise perturbations into sub-noise innovations and keeps the
-recursion stable (spectral radius 0.97 at that corner). The default is
-0, the exact likelihood; `FIT_FLOOR` = 1e-5 is what a fit should use: on the 6012.5 Hz
-recording it changes the standard deviations by 1e-5 relative (the stopband carries no
-information about the resonator), moves the answer under ±1e-6 LSB jitter by 2e-5 σ
-(exact: 5e-3 σ) and keeps $\hat\sigma$ within 1e-4 (exact: ×2.5). The price is
-bookkeeping: under the true noise the innovations of the floor-dominated band are far
-below unit variance, $E[\sum w^2] = \sigma^2 N_\mathrm{eff}$ per channel with
-$N_\mathrm{eff} = \mathrm{tr}(C_κ^{-1}C) = N - κ^2\,\mathrm{tr}\,C_κ^{-1}$
-(`effective_rows`; 0.17 N there, 0.04 N at order 6 and 0.005), and $\hat\sigma$ must be
-estimated against it (`degrees_of_freedom`, `estimate_sigma`,
-`fitting.solver.covariance_from_jacobian(..., n_effective=)`)."""
+docs/design.md §11 ("Whitening", "Conditioning of the whitener"): the derivation, its
+accuracy, and why a fit uses a noise floor.
+"""
 
 from __future__ import annotations
 

@@ -1,32 +1,17 @@
 r"""The one parameter space of the fit and the posterior: what $\theta$ holds and means.
 
-The solver never sees $f$, $Q$, $\tau$ and the gain in SI units (their magnitudes span
-1e-6 to 1e10). It sees the O(1) vector
+The solver sees the O(1) vector $\theta = [f - f_\mathrm{ref}\ (\mathrm{Hz}),
+\log(Q/Q_\mathrm{ref}),\ \tau\ (\mu\mathrm{s}),\ \log(g/g_\mathrm{ref}),
+\ o_I,\ o_Q\ (\mathrm{LSB})]$ about a reference point (the starting estimate); the posterior samples
+$[\theta, \log\sigma]$. Each entry is declared once, with its name, unit, transform
+(`"shift"`, `"log"`, `"scale"`), prior and plot symbol; nothing else indexes $\theta$ by
+position.
 
-$\theta = [f - f_\mathrm{ref}\ (\mathrm{Hz}),\ \log(Q/Q_\mathrm{ref}),\ \tau\ (\mu\mathrm{s}),
-\ \log(g/g_\mathrm{ref}),\ o_I\ (\mathrm{LSB}),\ o_Q\ (\mathrm{LSB})]$
+Public names: `Parameter`, `Derived`, `ParameterSpace`, `ParameterReference`, `Prior`,
+`PriorContext`, the declarations `FREQUENCY`, ..., `PHASE_DELAY`, and the spaces
+`RESONATOR`, `RESONATOR_WITH_OFFSETS`.
 
-around a reference point (`ParameterReference`, the starting estimate), where
-$o_I, o_Q$ are optional DC offsets of $D_I$, $D_Q$. Logs keep $Q$ and the gain positive;
-the delay is free ($\tau > -T_s$ is representable, so a fit of a delay-free loop is not
-pinned at a boundary). The posterior samples $x = [\theta, \log\sigma]$, $\sigma$ the ADC
-noise per controller sample.
-
-Everything a module needs to know about an entry of $\theta$ is declared once, in its
-`Parameter`: the reported name and unit, what the entry holds and its transform to the
-physical value, the posterior's prior bounds, and the symbol of plots and tables. A
-`ParameterSpace` is the ordered tuple of them plus the quantities derived from them
-(the phase delay $\varphi_e = -360^\circ f(\tau + T_s/2)$, docs/design.md §3). The least
-squares, the posterior, `FitResult` and the plots all read names, order, units and
-transforms from it; nothing else indexes $\theta$ by position.
-
-Transforms (each exact in float64 both ways, the arithmetic the fit has always used):
-
-- `"shift"`: $\theta = x - x_\mathrm{ref}$ (the frequency);
-- `"log"`: $\theta = \log(x/x_\mathrm{ref})$, or $\log x$ without a reference ($Q$, gain,
-  $\sigma$);
-- `"scale"`: $\theta = x/s$ with the physical value $s$ of one unit of $\theta$ (the
-  delay in µs, $s = 10^{-6}$ s; the offsets in LSB, $s = 1$).
+docs/design.md §6 (the constraint), §11 ("The time-domain fit", *Parameter space*).
 """
 
 from __future__ import annotations

@@ -1,39 +1,17 @@
 r"""Posterior of the resonator and the loop phase delay from one sweep (emcee).
 
-Model: the recorded rows are the exact chain (`fitting.model.TimeDomainModel`) plus ADC
-noise of unknown level $\sigma$ passed through the mixers, the LPF and the decimation;
-`fitting.noise.RowNoiseWhitener` makes the likelihood exact,
-$\log p(D\mid\theta,\sigma) = -M\log\sigma - S(\theta)/2\sigma^2 + \text{const}$, with
-$S$ the sum of squared whitened residuals (per unit $\sigma$) and $M$ their number.
+The likelihood is exact through `RowNoiseWhitener`,
+$\log p = -M\log\sigma - S(\theta)/2\sigma^2$, with $S$ evaluated by the quartic
+`fitting.surrogate.QuadraticSurrogate` and checked against the exact chain at posterior
+draws (above `MAX_SURROGATE_ERROR_NATS` an error). Priors are flat in the sampling
+coordinates and declared with their parameters (`fitting.parameters`); the chain needs
+50 integrated autocorrelation times; HDF5 chain files carry a `chain_fingerprint` and are
+resumed only for the same target.
 
-Speed: $S$ is evaluated by `fitting.surrogate.QuadraticSurrogate`, the second-order
-expansion of the exact whitened residual about the least-squares solution (an exact
-quartic in $\theta$, $O(p^4)$ flops per walker instead of millions of controller
-steps). Every posterior checks it against the exact chain at posterior draws and
-reports the largest log-likelihood error in nats (`surrogate_check` in the JSON); a
-check above `MAX_SURROGATE_ERROR_NATS` is an error, never a silent number.
+Public names: `sweep_posterior`, `PosteriorResult`, `SweepPosterior`, `chain_fingerprint`,
+`MAX_SURROGATE_ERROR_NATS`, `MIN_AUTOCORR_TIMES`.
 
-Priors (flat in the sampling coordinates, bounded, all physically meaningful; each is
-declared with its parameter in `fitting.parameters`):
-
-- $f$ uniform on the swept band: the resonance is inside the sweep;
-- $Q$ log-uniform on [10, 1e7]: any MEMS resonator, scale-free;
-- $\tau$ uniform on [0, τ_max): a causal transport delay no longer than the delay line
-  of `gyrojax.sweep` (≈100 µs; the electronics of a 1–30 kHz gyro add a few µs);
-- gain log-uniform within a factor 1000 of the least-squares value (scale-free; the data
-  pin it to 1e-6 relative, so the bounds never bind);
-- DC offsets (when fitted) uniform within ± the largest $|D|$;
-- $\sigma$ log-uniform on [1e-3, 1e4] LSB (Jeffreys, scale-free).
-
-Chain length: 50 integrated autocorrelation times (emcee's own estimator) are required;
-`steps=None` extends the chain until that holds (up to `max_steps`), a fixed `steps`
-that falls short is reported as not converged.
-
-Chain files: a chain kept in HDF5 (`chain_path`) carries the `chain_fingerprint` of what
-it samples (the recording's data and configuration, the coordinates and their reference
-point, the priors, the walkers) and is resumed only for the same; a file that is not a
-readable chain, holds a chain of another target or one without a fingerprint is refused
-with a `RecordingError` naming it (`fresh=True`, `--fresh`, starts over).
+docs/design.md §11 ("The posterior"): priors, chain length, calibration; §5 the JSON.
 """
 
 from __future__ import annotations

@@ -1,81 +1,17 @@
 r"""Goodness of fit of a time-domain sweep fit: whiteness, noise level, spikes, widened std.
 
-The time-domain fit whitens the residual exactly (`fitting.noise.RowNoiseWhitener`): if
-the model describes the recording, the whitened residual $w$ (LSB, both channels) is
-white Gaussian noise of the ADC's $\sigma$. Its $\hat\sigma$ is estimated from $w$, so
-$\chi^2/\mathrm{dof}$ with $\hat\sigma$ is 1 by construction; what tells model mismatch
-from noise is the *structure* of $w$. `assess` reports, for every fit (`FitQuality`):
+`assess` reports, for every fit (`FitQuality`): the Ljung–Box whiteness of the whitened
+residual (the flag), its level against a stated ADC noise, the widened covariance when
+the residual is not white (`discrepancy_inflation`: statistical std and a bound on the
+misfit's bias in quadrature), and isolated spikes (`find_outliers`, the additive-outlier
+test with a Bonferroni bound), reported by CSV line; `fit_sweep(robust=True)` profiles
+the spikes out.
 
-1. **Whiteness** (the flag). The normalised autocorrelation $\rho_k$ of $w$ at lags
-   $k = 1..K$ ($K$ = `WHITENESS_LAGS`) per channel, and the Ljung–Box statistic
-   $Q = n(n+2)\sum_c\sum_k \rho_{k,c}^2/(n-k)$, $\chi^2_{2K}$ for white noise (the two
-   channels' noise is independent). $w$ has mean zero under the model, so $\rho_k$ is not
-   de-meaned: a constant misfit (an offset) counts. The residual is *not white* when the
-   p-value is below `ALPHA`. The p dimensions the fit removes change $\rho_k$ by $O(p/n)$,
-   which is ignored.
-2. **Noise level**, where the ADC noise is stated (a synthetic recording's
-   `controller.adc_noise_lsb`, or `fit_sweep(noise_lsb=...)`): $\chi^2 = \sum w^2/\sigma_0^2$ with
-   $\sigma_0^2$ the stated noise plus the quantisation's $1/12$ LSB² (a quantised ADC),
-   against $\chi^2_\nu$, $\nu$ = entries − parameters. Excess white noise is a wrong
-   noise figure, not a wrong model; it is noted but not widened for (the fit's
-   $\hat\sigma$ already carries it).
-3. **Widened std** (`discrepancy_inflation`), applied when the residual is not white. A
-   deterministic misfit $m$ (in whitened units) splits into the part along the
-   Jacobian's columns, $Hm$, which the parameters absorb (their bias
-   $b = (J^\top J)^{-1}J^\top m$), and the rest, $(I-H)m$, left in the residual. Per
-   parameter, by Cauchy–Schwarz in the metric of $J^\top J$,
-   $|b_i| \le \mathrm{std}_i\,\lVert Hm\rVert/\sigma$. The residual shows
-   $E \approx \lVert(I-H)m\rVert^2$: its *coloured* energy, estimated without knowing
-   $\sigma$ as the lag-1 autocovariance sum $E = \sum_c\sum_t w_{t,c}w_{t+1,c}$ (white
-   noise contributes zero on average, a misfit smooth over a few rows contributes its
-   energy; Rice's difference estimator of the noise is $(\sum w^2 - E)/\nu$). Assuming the
-   parameters absorb at most $\kappa$ times the energy they leave,
-   $\lVert Hm\rVert^2 \le \kappa E$, the bias is at most
-   $\mathrm{std}_i\sqrt{\kappa E}/\hat\sigma$, and the reported covariance is
-   $\hat\sigma^2(J^\top J)^{-1}(1 + \kappa E/\hat\sigma^2)$: the statistical std and the
-   bias bound added in quadrature, one factor for every parameter (the correlations are
-   unchanged). $\kappa = p$, the number of fitted parameters: a misfit as smooth as the
-   record allows while still leaving some of itself in the residual spans about $p + 1$
-   independent stretches of the record, $p$ of which the $p$ columns can take. Coverage
-   then holds for every injected mismatch (tests/test_fit_quality.py: gain drift,
-   feedthrough, cubic stiffness, an LPF cutoff 1 % off); it is conservative (|error| is
-   typically 0.01–0.6 widened std). It cannot hold for a misfit that *is* a parameter
-   change, which leaves no residual: an error of the drive frequency is an error of
-   $f$'s reference (the controller's clock), and the fitted $f$ moves with it; $f$ and its
-   std are relative to the recorded drive frequency.
+Public names: `assess`, `FitQuality`, `discrepancy_inflation`, `find_outliers`,
+`WHITENESS_LAGS`, `ALPHA`, `OUTLIER_ALPHA`.
 
-   *Why not a HAC sandwich.* A Newey–West (Bartlett) sandwich on the whitened scores
-   $g_t = J_t^\top w_t$ treats the misfit as a stationary random process of short memory.
-   The injected misfits are deterministic and smooth, and the part that biases the
-   parameters, $Hm$, is missing from the residual by construction (the normal equations
-   make the scores sum to zero), so the sandwich cannot see it. Measured on a 1 s chirp
-   of a Q = 400 resonator: with Andrews' AR(1) bandwidth it widened the std by 1–17×
-   where the errors were 25–110 (σ̂-scaled) std: coverage failed for every mismatch.
-
-4. **Isolated spikes** (`find_outliers`), the additive-outlier test of time-series
-   analysis (Chang, Tiao & Chen 1988) on the exactly whitened residual. A spike of $a$ LSB
-   in entry $(t, c)$ of the rows adds $a\,u_t$ to $w$, $u_t = W e_t$ the whitener's
-   impulse response from row $t$ (a few rows long); its least-squares amplitude is
-   $\hat a_t = u_t^\top w/u_t^\top u_t$ and $z_t = u_t^\top w/(s\lVert u_t\rVert)$ is
-   $N(0, 1)$ for white noise of scale $s$ ($s$ = 1.4826 × the median absolute
-   whitened residual: robust to the spikes themselves, and only larger under a smooth
-   misfit, which projects onto the short, high-pass $u_t$ by ~1e-2 of its size). All
-   $z_t$ at once are $(W^\top w)_t/(s\lVert u_t\rVert)$: one transposed whitening.
-   Entries beyond the Bonferroni bound $z_\alpha = \Phi^{-1}(1 - \alpha/2N)$ of the $N$
-   entries (family-wise false-alarm probability `OUTLIER_ALPHA`) are spikes, taken one
-   at a time, largest first, each projected out before the next is sought (a spike's
-   $W^\top W e_t$ reaches its neighbours). Rows are reported as the CSV's line numbers
-   (data index + 2: the header is line 1).
-5. **Robust fit** (`fit_sweep(robust=True)`): every spike gets a free additive amplitude
-   in the model. For Gaussian noise, the likelihood maximised over an additive term on
-   one entry is the likelihood of the other entries (Schur complement), so profiling the
-   spikes out is exactly dropping those entries from the correlated-noise likelihood,
-   which the whitener's precomputed Kalman gains (all rows observed) cannot do by
-   themselves; replacing a spike by the model's value instead would put a noise-free
-   value among correlated noisy rows, itself an outlier of the innovations. The
-   profiling is a projection of the whitened residual and Jacobian onto the complement
-   of the spikes' whitened impulse responses (`fitting.least_squares`), with
-   $\nu$ = entries − parameters − spikes.
+docs/design.md §11 ("Goodness of fit") derives each test and says why the widening is not
+a HAC sandwich.
 """
 
 from __future__ import annotations

@@ -1,28 +1,17 @@
 r"""Where a fit starts, read off the data, and the steady-state (Lorentzian) baseline fit.
 
-**Starting point** (`estimate_start`), from the recording alone:
+`estimate_start` reads $f_0$ (the peak row), $Q_0$ (half-power points), $\varphi_e$ (the
+phase at the peak, Eq. 22, on the branch $(-360^\circ, 0]$, i.e.
+$\tau \in [-T_s/2, 1/f_0 - T_s/2)$) and the gain (peak height, docs/design.md §5) from the
+recording alone, and refuses a resonance not inside the sweep (`ResonanceNotInSweep`)
+or not rung down by its end (`RecordingTooShort`). `fit_steady_state` fits the
+steady-state response to every row by unweighted least squares, as a `curve_fit` user
+would: biased on a chirp, std not honest, kept for comparison.
 
-1. $|D| = \mathrm{hypot}(D_I, D_Q)$; its peak row gives $f_0$ (the DDS frequency there)
-   and the peak height $|D|_\max$.
-2. The half-power points (where $|D|$ crosses $|D|_\max/\sqrt2$ on each side,
-   interpolated in frequency) give the bandwidth $\Delta f$ and $Q_0 = f_0/\Delta f$.
-3. The phase at the peak, $\varphi_\mathrm{all} = \mathrm{atan2}(D_Q, D_I)$, is
-   $\varphi_l + \varphi_e - \varphi_0$ with $\varphi_l = -90^\circ$ at resonance
-   (Eqs. 18–21), so $\varphi_e = \varphi_\mathrm{all} + 90^\circ + \varphi_0$, taken in
-   $(-360^\circ, 0]$: the delay branch is $\tau \in [-T_s/2, 1/f_0 - T_s/2)$ (a sweep
-   cannot tell $\tau$ from $\tau + 1/f$; for $f \le 30$ kHz at $f_s = 200$ kHz this
-   branch holds every delay up to 30 µs).
-4. The gain from the peak height, $|D|_\max = \tfrac12 a g Q/(2\pi f)^2$ (docs/design.md §5).
+Public names: `estimate_start`, `StartEstimate`, `fit_steady_state`,
+`steady_state_jacobian`, `SteadyStateProblem`.
 
-The recording is refused (`ResonanceNotInSweep`) when the peak sits at either end of the
-sweep or $|D|$ never drops below half power before it, and (`RecordingTooShort`) when
-$|D|$ has not fallen below half power after it by the end of the recording.
-
-**Baseline** (`fit_steady_state`): the steady-state response of `fitting.model` fitted to
-every row by unweighted least squares (what a `curve_fit`/lmfit user writes). It ignores
-the sweep's transient, so on a chirp it is biased (the resonance is crossed before the
-response builds up, and it rings on after); its standard deviations assume independent
-rows and are not honest. It is kept for comparison and as the time-domain fit's start.
+docs/design.md §11 ("The time-domain fit": *Start*, *Baseline*), §12 (refusals).
 """
 
 from __future__ import annotations

@@ -1,22 +1,16 @@
 r"""A fast, exact-to-second-order model of the sweep likelihood for posterior sampling.
 
-The carrier-rate chain (`gyrojax.SweepModel`) costs ~0.15 s per evaluation of a 20 s
-chirp; an ensemble sampler needs ~1e5 evaluations. Around the least-squares solution
-$\hat\theta$ the whitened residual is expanded to second order,
+About the least-squares solution the whitened residual is expanded to second order,
+$r(\hat\theta+\delta) \approx r_0 + J\delta + \tfrac12 H[\delta,\delta]$, with $J$, $H$ from
+forward-mode derivatives of the exact chain; its sum of squares is then an exact quartic
+in $\delta$, $S = s_0 + 2a^\top\delta + \delta^\top B\delta + C[\delta,\delta,\delta]
++ \tfrac14 D[\delta,\delta,\delta,\delta]$ ($a = J^\top r_0$,
+$B = J^\top J + \sum_m r_{0,m}H_m$, $C_{kij} = \sum_m J_{mk}H_{mij}$,
+$D_{ijkl} = \sum_m H_{mij}H_{mkl}$), $O(p^4)$ flops per evaluation whatever the recording's
+length. `check_surrogate` measures the truncation error against the exact chain.
 
-$r(\hat\theta+\delta) \approx r_0 + J\delta + \tfrac12 H[\delta,\delta]$,
-
-with $J$ and $H$ from forward-mode derivatives of the *exact* chain, and the sum of
-squares $S(\delta) = \lVert r\rVert^2$ is then an exact quartic polynomial in $\delta$:
-
-$S = s_0 + 2a^T\delta + \delta^T B\delta + C[\delta,\delta,\delta]
-+ \tfrac14 D[\delta,\delta,\delta,\delta]$,
-
-$a = J^Tr_0$, $B = J^TJ + \sum_m r_{0,m}H_m$, $C_{kij} = \sum_m J_{mk}H_{mij}$,
-$D_{ijkl} = \sum_m H_{mij}H_{mkl}$. One evaluation is $O(p^4)$ flops, independent of the
-recording length. The truncation error is $O(\delta^3)$; `SurrogateCheck` measures it
-against the exact chain at posterior draws (in nats of log-likelihood) so every posterior
-reports how far its fast model is from the carrier-rate simulation.
+Public names: `expand_residual`, `Expansion`, `QuadraticSurrogate`, `check_surrogate`,
+`SurrogateCheck`. docs/design.md §11 ("The posterior").
 """
 
 from __future__ import annotations

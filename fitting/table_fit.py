@@ -1,60 +1,16 @@
 r"""Fitting a lab frequency-response table: $f$, $Q$, gain, delay slope and reference phase.
 
 The model is `fitting.table_model.response_model`, the start `fitting.table_start`, the
-result `fitting.table_result.ResponseFit`.
+result `fitting.table_result.ResponseFit`. A table identifies $f_0$, $Q$, $g$, the delay's
+slope and a reference phase, not a sweep's absolute $\varphi_e$; a delay not identified
+across a narrow band is held at 0 with a note. The fit is `fitting.solver.solve` on the
+real and imaginary residuals, iid or robust (Huber, `soft_l1`, with Huber's sandwich
+covariance); outliers are reported by file row, drift by lag-1 correlations.
 
-**What a table identifies.** $f_0$, $Q$, $g$, the delay's *slope* and a reference phase.
-Not the controller's absolute phase delay $\varphi_e = -360 f(\tau + T_s/2)$ of a sweep
-recording: the table's phase zero is its instrument's, and the band measures only the
-slope of the phase. Across a band a few linewidths wide not even that: to first order a
-delay is a background there ($-i\alpha\delta L = \tfrac{\alpha f_0}{2Q}(L - 1)$ for the
-Lorentzian $L(\delta)$ and a phase slope $\alpha = 2\pi\tau$), so a µs delay across a
-resonance of Q = 8000 has a std of ~0.1 s. By default (`fit_delay=None`) $\tau$ is fitted
-and, when it is not identified, held at 0 with a note; the other parameters then change
-by a fraction $\pi\tau f_0/Q$ of the peak (1.6e-5 for the paper's gyro with τ = 12 µs),
-far below the noise. A wide band (a low-Q resonator, or a table over many linewidths)
-resolves it.
+Public names: `fit_response_table`, `circle_sense`, `HUBER_C`, `LOSSES`, `GROSS_FACTOR`,
+`IDENTIFICATION_LIMITS`, `OUTLIER_SIGMA`.
 
-**Parameterisation.** The solver sees O(1) quantities: the offset of $f_0$ from its start
-in Hz, $\ln(Q/Q_s)$, $\ln(g/g_s)$, $\tau$ in µs, $\varphi_\mathrm{ref} - \varphi_s$ in
-degrees, and $b$ in units of the peak response; residuals are in units of the peak too.
-
-**Fit and errors.** `fitting.solver.solve` (optimistix; a robust loss by reweighting) on
-the $2N$ real residuals $\mathrm{Re}, \mathrm{Im}$ of model − data. The noise is iid per
-real component, estimated from the residual: $\hat\sigma^2 = r^\top r/(2N - p)$, and
-$\mathrm{Cov} = \hat\sigma^2 (J^\top J)^{-1}$. With `robust=True` the loss is Huber's
-($c = 1.345\,s$, 95 % efficient for Gaussian noise) or scipy's `soft_l1`, with the scale
-$s = 1.4826\,\mathrm{MAD}$ of the residual components re-estimated between passes, and
-the covariance is Huber's (1981, Sec. 7.6) sandwich for M-estimators:
-
-$$\mathrm{Cov} = K^2\,\frac{\sum_i \psi(r_i/s)^2/(n - p)}{\big[\sum_i \psi'(r_i/s)/n\big]^2}
-\,s^2 (J^\top J)^{-1},\qquad
-K = 1 + \frac{p}{n}\,\frac{\mathrm{var}\,\psi'}{(\overline{\psi'})^2},$$
-
-which is $\hat\sigma^2 (J^\top J)^{-1}$ for $\psi(u) = u$.
-
-**Outliers.** A row whose complex residual exceeds `OUTLIER_SIGMA` = 5 robust σ (the MAD
-scale, per component) is reported by its file row. For Gaussian noise $|r|/\sigma$ is
-Rayleigh, so a clean row passes that line with probability $e^{-25/2} = 3.7\times
-10^{-6}$. The least-squares fit only reports them (they inflate $\hat\sigma$ and every
-std); `robust=True` also down-weights them.
-
-**Drift.** Rows are sorted by frequency for the fit; their file order is the acquisition
-order. The lag-1 correlation of the residuals in file order (drift between points) and in
-frequency order (a model that does not describe the table) is reported; beyond 4σ of iid
-noise ($4/\sqrt{2N}$) a note says so and by how much the stds, which assume independent
-points, are too small (for AR(1) noise about $\sqrt{(1+\rho)/(1-\rho)}$). A drift shows
-when the table measures frequencies more than once (a down sweep after an up sweep: the
-passes disagree); within one monotone sweep a slow drift of $f_0$ looks like a change of
-the resonance's shape and biases $Q$, which no fit of that table can detect.
-
-**Refusals.** `RecordingError`: fewer distinct frequencies than parameters, or (least
-squares) a row with $|z|$ above `GROSS_FACTOR` times the peak, a corrupted value whose
-square would swamp the cost (the robust fit leaves such rows out and reports them).
-`ResonanceNotInSweep`: the largest response at an end of the band, or the fitted
-$f_0 \pm f_0/2Q$ not inside it. `FitNotConverged`: the solver stopped on its evaluation
-budget. `NotIdentified`: a standard deviation that is not finite, or too large for its
-linearisation to mean anything (`IDENTIFICATION_LIMITS`).
+docs/design.md §5 ("Lab tables": what they identify, fit and errors, refusals).
 """
 
 from __future__ import annotations

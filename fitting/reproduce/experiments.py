@@ -1,25 +1,15 @@
 r"""The paper's Sec. 5 experiments, one function per figure, on the simulated instrument.
 
-Each function runs the simulated gyro of `gyrojax.scenario` (Table 1 with the constants
-`paper_calibration` derives from the paper's figures) the way the paper ran the real
-one, and returns an `ExperimentResult`: rows of paper value, simulated value, unit,
+Each function runs the simulated gyro of `gyrojax.scenario` the way the paper ran the
+real one and returns an `ExperimentResult`: rows of paper value, simulated value, unit,
 the figure a model constant was calibrated from (a match by construction, never a
-prediction) and a note. What is calibrated from what (`gyrojax.scenario`,
-docs/design.md §9):
+prediction) and a note. Which constant is calibrated from which figure is docs/design.md
+§9; everything else is a prediction, bias stability and instability read through
+`gyrojax.allan`. The sweep experiment fits with `fitting`, imported when it runs (this
+package is an application of the library, which never imports `fitting`).
 
-- the loop delay from φe = −5.56° (Fig. 5);
-- the couplings k, d from the ZRO −0.71 → −0.21 °/s (Fig. 16, Eq. 17);
-- the delay drift (58 ns rms, 300 s) from the raw bias stability 23.3 °/h (Fig. 16);
-- the pick-off noise from the ARW 0.77 °/h/√Hz (Fig. 17);
-- the sense DAC gain from the compensated scale factor 6537 LSB/(°/s) (Fig. 15);
-- dτ/dT from the compensation phase's 0.78° over −20 → 40 °C and k', d' from the ZRO
-  tempcos −0.009 → −0.003 °/s/°C (Fig. 18);
-- the compensator's T_c = 2.5 s from Fig. 13's ≈10 s settling.
-
-Everything else is a prediction. Bias stability and bias instability come from the
-simulated records through `gyrojax.allan`, not from Eq. 17. The sweep experiment fits
-with `fitting` (imported when it runs: like `gyrojax.commands`, this package is an
-application of the library, which itself never imports `fitting`).
+Public names: one function per figure (`fig5_14_sweeps`, ..., `fig18_temperature`), the
+table of them `EXPERIMENTS`, and `STREAMED`; the result type is `fitting.reproduce.results`.
 """
 
 from __future__ import annotations

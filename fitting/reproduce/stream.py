@@ -1,22 +1,15 @@
 r"""Long closed-loop runs in chunks, reduced to binned means, resumable from saved chunks.
 
-A reproduction run of the paper's durations (an hour of zero-rate output at 200 kHz is
-7.2e8 controller steps) is simulated `chunk_s` at a time with
-`gyrojax.loop.run.scan_rows`, carrying the loop state, as `iter_closed_loop_chunks`
-does; each chunk's telemetry is reduced at once to means over bins of `bin_s` (the
-paper logged its gyro at 1 Hz; 0.1 s keeps the short-τ end of the Allan curve), so memory
-is O(chunk) and the saved files are small.
+A run of the paper's durations is simulated `chunk_s` at a time with
+`gyrojax.loop.run.scan_rows`, carrying the loop state; each chunk's telemetry is reduced
+to means over bins of `bin_s`, so memory is O(chunk). Under `folder`: `manifest.json`
+(format and the run's digest), `bins-NNNNN.npz` per chunk, `state.npz` (state after the
+last finished chunk). Bins are written before the state that marks them finished, each
+atomically, so a killed run resumes with the numbers of an uninterrupted one (noise keys
+depend on the global row index only); a folder of another digest is started over.
 
-Layout under `folder` (after `gyrojax.design.store`, which does the same for studies)::
-
-    manifest.json        format and the run's digest (config, parameters, seed, binning)
-    bins-00000.npz       chunk 0's binned channels
-    state.npz            the loop state after the last finished chunk, and its index
-
-A chunk's bins are written before the state that marks it finished, each atomically,
-so a run killed at any moment resumes from its last finished chunk, with the same
-numbers as an uninterrupted run (noise keys depend on the global row index only). A
-folder holding another run (another digest) is cleared and started over.
+Public names: `streamed_run`, `StreamedRun`, `ChunkFolder`, `run_digest`. The layout
+follows `gyrojax.design.store` (docs/design.md §14); `gyrojax reproduce` is §9.
 """
 
 from __future__ import annotations
