@@ -1,8 +1,8 @@
 """gyrojax: a differentiable JAX model of a MEMS Coriolis vibratory gyroscope.
 
-Importing the package turns on float64 in JAX (`jax_enable_x64`). The names below are
-loaded on first use, so `import gyrojax` (and `gyrojax --help`) does not import JAX
-until something of it is needed. The public API:
+Importing the package turns on float64 in JAX; the names below load on first use, so
+`import gyrojax` (and `gyrojax --help`) imports no JAX until one is needed
+(docs/design.md §6, §10). The public API:
 
 - parameters: `DriveMode`, `Resonator`, `phase_delay_deg`, `loop_delay_from_phase`
 - sweeps: `Chirp`, `Stepped`, `SweepConfig`, `SweepModel`, `simulate_sweep_reference`,
@@ -11,9 +11,8 @@ until something of it is needed. The public API:
   `iter_closed_loop_chunks`, `with_drive_mode`, `design_controller`, `build_scenario`
 - recordings: `read_sweep`, `write_sweep`, `SweepRecording`, `read_telemetry`,
   `write_telemetry`
-- failures: `GyrojaxError` and its subclasses in `gyrojax.errors` (`RecordingError`, ...)
-- modules: `analytic` (the paper's equations as oracles), `allan` (Allan deviation),
-  `paper` (the paper's published numbers)
+- failures: `GyrojaxError` and its subclasses (`gyrojax.errors`)
+- modules: `analytic` (the paper's equations as oracles), `allan`, `paper`
 """
 
 from __future__ import annotations

@@ -1,33 +1,17 @@
 r"""Overlapping Allan deviation of a rate record and the figures read off it (IEEE 952).
 
-The deviation itself is `allantools.oadev` (the field's library, validated against the
-NIST SP 1065 test suite; `tests/test_allan.py` reproduces those values through this
-module). For a rate $\Omega_k$ sampled every $\tau_0$, $\theta_k = \tau_0\sum_{j<k}\Omega_j$
-its integral ($N + 1$ points) and $\tau = m\tau_0$,
+The deviation is `allantools.oadev`, with χ² intervals at Greenhall's equivalent degrees
+of freedom for a stated power-law noise type (frequency-PSD exponent α; white rate noise
+α = 0 is the default); ARW is the −½ line read at τ = 1 s, bias instability the Allan
+floor / 0.664. `fit_noise_terms` fits the IEEE 952 terms Q, N, B, K, R to the Allan
+variance by non-negative least squares with a model of the points' covariance.
 
-$\sigma^2(\tau) = \dfrac{1}{2\tau^2(N-2m+1)}\sum_k (\theta_{k+2m} - 2\theta_{k+m} + \theta_k)^2$
+Public names: `overlapping_adev`, `AllanDeviation`, `allan_deviation`, `greenhall_edf`,
+`chi2_interval`, `octave_taus`, `angle_random_walk`, `bias_instability`,
+`noise_figures`, `avar_basis`, `avar_covariance_model`, `fit_noise_terms`,
+`NoiseTermsFit`, `NOISE_TERMS`, `BIAS_INSTABILITY_FACTOR`.
 
-over all overlapping triples. Error bars are the χ² interval of NIST SP 1065 eq. (45),
-$\nu\hat\sigma^2/\chi^2_{\nu}(1-p/2) \le \sigma^2 \le \nu\hat\sigma^2/\chi^2_{\nu}(p/2)$, with
-$\nu$ Greenhall's equivalent degrees of freedom (overlapping, unmodified, $d = 2$; see
-`greenhall_edf` for the one place it departs from `allantools.edf_greenhall`) for a stated
-power-law noise type. allantools' own `oadev` error, $\hat\sigma/\sqrt{n}$, is not used.
-
-Noise types are the frequency-PSD exponents $\alpha$ of $S_\Omega(f)\propto f^\alpha$: a gyro's
-rate is "frequency" data, so white rate noise (angle random walk) is white FM, $\alpha = 0$,
-the default; flicker rate noise (bias instability) is flicker FM, $\alpha = -1$; rate random
-walk is $\alpha = -2$; white angle (e.g. quantisation) noise is white PM, $\alpha = 2$.
-
-Figures (rate in °/s, °/h or rad/s; `rate_unit` says which):
-
-- angle random walk: white rate noise of two-sided PSD $N^2$ gives $\sigma(\tau) =
-  N/\sqrt\tau$, so $N$ is the −½-slope line read at τ = 1 s. With the rate in °/s that is
-  °/s·√s = °/√s, and ×60 gives °/√h; with the rate in °/h it is °/h/√Hz (the paper's
-  unit), ÷60 gives °/√h.
-- bias instability: flicker rate noise of two-sided PSD $B^2/(2\pi f)$ (IEEE 952 Annex C)
-  has the flat Allan floor $\sigma = B\sqrt{2\ln 2/\pi} = 0.664\,B$, so
-  $B = \sigma_\min/0.664$. The paper reports bias instability (0.338 → 0.236 °/h) without
-  stating its factor, and `gyrojax.paper` carries no such number; 0.664 is IEEE 952's.
+docs/design.md §16: the estimator, its intervals, unit conversions and the terms' fit.
 """
 
 from __future__ import annotations

@@ -1,22 +1,17 @@
 r"""Steady-state formulas of the paper, used as test oracles (Eqs. 4, 5, 8–10, 17, 25–30).
 
-Two families live here:
+- Continuous-time closed forms: `resonator_gain`, `resonator_phase_deg` (Eqs. 4, 5), the
+  phase-locked drive (`locked_drive_frequency_hz`, `drive_frequency_offset_hz`,
+  `locked_amplitude_gain`; Eqs. 7–10), `ftr_rate_output` (Eq. 17) and the compensator
+  (`reference_demodulation`, `compensator_residual_phase_deg`,
+  `compensator_fixed_point_deg`; Eqs. 25–30); elementwise on numpy or JAX arrays.
+- The sampled chain exactly: `sampled_drive_response` (DAC code to $x(kT_s)$ of the
+  delayed-ZOH plant), `sampled_phase_deg`, `sampled_compensator_fixed_point_deg`, and
+  `sweep_steady_state` ($D_I$, $D_Q$ at a constant drive frequency, 2f ripple included).
 
-- **Continuous-time closed forms** of the paper: the drive resonator's gain and phase
-  (Eqs. 4, 5), where a phase-locked drive sits when the loop adds a phase $\varphi_e$
-  (Eqs. 7–10), the FTR rate output (Eq. 17) and the online compensator's reference
-  demodulation and fixed point (Eqs. 25–30). They are elementwise and work on numpy
-  scalars/arrays or on JAX arrays (traced or not).
-- **The sampled chain exactly**: `sampled_drive_response` is the steady-state complex
-  gain from DAC code to $x(kT_s)$ of the delayed-ZOH plant that `gyrojax.plant`
-  discretises, and `sweep_steady_state` the demodulated, low-pass-filtered $(D_I, D_Q)$ of
-  `gyrojax.sweep` at a constant drive frequency, 2f ripple included. These are what the
-  simulator must reproduce after its transients have died out.
-
-Sign conventions (derived, not copied: the printed Eqs. 8–10 have typos, see
-`locked_drive_frequency_hz`): phases are in degrees, a lag is negative, the resonator
-phase $\varphi_x^*$ is in $(-180^\circ, 0^\circ]$, and the loop phase
-$\varphi_e(f) = -360^\circ f(\tau + T_s/2)$ (docs/design.md §3) is negative for a delay.
+Phases in degrees, a lag negative, $\varphi_x^* \in (-180^\circ, 0^\circ]$,
+$\varphi_e(f) = -360^\circ f(\tau + T_s/2)$. The signs are derived, not copied (the printed
+Eqs. 8–10 have typos): docs/design.md §2–§4.
 """
 
 from __future__ import annotations

@@ -1,25 +1,16 @@
 """Why gyrojax refused to give an answer: one exception class per kind of failure.
 
-Every failure the library raises on purpose is a `GyrojaxError`; its message is one line
-that says what happened, where (file, row, key or option) and what was expected. The
-classes carry no exit codes: the command-line layer
-(`gyrojax.commands.exit_codes.EXIT_CODES`) maps them to codes. Inside `jit` a failure is
-a value (`fitting.solver.SolveOutput`'s flags, a NaN); it becomes one of these at the edge, never a
-bare `RuntimeError` or `ValueError`.
+Every failure the library raises on purpose is a `GyrojaxError` whose message is one line
+saying what happened, where and what was expected; the classes carry no exit codes
+(`gyrojax.commands.exit_codes.EXIT_CODES` maps them). Inside `jit` a failure is a value;
+it becomes one of these at the edge.
 
-```
-GyrojaxError
-├── ConfigError            a configuration value out of its domain (also a ValueError)
-├── RecordingError         a malformed recording, sidecar or table (also a ValueError)
-├── FitError               an identification that cannot give trustworthy numbers
-│   ├── ResonanceNotInSweep
-│   ├── RecordingTooShort
-│   ├── FitNotConverged
-│   ├── NotIdentified
-│   ├── ChainNotConverged
-│   └── SurrogateMismatch
-└── CompensatorNotSettled  the online compensator's reading is not usable yet
-```
+Public names: `GyrojaxError`; `ConfigError`, `RecordingError` (both also `ValueError`);
+`FitError` and its `ResonanceNotInSweep`, `RecordingTooShort`, `FitNotConverged`,
+`NotIdentified` (alias `ParameterNotIdentified`), `ChainNotConverged`,
+`SurrogateMismatch`; `CompensatorNotSettled`; the warning `AdcClipping`.
+
+docs/design.md §12 (the hierarchy, what raises each, the exit codes).
 """
 
 from __future__ import annotations

@@ -1,21 +1,18 @@
 r"""Exact discretisation of the resonator with a fractional transport delay.
 
-The DAC holds code $u_k$ from $kT_s+\tau$ to $(k+1)T_s+\tau$ (docs/design.md §3). With
-$\tau = (d+\alpha)T_s$, $d\in\mathbb N$, $0\le\alpha<1$, the modified z-transform gives
+The DAC holds code $u_k$ from $kT_s+\tau$ to $(k+1)T_s+\tau$; with $\tau = (d+\alpha)T_s$
+the modified z-transform gives
+$s_{k+1} = A_d s_k + \Gamma_1(\alpha) u_{k-d-1} + \Gamma_0(\alpha) u_{k-d}$, all from Van
+Loan's augmented exponential (balanced before `expm`), exact for the held input and
+smooth in $\alpha$. A rotation rate enters the state matrix, and
+`discretize_rate_expansion` returns $A_d(0) + \Omega\,\partial A_d/\partial\Omega$ from the
+Fréchet derivative of the exponential, never a held Coriolis input.
 
-$s_{k+1} = A_d s_k + \Gamma_1(\alpha) u_{k-d-1} + \Gamma_0(\alpha) u_{k-d}$,
+Public names: `discretize`, `discretize_rate_expansion`, `discretize_drive_mode`,
+`split_delay`, `drive_mode_matrices`, `resonator_matrices`, `DiscretePlant`,
+`RateExpansion`.
 
-$A_d = e^{AT_s}$, $\Gamma_0 = \int_0^{(1-\alpha)T_s} e^{A\sigma}d\sigma\,B$,
-$\Gamma_1 = e^{A(1-\alpha)T_s}\int_0^{\alpha T_s} e^{A\sigma}d\sigma\,B$,
-
-all from Van Loan's augmented exponential, so the update is exact for the held input
-and smooth in $\alpha$ (the fit differentiates with respect to $\tau$). At $\alpha\to1$ it
-joins the $d+1$, $\alpha=0$ form continuously.
-
-A rotation rate $\Omega$ enters the state matrix, $A(\Omega) = A_0 + \Omega A_\Omega$;
-`discretize_rate_expansion` returns the first-order expansion
-$A_d(\Omega) \approx A_d(0) + \Omega\,\partial A_d/\partial\Omega$ from the Fréchet
-derivative of the exponential (error $O((\Omega T_s)^2)$), never a held Coriolis input.
+docs/design.md §2 (the equations), §11 (balancing).
 """
 
 from __future__ import annotations

@@ -1,19 +1,17 @@
 r"""Named closed-loop scenarios and the paper-calibrated default instrument.
 
 The device is Table 1 of the paper. What the paper does not state (couplings, converter
-gains, noise, temperature coefficients) is chosen here so that the simulated gyro lands
-near the paper's measured figures (docs/design.md §9); each value says why next to it.
-Derived numbers are computed from the paper's figures by the closed forms of
-`gyrojax.analytic` (Eq. 17 with the lock phase of Eqs. 6–9 and the compensator fixed
-point of Eqs. 25–30), so changing a target changes the value consistently.
+gains, noise, temperature coefficients) is chosen so that the simulated gyro lands near
+its measured figures, each value with its reason beside it, and derived values are
+computed from the figures by the closed forms of `gyrojax.analytic`, so changing a target
+changes them consistently.
 
-Scenarios (`SCENARIOS`, `build_scenario`) are named, and described in one line each, in
-`gyrojax.scenario_names.SCENARIO_DESCRIPTIONS`. In `paper` the delay drift is on when
-noise is on; `scale-factor` is compensated from the start; `temperature` compresses its
-ramp to the run's duration. `zro` and `scale-factor-settled` are the presets of
-`gyrojax reproduce` (`fitting.reproduce`): the hour-long zero-rate record of Figs. 16-17
-(compensator on at 2 s, settled by `ZRO_WARMUP_S`) and the Fig. 15 table with dwells
-that follow from the duration.
+Public names: `paper_calibration`, `Calibration`, `paper_params`, `paper_resonator`,
+`paper_electronics`, `paper_thermal`, `paper_noise`, `predicted_arw_dph_rthz`,
+`constant_environment`, `scale_factor_table`, `pf_sweep_program`, `Scenario`,
+`SCENARIOS`, `build_scenario` (names and descriptions: `gyrojax.scenario_names`).
+
+docs/design.md §9 (what is calibrated from which figure; the scenarios).
 """
 
 from __future__ import annotations

@@ -1,62 +1,17 @@
 r"""Lab frequency-response tables: settled responses, one row per frequency, no sidecar.
 
-A bench frequency-response analyser, a lock-in amplifier's sweeper or a network
-analyser writes what a MEMS test engineer calls a *table*: one row per drive frequency,
-each row the settled complex response $z = x + iy$ there. `read_response_table` reads
-such a CSV into a `ResponseTable`; `fitting.table_fit.fit_response_table` fits it.
+A frequency-response analyser, a lock-in's sweeper or a network analyser writes one row
+per drive frequency with the settled complex response there. `read_response_table`
+reads CSV/text (header names matched by base and unit, `,`/`;`/tab separators, decimal
+commas, `#`/`%` comments), Touchstone and Nanonis files into a `ResponseTable`;
+`fitting.table_fit.fit_response_table` fits it. Every malformed input is a
+`RecordingError` naming the file, and the row (the file's line number) and column.
 
-**Header.** Names are matched case-insensitively, surrounding spaces and quotes ignored,
-inner spaces read as `_`, and a trailing unit in brackets set apart: `Frequency (Hz)`
-is `frequency`, `Phase [deg]` a phase in degrees, `Freq (kHz)` a frequency in kHz (Hz,
-kHz, MHz, GHz and mHz are understood there; other units of the response are the
-gain's business):
+Public names: `read_response_table`, `ResponseTable`, `looks_like_response_table`,
+`write_response_table`, `format_response_table`, `RECOGNISED_NAMES`, `COLUMN_ROLES`,
+`SUPPORTED_FORMATS`.
 
-| role | recognised names |
-| --- | --- |
-| frequency (Hz) | `freq_hz`, `frequency`, `frequency_hz`, `freq` |
-| Cartesian response | `x` and `y` |
-| polar amplitude | `amplitude`, `r`, `magnitude` (linear); `amplitude_db`, `magnitude_db` |
-| polar phase | `phase_deg` (degrees), `phase_rad`, `phase` (radians, as LabOne writes) |
-
-(dB are $20\log_{10}$ of the amplitude.)
-
-When a header has both forms (a LabOne export has `x`, `y`, `r` and `phase`), `x`, `y` is
-used: it needs no unit and its noise is the iid noise the fit assumes. Other columns
-are ignored and never parsed (a LabOne export has a dozen). Other names are mapped with
-`columns`, a `{role: header name}` dict whose roles are `freq_hz`, `x`, `y`,
-`amplitude`, `amplitude_db`, `phase`; e.g. `{"freq_hz": "Freq (Hz)", "amplitude": "R",
-"phase": "Theta"}`.
-
-**Phase unit.** `phase_unit` (`"deg"` or `"rad"`) states it; otherwise the column's name
-does (`phase_deg`, `phase_rad`, or a name with a `deg`/`rad`/`°` token such as
-`Phase (deg)`), and a column named just `phase` is radians, as LabOne writes it. A
-mapped column whose name says no unit needs `phase_unit` (`ConfigError` otherwise). A
-phase read as radians only by that convention, with a value beyond $\pm 2\pi$, is
-refused as a probable column of degrees.
-
-**Zurich Instruments LabOne sweeper exports.** The sweeper's result per point (the
-`ZISweeperDemodSample` of the LabOne API, and the keys of `sweeper.read()` in Python)
-has `grid` (the swept setting), `frequency` (the demodulator frequency, Hz), `x`, `y`
-(in-phase and quadrature, V rms), `r` (V rms) and `phase` (radians), each also with a
-`…stddev` and `…pwr` variant, plus `bandwidth`, `tc`, `tcmeas`, `settling`, `count`,
-`settimestamp`, `nexttimestamp`, `auxin0`, `auxin1`. These names come from the LabOne
-API documentation and community readers of its output; LabOne's user interface saves
-CSV with `;` between fields by default (`zhinst.utils.load_labone_csv` reads
-`delimiter=";"` with the names in the first line). What else the interface's export
-puts around the columns (leading `chunk`/`timestamp` columns, the order of columns) was
-not checked against a file written by an instrument: extra columns are ignored, and a
-preamble must be `#`/`%` comment lines (or removed).
-
-**File layout.** Lines that are blank or start with `#` or `%` are skipped anywhere (a
-preamble before the header, comments between rows). The first other line is the header;
-its separator, `;`, `,` or a tab (tried in that order), separates every row. With `;` or
-a tab, a number written with a decimal comma (`3436,88`) is read as `3436.88`. A
-trailing empty field on every line (a separator at the end) is ignored.
-
-**Messages.** Every malformed input raises `RecordingError` naming the file, and the row
-and column where it applies. "Row N" is line N of the file, so the header is row 1 when
-there is no preamble; rows keep these numbers after the fit sorts them by frequency,
-so a fit's outliers are reported by the rows an editor shows.
+docs/design.md §5 ("Lab tables": inputs, columns, units).
 """
 
 from __future__ import annotations

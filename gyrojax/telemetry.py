@@ -1,33 +1,17 @@
-r"""Closed-loop telemetry on disk: `gyrojax-telemetry/1` (docs/design.md §4, 5).
+r"""Closed-loop telemetry on disk: `gyrojax-telemetry/1` (docs/design.md §4, §5).
 
 `STEM.csv` holds the decimated channels of `gyrojax.loop.TELEMETRY_CHANNELS` (header row,
 SI units, one row per output sample) and `STEM.json` the whole configuration that
-produced them, so that `config_from_telemetry_sidecar` rebuilds the exact run:
+produced them, so that `config_from_telemetry_sidecar` rebuilds the exact run; `truth`
+gives the drive mode in the sweep sidecar's conventions and the compensator's predicted
+fixed point. Malformed input raises `RecordingError` naming file and key, through the
+rules of `gyrojax.validation`.
 
-```json
-{
-  "format": "gyrojax-telemetry/1",
-  "controller": {"sample_rate_hz": 200000.0, "control_decimation": 20,
-                 "demod_lpf": {"kind": "butterworth", "order": 4, "cutoff_hz": 20.0},
-                 "reference_lpf": {"kind": "butterworth", "order": 6, "cutoff_hz": 7.0},
-                 "adc_bits": 16, "compensation": true, "f_center_hz": 3436.88, ...},
-  "electronics": {...}, "resonator": {...}, "environment": {...}, "thermal": {...},
-  "noise": {"enabled": true, "generator": "splitmix", ...},
-  "simulation": {"duration_s": 60.0, "seed": 0, "scenario": "paper", ...},
-  "output": {"decimation": 200, "rate_hz": 1000.0},
-  "columns": ["time_s", ...], "units": {...},
-  "truth": {"f_hz": ..., "Q": ..., "loop_delay_s": ..., "phase_delay_deg": ...,
-            "reference_offset_hz": 80.0, "gain": ..., "compensator_fixed_point_deg": ...}
-}
-```
+Public names: `write_telemetry`, `TelemetryWriter` (streamed chunks), `read_telemetry`,
+`TelemetryRecording`, `telemetry_sidecar`, `truth_block`,
+`config_from_telemetry_sidecar`, `sidecar_seed`, `TELEMETRY_FORMAT`, `REQUIRED_COLUMNS`.
 
-`truth` follows the sweep sidecar's conventions for the drive mode (`f_hz` = $f_x$,
-`Q` = $Q_x$, `gain` = ADC gain × DAC gain, `phase_delay_deg` = $\varphi_e(f_x)$ of docs/design.md
-§3 including the carrier trim), plus the compensator's predicted fixed point
-$\varphi_e(f_r)+\varepsilon$ at $f_d = f_x$ (`gyrojax.analytic`), at the temperature of
-$t = 0$. Malformed input raises `gyrojax.errors.RecordingError` naming file and key; the
-readers and the rules (LPF order 1..12, cutoff below Nyquist, ADC width, row-time
-tolerance, stem names) are those of sweep recordings, in `gyrojax.validation`.
+docs/design.md §5 ("Telemetry") lists every key of the sidecar.
 """
 
 from __future__ import annotations
@@ -95,7 +79,7 @@ _SCALAR_MODULES = {
 _TABLES = ("rate_times_s", "rate_dps", "temperature_times_s", "temperature_c")
 _SETPOINT_TABLES = ("phase_setpoint_times_s", "phase_setpoint_deg")
 """`Environment`'s phase-setpoint program, written under `controller` (a controller's
-register program, not the world's); a sidecar without it (before 2026-12-17) holds 0."""
+register program, not the world's); an older sidecar without it holds 0."""
 _LOOP_CONFIG_KEYS = {
     "sample_rate_hz": "controller.sample_rate_hz",
     "duration_s": "simulation.duration_s",
@@ -245,7 +229,7 @@ def config_from_telemetry_sidecar(meta: dict, file="<sidecar>") -> tuple[LoopCon
     ref = lpf_block(ctl, "reference_lpf", "controller", file, sample_rate_hz=fs)
     adc_bits = adc_bits_key(ctl, "controller", file)
     interp = sim.get("rate_interpolation", "hold")
-    # Sidecars written before 2026-12-15 have no `noise.generator`: they were threefry.
+    # Older sidecars have no `noise.generator`: they were written with threefry.
     generator = noise.get("generator", OLD_SIDECAR_NOISE_GENERATOR)
     # The sample rate, the LPF blocks and the ADC width are read with the rules above;
     # every other value is checked once, by `LoopConfig` itself, and its `ConfigError`

@@ -1,25 +1,16 @@
 """One rule per fact: the domain rules of the static configs and the readers of sidecars.
 
-Two layers, used by sweep recordings (`gyrojax.io`) and telemetry (`gyrojax.telemetry`)
-alike, and by the configs themselves:
+- Rules: pure `check_*(value, ..., name=...)` functions that return the value or raise
+  `ConfigError` starting with `name` and stating the accepted range; the constants beside
+  them (`LPF_ORDER_MIN`, ..., `ROW_TIME_TOLERANCE_SAMPLES`) are the only copies.
+- Sidecar readers: `section`, `number`, `flag`, `number_list`, `lpf_block`,
+  `check_format` raise `RecordingError` naming the file and dotted key;
+  `config_errors_at` turns a config's `ConfigError` into one.
+- The stem convention of sweep and telemetry recordings (`STEM.csv` + `STEM.json`, named
+  by `STEM`, `STEM.csv` or `STEM.json`): `stem_files`, `stem_of`, `csv_path_of`,
+  `sidecar_path`, `read_sidecar`.
 
-- **Rules.** Pure functions `check_*(value, ..., name=...)` that return the value
-  (as `int` or `float`) or raise `ConfigError` with a message that *starts with* `name`
-  and states the accepted range, e.g. `"lpf_order must be in 1..12, got 0"`. A config's
-  `__post_init__` calls them with its field names (`SweepConfig`, `Chirp`, `Stepped`,
-  `LoopConfig`); a command line may call them with its option names (`"--adc-bits"`);
-  a sidecar reader with `"key 'lpf.order'"`. The constants beside them
-  (`LPF_ORDER_MIN`, ..., `ROW_TIME_TOLERANCE_SAMPLES`) are the only copies of the
-  numbers.
-- **Sidecar readers.** `section`, `number`, `flag`, `number_list`, `lpf_block` and
-  `check_format` read one JSON value and raise `RecordingError` naming the file, the
-  full dotted key and what was expected. `config_errors_at` turns a `ConfigError` raised
-  while building a config from a sidecar into a `RecordingError` that names the file and
-  the key of the field at fault.
-
-The stem convention of both formats lives here too: a recording is `STEM.csv` plus
-`STEM.json`, and a path given as `STEM`, `STEM.csv` or `STEM.json` names it
-(`stem_files`).
+Used by `gyrojax.io`, `gyrojax.telemetry` and the configs. docs/design.md §12.
 """
 
 from __future__ import annotations

@@ -1,24 +1,17 @@
 """Design studies of the online phase-delay compensator: batched, sharded, resumable.
 
-A study (`Study`, read from TOML by `load_study`) maps the trade between bias, noise,
-settling time and leakage into the rate output over the compensator's settings
-(reference offset and amplitude, LPF orders and cutoffs, integrator time constant) and
-a production spread of devices. `run_study` runs it as `vmap`ped batches of the closed
-loop sharded over every device JAX sees, in chunks of time that are saved and resumed,
-and returns an `xarray.Dataset` of metrics per point; `recommend` names the best
-setting for a stated objective, with why, and the Pareto front; `refine` improves it by
-forward-mode gradient steps through `run_closed_loop`.
+A study (`Study`, `load_study`) maps bias, noise, settling and leakage over the
+compensator's settings and a production spread of devices. `run_study` runs it as
+`vmap`ped closed-loop batches sharded over every device, in saved, resumable chunks, and
+returns an `xarray.Dataset`; `recommend` names the best setting, with why, and the
+Pareto front; `refine` improves it by forward-mode gradient steps.
 
-Files, one idea each: `study` (what a study is, TOML), `devices` (production draws),
-`batch` (points → batched `LoopParams`), `metrics` (chunked statistics → metrics),
-`sharding` (mesh, multi-host), `store` (resume files), `runner` (`run_study`),
-`results` (dataset, netCDF, CSV), `recommend` (objective, Pareto), `plots`, `refine`,
-`report` (the files of `gyrojax design`).
+Modules: `study` (TOML), `devices`, `batch`, `metrics`, `sharding`, `store`, `runner`,
+`results`, `recommend`, `plots`, `refine`, `report`. `import gyrojax.design` imports no
+JAX; `run_study`, `write_report`, `refine_recommended`, `read_dataset`, `per_setting` and
+`refine_problem` load on first use.
 
-`import gyrojax.design` and `gyrojax.design.study` import no JAX; `run_study`,
-`write_report`, `refine_recommended`, `read_dataset`, `per_setting` and `refine_problem`
-are loaded from their modules on first use (`recommend` and `refine` are functions of
-the modules of the same names: `gyrojax.design.recommend.recommend`, ...).
+docs/design.md §14.
 """
 
 from .study import Axis as Axis

@@ -1,22 +1,15 @@
 r"""From a study's points to batched `LoopParams`: one batch per static group.
 
-Each point (a setting × a device) is run as up to three trajectories, its *kinds*
-(`Study.kinds`):
+Each point (a setting × a device) runs as up to three trajectories (`Study.kinds`):
+`main` (tone and integrator on, zero rate), `off` (tone and integrator off, φ0 held at
+`predicted_fixed_point_deg`, same noise key: the ARW penalty) and `rated` (`main` at the
+study's applied rate: the scale factor). A setting's controller is designed once for the
+nominal device (`setting_design`); noise keys depend on the device only.
+`group_trajectories` stacks one static group leaf by leaf, leaving shared leaves
+unbatched (`Trajectories.batched` says which are).
 
-- `main`: the point itself (reference tone and φ0 integrator on, zero rate);
-- `off`: the same device and controller with the tone and the integrator off and φ0
-  held at the predicted fixed point (`predicted_fixed_point_deg`), so the two differ
-  only by the injection (for the ARW penalty; same noise key);
-- `rated`: `main` at the study's constant applied rate (for the scale factor).
-
-The controller of a setting is designed once, for the nominal device
-(`design_controller` with the setting's Δf_r, a_r and $T_c$), and met by every drawn
-device. The noise key depends on the device only, so settings are compared on the same
-noise (common random numbers).
-
-`group_trajectories` stacks the trajectories of one static group leaf by leaf; a leaf
-that is the same for all of them stays unbatched (so, e.g., the block kernels of a
-shared plant are built once for the batch), and `batched` says which are.
+Public names: `Trajectories`, `study_config`, `setting_design`,
+`predicted_fixed_point_deg`, `group_trajectories`, `take`. docs/design.md §14.
 """
 
 from __future__ import annotations

@@ -1,42 +1,17 @@
 r"""Per-point metrics, accumulated chunk by chunk so that memory does not grow with time.
 
-Inside the compiled chunk (`chunk_statistics`, one trajectory, `vmap`ped by the runner)
-the chunk's telemetry is reduced to a few numbers and decimated traces:
+Inside the compiled chunk, `chunk_statistics` reduces one trajectory's telemetry to
+window moments (merged across chunks by `merge_statistics`, Chan's formula), Hann
+lock-in sums of `rate_dps` at $\Delta f_r$, and decimated traces of φ0 and the rate. On
+the host, `trajectory_metrics` turns them into a trajectory's metrics and `point_metrics`
+combines a point's kinds (ARW penalty against `off`, scale factor from `rated`).
 
-- **window moments** of the channels `WINDOW_CHANNELS` over the rows of the metrics
-  window (the last `window_s` of the run): count, mean, sum of squared deviations
-  (merged across chunks by Chan's parallel formula, `merge_statistics`, so no
-  cancellation), min and max;
-- **lock-in sums** of `rate_dps` at the reference offset $\Delta f_r$ with a Hann window
-  over the metrics window: $\sum w$, $\sum wx$, $\sum wx\,e^{-j\omega t}$,
-  $\sum w\,e^{-j\omega t}$; the ripple amplitude is
-  $2|\sum wxe^{-j\omega t} - \bar x_w\sum we^{-j\omega t}|/\sum w$ (the weighted mean
-  removed, so the DC bias does not leak in through the window's sidelobes);
-- **traces** of φ0 and `rate_dps`: means over blocks of `trace_rows` telemetry rows
-  (`Study.trace_rate_hz`), kept for the whole run (for the settling time and the
-  rate-noise spectrum).
+Public names: `chunk_statistics`, `merge_statistics`, `trajectory_metrics`,
+`point_metrics`, `settling_time_s`, `band_density_dph_rthz`, `WindowSpec`,
+`WINDOW_CHANNELS`, `POINT_METRICS`, `METRIC_UNITS`, `LOCK_PHASE_DEG`,
+`LOCK_AMPLITUDE_REL`.
 
-On the host, `trajectory_metrics` turns the merged statistics of one trajectory into
-its metrics and `point_metrics` combines a point's kinds (ARW penalty against `off`,
-scale factor from `rated`).
-
-Definitions (docs: the design-study section):
-
-- `settling_time_s`: time after the integrator's switch-on from which the φ0 trace stays
-  within `settle_band_deg` of its window mean (NaN if it never does);
-- `bias_true_deg`: window mean of φ0 minus the window mean of the true
-  $\varphi_e(f_d)$ (`true_phase_delay_deg`); `bias_fixed_point_deg`: minus the
-  predicted fixed point $\varphi_e(f_r) + \varepsilon$ at the measured $f_d$ and $\tau$
-  (`gyrojax.analytic.compensator_fixed_point_deg`);
-- `phi0_jitter_deg`: standard deviation of φ0 over the window;
-- `ripple_dps`: amplitude of the $\Delta f_r$ line in `rate_dps` over the window;
-- `rate_noise_dph_rthz`: $\sqrt{S/2}$ (°/h/√Hz, $S$ the one-sided PSD of the rate trace,
-  Welch, averaged over `arw_band_hz`): the ARW's density where it is white;
-  `arw_penalty`: its ratio to the same point with injection off;
-- `scale_factor_error_ppm`: (rate at the applied rate − rate at zero)/applied − 1;
-- `locked`: every window row has a finite state, PLL phase error within
-  `LOCK_PHASE_DEG`, amplitude within `LOCK_AMPLITUDE_REL` of its setpoint and the drive
-  frequency inside the PLL range; `settled`: locked and settled before the window.
+docs/design.md §14 ("Metric definitions") defines every metric.
 """
 
 from __future__ import annotations

@@ -1,28 +1,16 @@
 r"""Gradient refinement of a setting: forward-mode derivatives through the closed loop.
 
-The objective (`RefineSpec`) of one noise-free run of the nominal device,
+The objective of one noise-free, unquantised run of the nominal device,
+$J = \sqrt{b^2 + b_0^2} + w\,T_p$ ($b$ the bias against the true phase delay, $T_p$ a
+settling proxy in seconds), is differentiated with respect to $\Delta f_r$, $a_r$, $T_c$
+by one `jax.jvp` per variable through `run_closed_loop` (`jacfwd` cannot pass the loop's
+custom `vmap` rule); `refine` takes trust-limited gradient steps accepted only when $J$
+falls.
 
-$J(\theta) = \sqrt{b^2 + b_0^2} + w\,T_p$,
+Public names: `compensator_gain`, `RefineProblem`, `refine_problem`, `objective`,
+`value`, `value_and_gradient`, `refine`.
 
-- $b$ = window mean of $\varphi_0 - \varphi_e(f_d)$ (the bias against the true phase
-  delay, deg; $b_0$ smooths $|b|$ at zero),
-- $T_p = 2\int_{t_{on}}^{T}(\varphi_0 - \bar\varphi_0)^2dt \,/\, (\varphi_0(t_{on}) -
-  \bar\varphi_0)^2$, a settling proxy in seconds ($\bar\varphi_0$ the window mean): for
-  a first-order approach $e^{-t/T_c}$ it is $T_c$, and it grows with overshoot and
-  ringing;
-
-is differentiated with respect to the continuous settings $\theta$ (`REFINE_VARIABLES`:
-$\Delta f_r$, $a_r$, $T_c$) by `jax.jvp` through `run_closed_loop`, one tangent per
-variable (`jax.jacfwd` cannot batch tangents through the loop's custom `vmap` rule;
-forward mode carries a handful of tangents through millions of steps without storing
-them, docs/design.md §7). The integrator gain follows $T_c$, $a_r$ and $\Delta f_r$ as
-`design_controller` sets it (`compensator_gain`, the same formula in JAX).
-
-The derivative is taken on the unquantised chain (`adc_bits=None`: rounding has a zero
-derivative almost everywhere) without noise, so $J$ is smooth; `refine` then takes a
-few steps of the gradient scaled to relative units (the largest relative change per
-step is `RefineSpec.trust`), accepting a step only when $J$ falls (else halving it),
-within bounds of half the smallest to 1.5× the largest value the study's grid tried.
+docs/design.md §14 ("The refinement objective"), §7 (forward mode).
 """
 
 from __future__ import annotations

@@ -495,7 +495,7 @@ def simulate_closed_loop(
     """`run_closed_loop` in chunks on the host, with a tqdm progress bar; numpy output.
 
     The chunks of `iter_closed_loop_chunks`, concatenated: the whole run in memory
-    (15 float64 channels, 120 bytes a row). For long runs stream the chunks instead
+    (16 float64 channels, 128 bytes a row). For long runs stream the chunks instead
     (`iter_closed_loop_chunks` into `gyrojax.telemetry.TelemetryWriter`).
 
     **Arguments:**
