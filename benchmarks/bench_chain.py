@@ -1,18 +1,9 @@
 """What `--chain` costs: emcee steps/s of the posterior with and without an HDF5 chain file.
 
-Measures, in one process and on one compiled log-posterior (`SweepPosterior.log_prob_fn`,
-the second-order surrogate), `fitting.sampling.run_ensemble` for `--steps` steps:
-
-(a) the chain in memory (no `--chain`);
-(b) the chain in an HDF5 file, written in blocks (`--chain` now);
-(c) emcee's own `HDFBackend` saving every step (what `--chain` did before: one file
-    open and write per step).
-
-The three runs alternate, `--repeats` times each after a warm-up run of each; the table
-gives the median steps/s and the ratio to (a). The recording is the small synthetic
-sweep of `tests/test_posterior.py` (fast to fit); `--bundled` uses the bundled 20 s
-chirp instead (a per-step cost that does not depend on the recording's length: the
-surrogate is O(p^4) per walker). Writes `benchmarks/results/chain.md`.
+Times `fitting.sampling.run_ensemble` on one compiled log-posterior with the chain in
+memory, in an HDF5 file written in blocks (`--chain`), and in emcee's `HDFBackend` saving
+every step; the method is in `benchmarks/README.md` ("How each script measures").
+Writes `benchmarks/results/chain.md`.
 
 Usage: `python benchmarks/bench_chain.py [--walkers N] [--steps N] [--repeats N] [--bundled]`.
 """

@@ -1,46 +1,16 @@
 """Design-study throughput: trajectory-steps per second against batch, devices and numba.
 
-Runs the compiled chunk of `gyrojax.design.runner` (the sharded, `vmap`ped closed loop
-with its on-device statistics) for the paper's instrument with noise on and a 16-bit
-ADC, at total batches of 8 … 256 trajectories laid over 1, 2 and 4 forced host devices
-(`XLA_FLAGS=--xla_force_host_platform_device_count=N`, one subprocess per count: the
-flag must be set before JAX starts). The first call compiles and is not timed; the
-median of `--repeat` later calls is reported. On a CPU the forced devices share the
-machine's cores, so the device count changes how XLA splits the work (one thread per
-device), not the hardware.
-
-The reference is the numba per-sample closed loop of `bench_closed_loop.py` (imported,
-not copied) on the same trajectory (same `LoopParams` and `LoopConfig`: noise on with
-four Gaussian draws per step, 16-bit ADC):
-
-- **numba, 1 core**: one trajectory per call;
-- **numba, all cores**: `--numba-batch` trajectories per call in a `numba.prange` loop
-  (`NUMBA_NUM_THREADS` threads, default every core), each one the sequential loop.
-
-numba runs in each row's process, its calls alternated with the JAX calls, and each
-row's ratio is against its own numba medians, so a change of the machine's load during
-the run falls on both. The numba loop computes only the telemetry rows; the JAX chunk
-also reduces them to the study's statistics (window moments, lock-in sums, traces), so
-the comparison is slightly in numba's favour.
+Runs the compiled chunk of `gyrojax.design.runner` for the paper's instrument (noise on,
+16-bit ADC) at several total batches over 1, 2 and 4 forced host devices, against the
+numba closed loop of `bench_closed_loop.py` on one core and in a `prange` over all
+cores; `--profile` breaks the chunk's cost down. The method (what is timed, how load is
+shared, what the CPU-time column means) is in `benchmarks/README.md` ("How each script
+measures").
 
 Usage::
 
     python benchmarks/bench_design.py [--devices 1,2,4] [--batches 8,32,128,256]
         [--seconds S] [--repeat N] [--numba-batch N] [--markdown OUT.md] [--profile]
-
-Prints one line per (devices, batch): compile time, wall per call, total
-trajectory-steps/s, per trajectory, and the total against numba on one core and on
-all cores; then the CPU time (`time.process_time`, every thread of the process) per
-trajectory-step of each, which a shared machine's load inflates much less than the
-wall time. Their ratio is the wall-time ratio to expect on quiet cores only where JAX
-keeps as many cores busy as the prange does: see `--profile`. `--markdown` also writes
-the table.
-
-`--profile` instead times the full chunk against the same study with noise off and
-against the bare `scan_rows` (no statistics), and samples how many of the process's
-threads are runnable at once during the full chunk's calls (`ThreadStates`; on one
-XLA:CPU device the threads mostly take turns, with one forced device per core each
-shard has its own).
 """
 
 from __future__ import annotations

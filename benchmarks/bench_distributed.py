@@ -1,19 +1,10 @@
 """1 process against 2 cooperating processes (`jax.distributed`, 127.0.0.1): wall times.
 
-Times whole commands, launch to the last process's exit, as a user runs them:
-
-- a design study (written by this script: 8 settings x 2 drawn devices x 3 kinds = 48
-  trajectories of 2 s at 200 kHz, blocks of 4, chunks of 1 s) as 1 process on 1 host
-  device, 1 process on 2 host devices (`--cpu-devices 2`), and 2 processes on 1 device
-  each (`--coordinator 127.0.0.1:PORT --num-processes 2 --process-id K`);
-- `gyrojax fit REC... --summary` of 8 synthetic lab tables (the bundled table, scaled)
-  as 1 process and as 2 processes.
-
-A first, untimed run of each fills a persistent compilation cache (reported as the
-cold time); the timed runs load the compiled programs from it, so they measure start-up,
-simulation and the exchanges. Configurations are interleaved run by run (a change of
-the machine's load falls on all), `--repeat` runs each, medians reported. The study's
-own time (`run_study`, from process 0's output) is reported beside the command's.
+Times whole commands as a user runs them: a small design study as 1 process on 1 and 2
+host devices and as 2 processes, and `gyrojax fit REC... --summary` of 8 lab tables as 1
+and 2 processes, from a warm persistent compilation cache. The method is in
+`benchmarks/README.md` ("How each script measures"); results in
+`benchmarks/results/distributed.md`.
 
 Usage::
 

@@ -1,25 +1,10 @@
 """Benchmark of `gyrojax fit` against the alternatives, on the bundled 20 s chirp.
 
-Measured in one run, on this machine:
-
-1. `gyrojax fit` as CI runs it: a fresh process (imports, data loading, compilation
-   included), wall time.
-2. The time-domain fit in-process, cold (first call) and warm (compiled).
-3. The steady-state (Lorentzian) baseline fit.
-4. A careful scipy user's time-domain fit: the same chain written with
-   `scipy.signal.lfilter` (exact delayed-ZOH plant) and `scipy.signal.sosfilt` (LPF),
-   `scipy.optimize.least_squares` with 2-point finite differences, started from the
-   same steady-state fit, unweighted rows.
-5. `fit_many` batches of 1, 16 and 64 recordings of a short production-test sweep,
-   cost per recording, against a loop of `fit_sweep` calls.
-6. Start-up (`--startup`): whole fresh processes of `python -m gyrojax.cli fit --json`,
-   timed with `time.perf_counter` around `subprocess.run`, with an empty persistent
-   compilation cache (a new `JAX_COMPILATION_CACHE_DIR` per run) and with a warm one
-   (one folder filled by a first run), the scipy fit of item 4 in the same rounds
-   (cold, warm, scipy alternate, so that they share the machine's load), medians of
-   `--repeats` rounds; the import cost of a process that only imports the fit path; and,
-   with `--baseline CHECKOUT`, the same processes of another checkout's `gyrojax` and
-   `fitting` (before/after in one invocation).
+In one run: `gyrojax fit` in a fresh process; the time-domain fit in-process, cold and
+warm; the steady-state baseline; a careful scipy time-domain fit of the same chain;
+`fit_many` batches against a loop of `fit_sweep`; with `--startup`, fresh processes with
+an empty and a warm compilation cache (and `--baseline CHECKOUT`, another checkout's).
+What each item times is in `benchmarks/README.md` ("How each script measures").
 
 Usage: `python benchmarks/bench_fit.py [--out benchmarks/results/fit.md] [--quick]
 [--startup [--repeats N] [--baseline DIR]]`.

@@ -1,18 +1,10 @@
 """Sweep simulation speed: JAX evaluations against a numba loop of the same chain.
 
-Measures controller steps per second of the open-loop sweep chain of `gyrojax.sweep`
-(delayed-ZOH drive-mode plant, DDS, mixers, DF2T Butterworth LPFs, decimated output):
-
-(a) `SweepModel` (block-parallel), jitted;
-(b) `simulate_sweep_reference` (literal nested `lax.scan`);
-(c) `jax.jacfwd` of `SweepModel` over (f, Q, tau, gain): value and 4 tangents;
-(d) a `numba.njit` sequential loop of the same recurrence, in the same run.
-
-(d)'s output is checked against (a) to 1e-9 of max|D| (the round-off budget of the
-chain, see `tests/test_sweep.py`), so the comparison is of one computation; the script
-fails (exit 1, no table) otherwise.
-Each time is the median of `--repeats` runs after a warm-up call (compile excluded,
-reported separately). Writes a markdown table to `benchmarks/results/sweep.md`.
+Controller steps/s of the open-loop sweep chain of `gyrojax.sweep` as `SweepModel`,
+`simulate_sweep_reference`, `jax.jacfwd` of `SweepModel`, and a `numba.njit` loop of the
+same recurrence, checked against `SweepModel` to 1e-9 of max|D| before it is timed
+(exit 1, no table, otherwise). The method is in `benchmarks/README.md` ("How each script
+measures"). Writes `benchmarks/results/sweep.md`.
 
 Usage: `python benchmarks/bench_sweep.py [--quick] [--repeats N] [--output PATH]`.
 """

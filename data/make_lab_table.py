@@ -1,35 +1,17 @@
 r"""Regenerate `data/lab_table_example.csv`: a synthetic bench frequency-response table.
 
-The table is what a lock-in amplifier's sweeper writes for the paper's drive mode
-measured on the bench, with the imperfections measured tables carry. It is **simulated**
-(seed `SEED`), from the analytic steady state written out below independently of
-`fitting.table_fit`:
-
-$$z(f) = g\,H(f)\,e^{-i[2\pi(f - f_\mathrm{ref})\tau + \varphi_\mathrm{ref}]} + b + n,
-\qquad H = 1/(\omega_0^2 - \omega^2 + i\omega\omega_0/Q).$$
-
-- **Device**: f = 3436.88 Hz, Q = 8129.82 (the paper's Table 1), peak response
-  $gQ/\omega_0^2$ = 0.25 V; a delay slope τ = 12 µs and a reference phase of 35° at
-  $f_\mathrm{ref}$ = f (front end, cables, the instrument's phase zero).
-- **Feedthrough** $b$ = 4 mV at 60° (1.6 % of the peak): the drive-to-sense capacitance.
-- **Noise**: 0.25 mV rms per component (x and y), white, independent between rows.
-- **Acquisition**: an upward pass of 121 points over f ± 3 Hz (±7 linewidths), spaced
-  densely near the resonance (`sinh` spacing, setpoints rounded to 1 mHz), then a
-  downward re-sweep of 15 of those frequencies across the peak: frequencies repeat and
-  the rows are not monotone.
-- **Drift**: over the 136 points the resonance drifts up by 0.2 mHz (a few mK of a
-  −30 ppm/K resonator) and the gain by 0.05 %, linearly in acquisition order.
-- **Outlier**: one glitch, row `OUTLIER_ROW` of the file, has 40 σ added to x.
-- **Format**: `freq_hz,amplitude,phase_deg` (amplitude in V rms, phase in degrees) after a
-  `#` preamble, values to 7 significant digits as an instrument prints them.
+Simulated (seed `SEED`) as a lock-in sweeper records the paper's drive mode on the
+bench, from the analytic steady state written out below independently of
+`fitting.table_fit`: a delay slope and reference phase, a drive-to-sense feedthrough,
+white noise, an up sweep then a down re-sweep across the peak, a slow drift, one
+outlier row (`OUTLIER_ROW`). The values and why: docs/design.md §5 ("The bundled
+example table"). The same bytes on every platform; `tests/test_response_table.py`
+regenerates and compares.
 
 Run from anywhere:
 
     python data/make_lab_table.py            # rewrites data/lab_table_example.csv
     python data/make_lab_table.py --out /tmp/table.csv
-
-The file is the same bytes on every platform (NumPy's PCG64 stream and IEEE arithmetic);
-`tests/test_response_table.py` regenerates it and compares.
 """
 
 from __future__ import annotations
