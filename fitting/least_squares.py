@@ -82,9 +82,8 @@ DESPIKE_WINDOW = 5
 SOLVER_UNIT = 30.0
 r"""One solver unit in nominal standard deviations. Levenberg–Marquardt starts with damping
 $\lambda = 1$ in solver units, i.e. ~1e-3 of $J^\top J$: nearly Gauss–Newton, which the
-close envelope start affords. Measured on the 20 s chirp from the steady-state fit (a
-start ~0.14 Hz off): 10 steps at 1, 7 at 10, 6 at 30 and 100; from the envelope start,
-3 steps."""
+close envelope start affords; how the step count depends on it is docs/design.md §11
+(*Solver units*)."""
 
 
 class TimeDomainProblem(ResidualProblem):
@@ -317,9 +316,7 @@ to ~1e4 it stays below 1e-3 σ after an exact whitening of gain ≤ 1e5. Beyond 
 high-order LPFs at the row rate: 4th order 10 Hz at 1 kHz rows reaches 1.4e8 at the row
 Nyquist frequency) the exact likelihood is decided by round-off and the floor caps it;
 the residual can then not be tested for whiteness at the noise level, which the
-result's quality line says. Measured RMS gains: the bundled chirp (2nd order 20 Hz at
-1 kHz rows) 4.8e3, exact; 3rd order 15 Hz 2.4e5 and 4th order 10 Hz 4.1e7, floored; 6th
-order 5 Hz: the exact recursion is unstable (infinite), floored."""
+result's quality line says (docs/design.md §11, "Conditioning of the whitener")."""
 
 
 def fit_whitener(config: SweepConfig) -> RowNoiseWhitener:

@@ -36,9 +36,9 @@ WINDOW_CHANNELS = (
 )
 """Channels whose window moments a chunk returns (their order in the arrays)."""
 LOCK_PHASE_DEG = 2.0
-"""A locked PLL holds its phase error within this (measured: < 0.01° with noise)."""
+"""A locked PLL holds its phase error within this (far wider than a locked loop's error)."""
 LOCK_AMPLITUDE_REL = 0.02
-"""A locked AGC holds the amplitude within this fraction of its setpoint (measured 8e-6)."""
+"""A locked AGC holds the amplitude within this fraction of its setpoint."""
 LOCK_RANGE_FRACTION = 0.95
 """A drive frequency this close to the PLL's range limit counts as not locked."""
 
