@@ -1,7 +1,6 @@
 """Identification of a sweep recording: $f$, $Q$, loop delay and gain with honest errors.
 
-Public API (everything else is private to its module; docs/design.md §6, §10, §11):
-
+Public API (the rest is private to its module; docs/design.md §6, §10, §11):
 - fits: `fit_sweep`, `fit_steady_state` (the Lorentzian baseline), `fit_many` (one
   `vmap`ped solve), `estimate_start`, `fit_envelope`, `plot_fit`, `FitResult`
 - derivatives of a fit in its data and design: `sweep_sensitivity`, `SweepSensitivity`
@@ -12,8 +11,8 @@ Public API (everything else is private to its module; docs/design.md §6, §10, 
 - errors: `FitError`, `ResonanceNotInSweep`, `RecordingTooShort`, `FitNotConverged`,
   `NotIdentified` (alias `ParameterNotIdentified`), `ChainNotConverged`, `SurrogateMismatch`
 - posterior: `sweep_posterior`, `PosteriorResult`, `plot_corner`
-- comparison with the online compensator: `online_reading`, `posterior_draws`,
-  `compare_online`, `predict_online_phase`, `plot_compare`
+- the online compensator: `online_reading`, `posterior_draws`, `compare_online`,
+  `predict_online_phase`, `plot_compare`
 """
 
 from gyrojax import _x64  # noqa: F401
