@@ -30,6 +30,7 @@ from gyrojax.io import SweepRecording
 from gyrojax.params import DriveMode, loop_delay_from_phase
 from gyrojax.sweep import SweepConfig
 
+from .parameters import wrap_degrees
 from .solver import ResidualProblem, solve
 from .steady_state import StartEstimate
 
@@ -257,9 +258,7 @@ def fit_envelope(recording: SweepRecording, start: StartEstimate) -> EnvelopeFit
     fs = cfg.sample_rate_hz
     gain = abs(c)
     # arg C = -omega0 (tau + Ts/2); the branch phi_e in (-360, 0] as in `estimate_start`.
-    phi_e = math.degrees(math.atan2(c.imag, c.real)) % 360.0 - 360.0
-    if phi_e <= -360.0 + 1e-12:
-        phi_e += 360.0
+    phi_e = wrap_degrees(math.degrees(math.atan2(c.imag, c.real)), 0.0)
     tau = loop_delay_from_phase(phi_e, f0, fs)
     return EnvelopeFit(
         device=DriveMode(f0, q, tau, gain),

@@ -32,6 +32,7 @@ from gyrojax.io import SweepRecording
 from gyrojax.params import DriveMode
 from gyrojax.sweep import SweepConfig, SweepModel
 
+from .covariance import covariance_from_jacobian
 from .envelope import fit_envelope
 from .errors import FitNotConverged, NotIdentified, ResonanceNotInSweep
 from .model import TimeDomainModel, recording_rows
@@ -47,7 +48,7 @@ from .quality import (
     outlier_threshold,
 )
 from .result import FitResult
-from .solver import ResidualProblem, SolveOutput, covariance_from_jacobian, solve
+from .solver import ResidualProblem, SolveOutput, solve
 from .steady_state import estimate_start, fit_steady_state, steady_state_jacobian
 
 __all__ = [

@@ -30,6 +30,7 @@ from jaxtyping import Array, Float
 from gyrojax.params import DriveMode, phase_delay_deg
 
 __all__ = [
+    "wrap_degrees",
     "GAIN_PRIOR_FACTOR",
     "NOISE",
     "PHASE_DELAY",
@@ -536,3 +537,12 @@ RESONATOR = ParameterSpace((FREQUENCY, QUALITY, DELAY, GAIN))
 
 RESONATOR_WITH_OFFSETS = ParameterSpace((FREQUENCY, QUALITY, DELAY, GAIN, OFFSET_I, OFFSET_Q))
 """`RESONATOR` followed by the DC offsets $o_I$, $o_Q$ (LSB)."""
+
+
+def wrap_degrees(phi_deg, upper: float = 180.0) -> float:
+    """`phi_deg` on the branch (`upper` − 360, `upper`]: the one phase wrap of the fits.
+
+    `upper=0` is the delay branch of $\varphi_e$ (a sweep's $\tau \\in [-T_s/2,
+    1/f - T_s/2)$, `fitting.steady_state`); 180 a reference phase's (−180, 180]."""
+    wrapped = (float(phi_deg) - upper) % 360.0 + upper - 360.0
+    return wrapped + 360.0 if wrapped <= upper - 360.0 + 1e-12 else wrapped

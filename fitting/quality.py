@@ -28,6 +28,7 @@ import scipy.signal
 import scipy.special
 import scipy.stats
 
+from .covariance import robust_sigma
 from .noise import whiten_rows
 
 __all__ = [
@@ -73,7 +74,6 @@ MAX_OUTLIERS = 16
 CHANNELS = ("d_i", "d_q")
 """The recording's columns of the residual's two channels."""
 
-_MAD_TO_SIGMA = 1.4826022185056018  # 1/Phi^-1(3/4)
 _MAX_IMPULSE = 2_000_000  # longest impulse response summed for lpf_peak_gain
 _EXACT_IMPULSES = 64  # rows from the start whose impulse response norm is computed exactly
 
@@ -233,7 +233,7 @@ def find_outliers(
     w0 = np.asarray(white, dtype=np.float64)
     rows = w0.shape[0]
     flat0 = w0.reshape(-1)
-    scale = _MAD_TO_SIGMA * float(np.median(np.abs(flat0 - np.median(flat0))))
+    scale = robust_sigma(flat0)
     if not (scale > 0 and math.isfinite(scale)):
         return (), np.zeros((flat0.size, 0)), False
     norms = impulse_norms(whitener)

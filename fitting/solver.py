@@ -8,8 +8,8 @@ standard deviations of it, by a shorter Gauss–Newton step (the loss comparison
 by round-off there). It stops at a Gauss–Newton step under `atol` standard deviations and
 `postprocess` takes that final undamped step. `solve(problem)` runs it through
 `optx.least_squares` on a `ResidualProblem`, whose `residual_and_jacobian` (one forward
-pass per trial point) enters as the residual's custom JVP; `covariance_from_jacobian` is
-the Gauss–Newton covariance. docs/design.md §11 explains every choice.
+pass per trial point) enters as the residual's custom JVP. The covariance of a solution is
+`fitting.covariance`'s. docs/design.md §11 explains every choice.
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int, PyTree, Scalar
 
@@ -31,7 +30,6 @@ __all__ = [
     "SolveOutput",
     "StatisticalLevenbergMarquardt",
     "StatisticalSearch",
-    "covariance_from_jacobian",
     "gauss_newton_model",
     "solve",
     "solve_stepwise",
@@ -476,36 +474,3 @@ def solve_stepwise(
             break
     y, stats = _finish(solver, y, problem, state, result)
     return _output(problem, y, result, {**stats, "num_steps": jnp.asarray(n)})
-
-
-def covariance_from_jacobian(jacobian, residual, n_params: int | None = None, n_effective=None):
-    r"""Gauss–Newton covariance $\hat\sigma^2 (J^\top J)^{-1}$, $\hat\sigma^2 = r^\top r/(N-p)$.
-
-    Exact for a linear Gaussian model whose residuals are independent with a common
-    variance, which is what whitening makes of the recording's rows. A rank-deficient
-    Jacobian gives an infinite covariance, a non-finite one NaN (the checks refuse both).
-
-    **Arguments:**
-
-    - `jacobian`, `residual`: whitened, at the solution.
-    - `n_params`: fitted parameters $p$ (default: the Jacobian's columns).
-    - `n_effective`: the expected $r^\top r/\sigma^2$ of pure noise, $N$ (default: the
-      number of residual entries). A whitener with a floor
-      (`fitting.noise.RowNoiseWhitener.degrees_of_freedom`) has fewer.
-
-    **Returns:** `(covariance, sigma_hat)`.
-    """
-    J = np.asarray(jacobian, dtype=np.float64)
-    r = np.asarray(residual, dtype=np.float64)
-    p = J.shape[1] if n_params is None else n_params
-    n = r.size if n_effective is None else float(n_effective)
-    sigma2 = float(r @ r) / (n - p)
-    # Solve through the QR factor rather than inverting J^T J (squares the condition).
-    if not (np.all(np.isfinite(J)) and np.isfinite(sigma2)):
-        return np.full((J.shape[1], J.shape[1]), np.nan), float("nan")
-    _, R = np.linalg.qr(J)
-    d = np.abs(np.diag(R))
-    if d.min() <= 1e-13 * d.max():  # rank-deficient: some combination is not identified
-        return np.full((J.shape[1], J.shape[1]), np.inf), float(np.sqrt(sigma2))
-    Rinv = np.linalg.solve(R, np.eye(R.shape[0]))
-    return sigma2 * Rinv @ Rinv.T, float(np.sqrt(sigma2))

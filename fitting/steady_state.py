@@ -30,11 +30,12 @@ from gyrojax.io import SweepRecording
 from gyrojax.params import DriveMode, loop_delay_from_phase
 from gyrojax.sweep import SweepConfig
 
+from .covariance import covariance_from_jacobian
 from .errors import FitNotConverged, RecordingTooShort, ResonanceNotInSweep
 from .model import recording_rows, steady_state_response
-from .parameters import ParameterReference, ParameterSpace
+from .parameters import ParameterReference, ParameterSpace, wrap_degrees
 from .result import FitResult
-from .solver import ResidualProblem, covariance_from_jacobian, solve
+from .solver import ResidualProblem, solve
 
 __all__ = [
     "StartEstimate",
@@ -125,9 +126,7 @@ def estimate_start(recording: SweepRecording) -> StartEstimate:
     q0 = f0 / bandwidth
     fs = cfg.sample_rate_hz
     phase_all = math.degrees(math.atan2(d_q[i_pk], d_i[i_pk]))
-    phi_e = (phase_all + 90.0 + cfg.demod_phase_deg) % 360.0 - 360.0  # in [-360, 0)
-    if phi_e <= -360.0 + 1e-12:
-        phi_e += 360.0
+    phi_e = wrap_degrees(phase_all + 90.0 + cfg.demod_phase_deg, 0.0)  # in (-360, 0]
     tau0 = loop_delay_from_phase(phi_e, f0, fs)
     amp = st.amplitude
     zoh = abs(np.sinc(f0 / fs))

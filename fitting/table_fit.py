@@ -34,6 +34,8 @@ from gyrojax.errors import (
 )
 from gyrojax.table_io import ResponseTable
 
+from .covariance import normal_inverse, robust_sigma
+from .parameters import wrap_degrees
 from .solver import ResidualProblem, solve
 from .table_model import response_model as response_model
 from .table_result import FORMATS
@@ -61,8 +63,6 @@ __all__ = [
 HUBER_C = 1.345
 """Huber's threshold in units of the scale: 95 % efficiency for Gaussian noise."""
 LOSSES = ("huber", "soft_l1")
-MAD_TO_SIGMA = 1.482602218505602
-"""$1/\\Phi^{-1}(3/4)$: the MAD of Gaussian noise times this is its σ."""
 GROSS_FACTOR = 100.0
 """A row with $|z|$ above this many times the resonance's peak is no measurement of it: the
 least-squares fit refuses the table (`RecordingError`), the robust fit leaves the row
@@ -291,14 +291,14 @@ def _fit_once(
         nfev = int(sol.nfev)
         used_loss = "linear"
     else:
-        s = _mad_scale(problem.residual(theta0))
+        s = robust_sigma(problem.residual(theta0))
         theta, nfev = theta0, 0
         for _ in range(ROBUST_PASSES):
             scale = max(s, PRECISION_FLOOR)
             sol = _solve(problem, theta, loss, HUBER_C * scale, max_evaluations, name)
             nfev += int(sol.nfev)
             theta = sol.x
-            s_new = _mad_scale(sol.fun)
+            s_new = robust_sigma(sol.fun)
             done = abs(s_new - s) <= 1e-3 * s
             s = s_new
             if done:
@@ -307,8 +307,8 @@ def _fit_once(
     theta = np.asarray(sol.x, dtype=np.float64)
     r = problem.residual(theta)
     J = problem.jacobian(theta)
-    inv = _normal_inverse(J)
-    s_mad = _mad_scale(r)
+    inv = normal_inverse(J)
+    s_mad = robust_sigma(r)
     s_floor = max(s_mad, PRECISION_FLOOR)
     if not robust:
         sigma = math.sqrt(float(r @ r) / (n - p))
@@ -329,7 +329,7 @@ def _fit_once(
 
     from .table_quality import assess
 
-    clip_at = OUTLIER_SIGMA * max(_mad_scale(r), PRECISION_FLOOR)
+    clip_at = OUTLIER_SIGMA * max(robust_sigma(r), PRECISION_FLOOR)
     cov_widened, quality, _ = assess(f_fit, J, r, cov_theta, p, clip_at)
     _, cov_unwidened, _ = _reported(theta, cov_theta, lay, st)
     values, cov, names = _reported(theta, cov_widened, lay, st)
@@ -621,23 +621,6 @@ def _solve_table(problem: _Problem, x0, loss, f_scale, max_evaluations):
     )
 
 
-def _normal_inverse(J: np.ndarray) -> np.ndarray:
-    """$(J^\\top J)^{-1}$ through the QR factor; infinite where $J$ is rank-deficient."""
-    if not np.all(np.isfinite(J)):
-        return np.full((J.shape[1], J.shape[1]), np.nan)
-    _, R = np.linalg.qr(J)
-    d = np.abs(np.diag(R))
-    if d.min() <= 1e-13 * d.max():
-        return np.full((J.shape[1], J.shape[1]), np.inf)
-    rinv = np.linalg.solve(R, np.eye(R.shape[0]))
-    return rinv @ rinv.T
-
-
-def _mad_scale(r: np.ndarray) -> float:
-    r = np.asarray(r, dtype=np.float64)
-    return MAD_TO_SIGMA * float(np.median(np.abs(r - np.median(r))))
-
-
 def _psi(u, loss):
     """$\\psi$ and $\\psi'$ of the robust loss at standardised residuals `u`."""
     c = HUBER_C
@@ -663,7 +646,7 @@ def _reported(theta, cov_theta, lay: Layout, st: Start):
     if lay.fit_delay:
         values[lay.i_tau], D[lay.i_tau, lay.i_tau] = theta[lay.i_tau] * 1e-6, 1e-6
     phi = st.phase_deg + theta[lay.i_phi]
-    values[lay.i_phi], D[lay.i_phi, lay.i_phi] = (phi + 180.0) % 360.0 - 180.0, 1.0
+    values[lay.i_phi], D[lay.i_phi, lay.i_phi] = wrap_degrees(phi), 1.0
     if lay.fit_background:
         for k in (lay.i_b, lay.i_b + 1):
             values[k], D[k, k] = theta[k] * st.scale, st.scale

@@ -16,6 +16,8 @@ import numpy as np
 
 from gyrojax.errors import ResonanceNotInSweep
 
+from .parameters import wrap_degrees
+
 __all__ = ["Layout", "Start", "starting_point"]
 
 
@@ -148,7 +150,7 @@ def starting_point(f, z, rows, name, lay: Layout, reference_freq_hz) -> Start:
             # The phase left is -(2 pi (f - fr) tau + delta phi) (zero if c already fits).
             tau = -float(beta) / (2.0 * math.pi)
             phase_deg -= math.degrees(float(alpha))
-    phase_deg = (phase_deg + 180.0) % 360.0 - 180.0
+    phase_deg = wrap_degrees(phase_deg)
     return Start(
         f_hz=float(f0),
         Q=float(q),

@@ -17,10 +17,10 @@ import scipy.optimize
 from jaxtyping import Array, Float
 
 import gyrojax  # noqa: F401  (float64)
+from fitting.covariance import covariance_from_jacobian
 from fitting.solver import (
     ResidualProblem,
     StatisticalLevenbergMarquardt,
-    covariance_from_jacobian,
     problem_residual,
     solve,
 )
