@@ -149,7 +149,7 @@ class TimeDomainModel(eqx.Module):
             # One DDS phase for the drive code (u_k = a sin 2π θ_k, 0 before the sweep)
             # and the references, as `SweepConfig.drive_code` and `SweepModel` compute it.
             phase = config.stimulus.phase_cycles(np.arange(n + 1), config.sample_rate_hz)
-            u = config.stimulus.amplitude * np.sin(2.0 * np.pi * phase)
+            u = config.drive_code(np.arange(n + 1))
             # drive_code[nbuf + k] = u_{k+1}, k = -nbuf .. n - 1.
             self.drive_code = jnp.asarray(np.concatenate([np.zeros(nbuf - 1), u]))
             arg = 2.0 * np.pi * phase[:n] + np.deg2rad(config.demod_phase_deg)

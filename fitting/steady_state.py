@@ -37,8 +37,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from gyrojax.errors import ConfigError
 from gyrojax.io import SweepRecording
 from gyrojax.params import DriveMode, loop_delay_from_phase
+from gyrojax.stimulus import Multisine
 from gyrojax.sweep import SweepConfig
 
 from .errors import FitNotConverged, RecordingTooShort, ResonanceNotInSweep
@@ -82,9 +84,15 @@ def _crossing(freq, mag, i_in, i_out, level):
 def estimate_start(recording: SweepRecording) -> StartEstimate:
     """Starting `DriveMode` from the peak, half-power width and phase of the data.
 
+    A multisine has no swept frequency: its start is `fitting.multisine.multisine_start`.
+
     **Raises:** `ResonanceNotInSweep`, `RecordingTooShort` (see the module docstring).
     """
     cfg = recording.config
+    if isinstance(cfg.stimulus, Multisine):  # no swept frequency: the tones' responses
+        from .multisine import multisine_start
+
+        return multisine_start(recording)
     name = recording.name
     d_i = np.asarray(recording.d_i, dtype=np.float64)
     d_q = np.asarray(recording.d_q, dtype=np.float64)
@@ -242,6 +250,11 @@ def fit_steady_state(
     **Raises:** the errors of `estimate_start`; `FitNotConverged`.
     """
     t0 = time.perf_counter()
+    if isinstance(recording.config.stimulus, Multisine):
+        raise ConfigError(
+            f"{recording.name}: the steady-state model knows one drive frequency per row; a "
+            f"multisine recording is fitted with the time-domain model"
+        )
     start = estimate_start(recording) if start is None else start
     cfg = recording.config
     freq = jnp.asarray(recording.freq_hz)

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import RecordingError
-from .stimulus import Chirp, Stepped
+from .stimulus import Chirp, Multisine, Stepped
 from .sweep import SweepConfig
 from .validation import (
     LPF_KIND,
@@ -94,7 +94,8 @@ _SWEEP_CONFIG_KEYS = {
 }
 """The sidecar key of each `SweepConfig` field, for messages."""
 _STIMULUS_KEYS = {
-    k: f"stimulus.{k}" for k in ("start_hz", "stop_hz", "duration_s", "step_hz", "dwell_s")
+    k: f"stimulus.{k}"
+    for k in ("start_hz", "stop_hz", "duration_s", "step_hz", "dwell_s", "n_tones")
 } | {"amplitude": "stimulus.amplitude"}
 """The sidecar key of each stimulus field, for messages."""
 
@@ -154,13 +155,12 @@ def config_from_sidecar(meta: dict, file: Path) -> SweepConfig:
     adc_bits = adc_bits_key(ctl, "controller", file)
 
     stim = section(meta, "stimulus", "", file)
+    kinds = "'chirp', 'stepped' or 'multisine'"
     if "kind" not in stim:
-        raise RecordingError(f"{file}: missing key 'stimulus.kind' (expected 'chirp' or 'stepped')")
+        raise RecordingError(f"{file}: missing key 'stimulus.kind' (expected {kinds})")
     kind = stim["kind"]
-    if kind not in (Chirp.kind, Stepped.kind):
-        raise RecordingError(
-            f"{file}: key 'stimulus.kind' is {kind!r}, expected 'chirp' or 'stepped'"
-        )
+    if kind not in (Chirp.kind, Stepped.kind, Multisine.kind):
+        raise RecordingError(f"{file}: key 'stimulus.kind' is {kind!r}, expected {kinds}")
     amplitude = number(stim, "amplitude", "stimulus", file)
     start = number(stim, "start_hz", "stimulus", file)
     stop = number(stim, "stop_hz", "stimulus", file)
@@ -168,6 +168,10 @@ def config_from_sidecar(meta: dict, file: Path) -> SweepConfig:
         if kind == Chirp.kind:
             dur = number(stim, "duration_s", "stimulus", file)
             stimulus = Chirp(start, stop, dur, amplitude)
+        elif kind == Multisine.kind:
+            dur = number(stim, "duration_s", "stimulus", file)
+            tones = number(stim, "n_tones", "stimulus", file, integer=True)
+            stimulus = Multisine(start, stop, tones, dur, amplitude)
         else:
             step = number(stim, "step_hz", "stimulus", file)
             dwell = number(stim, "dwell_s", "stimulus", file)

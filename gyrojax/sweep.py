@@ -37,7 +37,7 @@ from .dsp import LowPass, block_filter, nco_step, references, sos_init, sos_step
 from .errors import ConfigError
 from .params import DriveMode
 from .plant import discretize_drive_mode
-from .stimulus import Chirp, Stepped, Stimulus
+from .stimulus import Chirp, Multisine, Stepped, Stimulus
 from .validation import (
     check_adc_bits,
     check_decimation,
@@ -62,8 +62,8 @@ class SweepConfig:
 
     **Arguments:**
 
-    - `stimulus`: `Chirp` or `Stepped` (a stepped sweep's dwell must last at least one
-      controller sample).
+    - `stimulus`: `Chirp`, `Stepped` or `Multisine` (a stepped sweep's dwell must last
+      at least one controller sample).
     - `sample_rate_hz`: controller rate $f_s$, > 0.
     - `demod_phase_deg`: demodulation initial phase $\\varphi_0$, finite.
     - `lpf_order`, `lpf_cutoff_hz`: Butterworth LPF of both demodulator channels; order
@@ -82,8 +82,10 @@ class SweepConfig:
     adc_bits: int | None = None
 
     def __post_init__(self):
-        if not isinstance(self.stimulus, Chirp | Stepped):
-            raise ConfigError(f"stimulus must be a Chirp or a Stepped, got {self.stimulus!r}")
+        if not isinstance(self.stimulus, Chirp | Stepped | Multisine):
+            raise ConfigError(
+                f"stimulus must be a Chirp, a Stepped or a Multisine, got {self.stimulus!r}"
+            )
         fs = check_sample_rate_hz(self.sample_rate_hz)
         check_finite(self.demod_phase_deg, "demod_phase_deg")
         check_lpf_order(self.lpf_order)
@@ -139,10 +141,15 @@ class SweepConfig:
         return int(math.ceil(MAX_LOOP_DELAY_S * self.sample_rate_hz)) + 2
 
     def drive_code(self, k) -> np.ndarray:
-        """$u_k = a\\sin\\theta_k$ for $k\\ge0$, 0 before the sweep starts."""
+        """$u_k = a\\sin\\theta_k$ for $k\\ge0$ (a `Multisine`: its tone sum), 0 before
+        the sweep starts."""
         k = np.asarray(k, dtype=np.int64)
-        phase = self.stimulus.phase_cycles(np.maximum(k, 0), self.sample_rate_hz)
-        u = self.stimulus.amplitude * np.sin(2.0 * np.pi * phase)
+        st = self.stimulus
+        if isinstance(st, Multisine):
+            u = st.drive(np.maximum(k, 0), self.sample_rate_hz)
+        else:
+            phase = st.phase_cycles(np.maximum(k, 0), self.sample_rate_hz)
+            u = st.amplitude * np.sin(2.0 * np.pi * phase)
         return np.where(k >= 0, u, 0.0)
 
 
@@ -164,6 +171,8 @@ def _freq_fn(config: SweepConfig):
     if isinstance(st, Stepped):
         m = st.dwell_steps(fs)
         return lambda k: st.start_hz + st.step_hz * jnp.minimum(k // m, st.n_levels - 1)
+    if isinstance(st, Multisine):
+        return lambda k: st.centre_hz + 0.0 * k
     raise TypeError(f"unknown stimulus {st!r}")
 
 
@@ -239,6 +248,20 @@ def _reference(device, config, adc_noise_lsb):
     g1 = plant.gamma1[:, 0]
     if adc_noise_lsb is None:
         adc_noise_lsb = jnp.zeros((rows, dec))
+    st = config.stimulus
+    if isinstance(st, Multisine):  # the tone sum, each tone's phase wrapped as the DDS does
+        tones = jnp.asarray(st.tone_hz) * ts
+        phis = jnp.asarray(st.tone_phase_rad)
+
+        def drive(k, phase):
+            cyc = tones * k.astype(jnp.float64)
+            return st.tone_amplitude * jnp.sum(
+                jnp.sin(2.0 * jnp.pi * (cyc - jnp.floor(cyc)) + phis)
+            )
+    else:
+
+        def drive(k, phase):
+            return amp * jnp.sin(2.0 * jnp.pi * phase)
 
     def inner(carry, xs):
         s, buf, phase, zi, zq = carry
@@ -247,7 +270,7 @@ def _reference(device, config, adc_noise_lsb):
         sin_r, cos_r = references(phase, phi0)
         zi, yi = sos_step(zi, xm * sin_r, sos)
         zq, yq = sos_step(zq, xm * cos_r, sos)
-        u = amp * jnp.sin(2.0 * jnp.pi * phase)
+        u = drive(k, phase)
         buf = jnp.concatenate([u[None], buf[:-1]])
         s = plant.Ad @ s + g0 * buf[d] + g1 * buf[d + 1]
         phase = nco_step(phase, freq(k), ts)
