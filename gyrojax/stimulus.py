@@ -169,13 +169,13 @@ class Multisine:
 
     @property
     def tone_phase_rad(self) -> np.ndarray:
-        """The Schroeder phases $\phi_m = -\pi m(m-1)/M$."""
+        r"""The Schroeder phases $\phi_m = -\pi m(m-1)/M$."""
         m = np.arange(1, int(self.n_tones) + 1, dtype=np.float64)
         return -np.pi * m * (m - 1.0) / self.n_tones
 
     @property
     def tone_amplitude(self) -> float:
-        """Each tone's amplitude $a/\sqrt M$."""
+        r"""Each tone's amplitude $a/\sqrt M$."""
         return self.amplitude / math.sqrt(self.n_tones)
 
     def n_steps(self, sample_rate_hz: float) -> int:
