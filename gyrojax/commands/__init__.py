@@ -11,6 +11,7 @@ COMMAND_MODULES = (
     "gyrojax.commands.compare",
     "gyrojax.commands.simulate",
     "gyrojax.commands.design",
+    "gyrojax.commands.plan",
     "gyrojax.commands.reproduce",
     "gyrojax.commands.allan",
 )
