@@ -343,11 +343,16 @@ def family_candidates(family: str, spec: dict, base: SweepConfig, centre_hz: flo
 
 
 def peak_reading_lsb(config: SweepConfig, device: DriveMode) -> float:
-    """Bound on $|x_m|$: the drive's peak code times the resonance's peak gain $gQ/\\omega^2$."""
+    r"""Bound on the steady-state $|x_m|$: $a g|H(f)|$ at the peak $Q/\omega^2$ for a sweep,
+    $\sum_m a_m g|H(f_m)|$ for a multisine (each tone at its own gain; triangle inequality)."""
     st = config.stimulus
-    peak_code = st.amplitude * (math.sqrt(st.n_tones) if isinstance(st, Multisine) else 1.0)
-    w = 2.0 * math.pi * float(device.f_hz)
-    return peak_code * float(device.gain) * float(device.Q) / w**2
+    w0 = 2.0 * math.pi * float(device.f_hz)
+    g = float(device.gain)
+    if isinstance(st, Multisine):
+        w = 2.0 * math.pi * st.tone_hz
+        h = 1.0 / np.abs(w0 * w0 - w * w + 1j * w * w0 / float(device.Q))
+        return float(st.tone_amplitude * g * np.sum(h))
+    return st.amplitude * g * float(device.Q) / w0**2
 
 
 def check_constraints(candidate: Candidate, devices: DeviceClass) -> list[str]:

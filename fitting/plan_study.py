@@ -39,13 +39,9 @@ from .plan import (
 __all__ = ["PlanStudy", "run_plan"]
 
 QUICK_FAMILIES = {
-    "chirp": {"half_span_hz": [0.75, 1.0, 2.0], "duration_s": [2.0, 3.0, 4.0, 6.0, 9.0, 14.0]},
-    "multisine": {
-        "half_span_hz": [0.75, 1.0],
-        "n_tones": [12],
-        "duration_s": [2.0, 3.0, 4.0, 6.0, 9.0],
-    },
-    "stepped": {"half_span_hz": [0.75], "step_hz": [0.1], "dwell_s": [0.2, 0.4, 0.7]},
+    "chirp": {"half_span_hz": [0.75, 1.0], "duration_s": [4.0, 6.0, 9.0, 14.0]},
+    "multisine": {"half_span_hz": [0.75], "n_tones": [12], "duration_s": [6.0, 9.0, 14.0]},
+    "stepped": {"half_span_hz": [0.75], "step_hz": [0.1], "dwell_s": [0.4, 0.7]},
 }
 """The small default search of `--quick` (durations shared across families: one compile each)."""
 
@@ -220,7 +216,10 @@ def _refined(study: PlanStudy, best, evals, bank, cache):
         return None
     prev = max(same, key=lambda e: e.candidate.duration_s)
     r1 = study.targets.worst_ratio(best.worst)
-    r0 = study.targets.worst_ratio(prev.nominal.stds())
+    # The shorter design's worst device is not evaluated: scale its nominal ratio by the
+    # worst-to-nominal ratio of the feasible one.
+    r0 = study.targets.worst_ratio(prev.nominal.stds()) * r1
+    r0 /= study.targets.worst_ratio(best.nominal.stds())
     t0, t1 = prev.candidate.duration_s, best.candidate.duration_s
     if not (r0 > 1 >= r1) or r0 <= r1:
         return None
