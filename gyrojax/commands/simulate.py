@@ -33,16 +33,17 @@ A full-scale sine of a 20-bit converter is $2^{19}/\\sqrt2$ = 370 728 LSB rms; p
 adds its own $1/\\sqrt{12}$ = 0.29 LSB rms on top.
 """
 
-DEFAULT_SPAN_HZ = {"chirp": 2.0, "stepped": 1.0}
+DEFAULT_SPAN_HZ = {"chirp": 2.0, "stepped": 1.0, "multisine": 1.0}
 """Half-width of the default sweep around `--f-hz`, per stimulus kind."""
 
 # Options of a new sweep: (flag, type, default, help). Every default is None in argparse
 # so that `--like` can tell which ones were given; the defaults below fill in the rest.
 SWEEP_OPTIONS = (
-    ("--kind", str, "chirp", "stimulus: linear 'chirp' or 'stepped' sine"),
+    ("--kind", str, "chirp", "stimulus: linear 'chirp', 'stepped' sine or 'multisine'"),
     ("--start-hz", float, None, "first frequency (default: f_hz - 2 Hz chirp, - 1 Hz stepped)"),
     ("--stop-hz", float, None, "last frequency (default: f_hz + 2 Hz chirp, + 1 Hz stepped)"),
-    ("--duration-s", float, 20.0, "chirp duration"),
+    ("--duration-s", float, 20.0, "chirp or multisine duration"),
+    ("--n-tones", int, 12, "multisine: tones from --start-hz to --stop-hz (Schroeder phases)"),
     ("--step-hz", float, 0.1, "stepped sweep: frequency step"),
     ("--dwell-s", float, 2.0, "stepped sweep: time on each step"),
     ("--amplitude", float, 1.0, "drive code amplitude a, u_k = a sin(theta_k)"),
@@ -65,7 +66,12 @@ DELAY_OPTIONS = (
         "device: phase delay phi_e at f_hz, sets tau (docs/design.md §3)",
     ),
 )
-KIND_ONLY = {"duration_s": "chirp", "step_hz": "stepped", "dwell_s": "stepped"}
+KIND_ONLY = {
+    "duration_s": ("chirp", "multisine"),
+    "n_tones": ("multisine",),
+    "step_hz": ("stepped",),
+    "dwell_s": ("stepped",),
+}
 
 
 def _dest(flag: str) -> str:
@@ -118,7 +124,7 @@ def _register_sweep(sub) -> None:
     add_seed(p, default=None, what="the noise (default: 0, or the seed the --like sidecar records)")
     group = p.add_argument_group("new sweep (not with --like)")
     for flag, kind, default, text in SWEEP_OPTIONS:
-        extra = {"choices": ("chirp", "stepped")} if flag == "--kind" else {}
+        extra = {"choices": ("chirp", "stepped", "multisine")} if flag == "--kind" else {}
         if default is not None:
             text = f"{text} (default: {default:g})" if kind is not str else f"{text} ({default})"
         group.add_argument(flag, type=kind, default=None, help=text, **extra)
@@ -214,7 +220,7 @@ def _like(args):
 
 def _new(args):
     from gyrojax.params import loop_delay_from_phase
-    from gyrojax.stimulus import Chirp, Stepped
+    from gyrojax.stimulus import Chirp, Multisine, Stepped
     from gyrojax.sweep import SweepConfig
     from gyrojax.validation import check_adc_bits, check_band, check_positive
 
@@ -224,9 +230,9 @@ def _new(args):
         opt[_dest(flag)] = default if value is None else value
     kind = opt["kind"]
     for name, only in KIND_ONLY.items():
-        if getattr(args, name) is not None and kind != only:
+        if getattr(args, name) is not None and kind not in only:
             flag = "--" + name.replace("_", "-")
-            raise UsageError(f"{flag} applies to --kind {only}, not --kind {kind}")
+            raise UsageError(f"{flag} applies to --kind {' or '.join(only)}, not --kind {kind}")
     for name in ("f_hz", "q", "gain", "amplitude"):
         check_positive(opt[name], f"--{name.replace('_', '-')}")
 
@@ -240,6 +246,9 @@ def _new(args):
     if kind == "chirp":
         check_positive(opt["duration_s"], "--duration-s")
         stimulus = Chirp(start, stop, opt["duration_s"], opt["amplitude"])
+    elif kind == "multisine":
+        check_positive(opt["duration_s"], "--duration-s")
+        stimulus = Multisine(start, stop, opt["n_tones"], opt["duration_s"], opt["amplitude"])
     else:
         check_positive(opt["step_hz"], "--step-hz")
         check_positive(opt["dwell_s"], "--dwell-s")
