@@ -445,7 +445,9 @@ def check_result(result: FitResult, recording: SweepRecording) -> FitResult:
     if not np.all(np.isfinite(result.covariance)):
         raise NotIdentified(
             f"{name}: {result.model} fit has a singular Jacobian: the recording does not "
-            f"identify all of {', '.join(result.names)}{hint}"
+            f"identify all of {', '.join(result.names)}{hint}",
+            parameters=tuple(result.names),
+            reason="singular",
         )
     st = recording.config.stimulus
     f = result.value("f_hz")
@@ -462,7 +464,10 @@ def check_result(result: FitResult, recording: SweepRecording) -> FitResult:
         raise NotIdentified(
             f"{name}: Q = {result.value('Q'):.6g} ± {result.std('Q'):.3g} "
             f"(relative std {rel_q:.3g} > {MAX_RELATIVE_STD_Q:g}{widened}): the recording "
-            f"does not identify Q (too short, too fast or too noisy for the ring-down){hint}"
+            f"does not identify Q (too short, too fast or too noisy for the ring-down){hint}",
+            parameters=("Q",),
+            relative_std=float(rel_q),
+            reason="std",
         )
     return result
 

@@ -29,6 +29,7 @@ import scipy.special
 import scipy.stats
 
 from .covariance import robust_sigma
+from .interfaces import AbstractQuality
 from .noise import whiten_rows
 
 __all__ = [
@@ -295,7 +296,7 @@ def lpf_peak_gain(sos) -> float:
 
 
 @dataclass(frozen=True)
-class FitQuality:
+class FitQuality(AbstractQuality):
     r"""Goodness of fit of one time-domain fit (module docstring).
 
     **Arguments:**

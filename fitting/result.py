@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import jax
@@ -11,6 +10,7 @@ import numpy as np
 
 from gyrojax.params import DriveMode
 
+from .interfaces import AbstractResult
 from .parameters import ParameterReference, ParameterSpace
 from .quality import FitQuality
 
@@ -20,7 +20,7 @@ FIT_FORMAT = "gyrojax-fit/1"
 
 
 @dataclass(frozen=True)
-class FitResult:
+class FitResult(AbstractResult):
     """One fitted recording.
 
     **Arguments:**
@@ -105,24 +105,6 @@ class FitResult:
     def names(self) -> tuple[str, ...]:
         """The reported quantities, in the order of `values` (`space.reported_names`)."""
         return self.space.reported_names
-
-    def index(self, name: str) -> int:
-        try:
-            return self.names.index(name)
-        except ValueError:
-            raise KeyError(f"fit result has no parameter {name!r} (has {self.names})") from None
-
-    def value(self, name: str) -> float:
-        return float(self.values[self.index(name)])
-
-    def std(self, name: str) -> float:
-        i = self.index(name)
-        return float(math.sqrt(max(self.covariance[i, i], 0.0)))
-
-    def correlation(self) -> np.ndarray:
-        d = np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
-        with np.errstate(invalid="ignore", divide="ignore"):
-            return self.covariance / np.outer(d, d)
 
     def to_json(self) -> dict:
         """The `gyrojax-fit/1` object of docs/design.md §5 (plus covariance and noise)."""

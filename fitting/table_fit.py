@@ -518,7 +518,7 @@ class _TableProblem(ResidualProblem):
     scale: Float[Array, " p"]
     f: Float[Array, " n"]
     z: Float[Array, "2 n"]  # real and imaginary parts, in units of the peak
-    weights: Float[Array, " 2n"]
+    weights: Float[Array, " m"]  # 2n: one per residual entry
     start: Float[Array, " 6"]
     i_tau: int | None = eqx.field(static=True)
     i_phi: int = eqx.field(static=True)

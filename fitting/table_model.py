@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from jaxtyping import ArrayLike
 
 __all__ = ["response_model"]
 
@@ -23,13 +24,13 @@ __all__ = ["response_model"]
 def response_model(
     freq_hz,
     *,
-    f_hz: float,
-    Q: float,
-    gain: float,
-    delay_slope_s: float = 0.0,
-    reference_phase_deg: float = 0.0,
-    background: complex = 0.0,
-    reference_freq_hz: float = 0.0,
+    f_hz: ArrayLike,
+    Q: ArrayLike,
+    gain: ArrayLike,
+    delay_slope_s: ArrayLike = 0.0,
+    reference_phase_deg: ArrayLike = 0.0,
+    background: ArrayLike = 0.0,
+    reference_freq_hz: ArrayLike = 0.0,
 ):
     r"""The table model $g H(f) e^{-i[2\pi(f - f_\mathrm{ref})\tau + \varphi_\mathrm{ref}]} + b$.
 

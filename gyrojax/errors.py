@@ -68,7 +68,27 @@ class FitNotConverged(FitError):
 
 
 class NotIdentified(FitError):
-    """The fit converged but a parameter's standard deviation is too large to report."""
+    """The data do not identify some parameters: their std is too large to report, or the
+    Jacobian is singular (a combination of them does not move the model).
+
+    **Arguments:** the message, and keywords `parameters` (the names not identified, a
+    tuple; empty when unknown), `relative_std` (the offending relative std, if that is
+    the reason) and `reason` (`"std"`, `"singular"` or `"design"`: the recording cannot
+    separate them by its design, e.g. a lock phase that never moves).
+    """
+
+    def __init__(
+        self,
+        message: str,
+        *,
+        parameters: tuple[str, ...] = (),
+        relative_std: float | None = None,
+        reason: str | None = None,
+    ):
+        super().__init__(message)
+        self.parameters = tuple(parameters)
+        self.relative_std = relative_std
+        self.reason = reason
 
 
 ParameterNotIdentified = NotIdentified

@@ -428,8 +428,11 @@ def test_weak_signal_does_not_identify_q(coverage_fitter):
     """Peak |D| ~ 0.2 LSB against 0.03 LSB row noise: Q's relative std is ~5 %."""
     device = DriveMode(PAPER.f_hz, PAPER.Q, PAPER.loop_delay_s, 3e4)
     rec = synthesize_sweep(device, COVERAGE_CONFIG, 3.0, 3)
-    with pytest.raises(fitting.NotIdentified, match="does not identify Q"):
+    with pytest.raises(fitting.NotIdentified, match="does not identify Q") as e:
         fitting.fit_sweep(rec, fitter=coverage_fitter)
+    # The failure says which parameter and why, as fields, not only in words.
+    assert e.value.parameters == ("Q",) and e.value.reason == "std"
+    assert e.value.relative_std > fitting.least_squares.MAX_RELATIVE_STD_Q
 
 
 def test_fit_that_does_not_converge_is_refused(coverage_fitter):
