@@ -136,7 +136,7 @@ class ResponseTable:
     path: Path | None = None
     columns: dict = field(default_factory=dict)
     phase_unit: str | None = None
-    delimiter: str = ","
+    delimiter: str | None = ","  # None: whitespace
     notes: tuple[str, ...] = ()
 
     @classmethod
@@ -841,7 +841,7 @@ def _check_phase_span(path, rows, name, phase, unit, stated) -> None:
         )
 
 
-def _number(cell: str, delimiter: str, path, row: int, column: str):
+def _number(cell: str, delimiter: str | None, path, row: int, column: str):
     s = cell.strip()
     try:
         return float(s), False
