@@ -211,14 +211,27 @@ def step_noise(rc: RunConstants, config: LoopConfig, res: Resonator, temperature
     return (sigma * z).reshape(dec // M, M, 4)
 
 
+def row_inputs(params, config, t0):
+    """The row's gates and phase setpoint at its start `t0`: `(a_r, gate, φs°, [cos, sin] φs)`."""
+    ctl, env = params.controller, params.environment
+    if config.compensation:
+        ref_amp = jnp.where(t0 >= ctl.reference_on_s, ctl.reference_amplitude, 0.0)
+        comp_gate = jnp.where(t0 >= ctl.compensation_on_s, 1.0, 0.0)
+    else:
+        ref_amp = jnp.zeros(())
+        comp_gate = jnp.zeros(())
+    setpoint_deg = environment_phase_setpoint_deg(env, t0)
+    setpoint = jnp.stack([jnp.cos(setpoint_deg * DEG), jnp.sin(setpoint_deg * DEG)])
+    return ref_amp, comp_gate, setpoint_deg, setpoint
+
+
 def row_step(
     rc: RunConstants, config: LoopConfig, batched: bool, carry: RowCarry, xs
 ) -> tuple[RowCarry, Telemetry]:
     """One telemetry row: rate and switch-on gates at the row start, then dec/M blocks."""
-    fs = config.sample_rate_hz
     ts = config.sample_period_s
     dec, M = config.decimation, config.control_decimation
-    ctl, el, env = rc.params.controller, rc.params.electronics, rc.params.environment
+    env = rc.params.environment
     st, plant, kern, omega_prev, tau, res, temperature = carry
     n, key_steps = xs
     t0 = n * dec * ts
@@ -229,14 +242,7 @@ def row_step(
     kern = jax.lax.cond(
         omega != omega_prev, lambda: block_kernels_at_rate(plant, omega, config), lambda: kern
     )
-    if config.compensation:
-        ref_amp = jnp.where(t0 >= ctl.reference_on_s, ctl.reference_amplitude, 0.0)
-        comp_gate = jnp.where(t0 >= ctl.compensation_on_s, 1.0, 0.0)
-    else:
-        ref_amp = jnp.zeros(())
-        comp_gate = jnp.zeros(())
-    setpoint_deg = environment_phase_setpoint_deg(env, t0)
-    setpoint = jnp.stack([jnp.cos(setpoint_deg * DEG), jnp.sin(setpoint_deg * DEG)])
+    ref_amp, comp_gate, setpoint_deg, setpoint = row_inputs(rc.params, config, t0)
     if config.noise:
         noise = step_noise(rc, config, res, temperature, key_steps)
     else:
@@ -250,8 +256,18 @@ def row_step(
         return blk(s, nk), None
 
     st, _ = jax.lax.scan(scan_body, st, noise, length=dec // M)
+    tel = row_telemetry(rc.params, config, st, n, setpoint_deg, rate_dps, tau, temperature)
+    return RowCarry(st, plant, kern, omega, tau, res, temperature), tel
+
+
+def row_telemetry(params, config, st, n, setpoint_deg, rate_dps, tau, temperature) -> Telemetry:
+    """Row `n`'s telemetry from the loop state at its last step."""
+    fs = config.sample_rate_hz
+    ts = config.sample_period_s
+    dec = config.decimation
+    ctl, el = params.controller, params.electronics
     f = st.drive_freq_hz
-    tel = Telemetry(
+    return Telemetry(
         time_s=((n + 1) * dec - 1) * ts,
         drive_freq_hz=f,
         comp_phase_deg=st.demod_phase_rad / DEG,
@@ -269,7 +285,6 @@ def row_step(
         true_loop_delay_s=tau,
         true_phase_delay_deg=phase_delay_deg(f, tau, fs) + el.carrier_phase_deg,
     )
-    return RowCarry(st, plant, kern, omega, tau, res, temperature), tel
 
 
 def group_step(
@@ -367,7 +382,20 @@ def _vmappable(config: LoopConfig):
         )(params, key)
         return out, jax.tree.map(lambda _: True, out)
 
-    return run
+    # Forward mode through the custom_vmap: a custom JVP whose tangents run on lanes
+    # (`tangent.tangent_run`), so `jax.jacfwd` and `vmap` of `jvp` batch them there.
+    @jax.custom_jvp
+    def differentiable(params, key):
+        return run(params, key)
+
+    @differentiable.defjvp
+    def _jvp(primals, tangents):
+        from .tangent import tangent_run
+
+        params, key = primals
+        return tangent_run(config)(params, key, tangents[0])
+
+    return differentiable
 
 
 def run_closed_loop(params: LoopParams, config: LoopConfig, key) -> Telemetry:
@@ -388,7 +416,8 @@ def run_closed_loop(params: LoopParams, config: LoopConfig, key) -> Telemetry:
     contractions (`control_block`'s `batched`); results agree with single runs to
     round-off. Keep the rate table unbatched where you can: a batched rate makes the
     block kernels' rebuild condition batched, and they are then rebuilt every row
-    (57 µs each). `jax.jvp` works on single runs.
+    (57 µs each). `jax.jvp`, `jax.jacfwd` and `vmap` of `jvp` work (a custom JVP that
+    runs the tangents as lanes of one run, `closed_loop_jvp`); reverse mode does not.
 
     **Returns:** `Telemetry`, arrays of length `config.n_rows`.
     """
@@ -402,11 +431,13 @@ run_closed_loop_jit = jax.jit(run_closed_loop, static_argnums=1)
 def closed_loop_jvp(params: LoopParams, config: LoopConfig, key, tangents: LoopParams):
     r"""`run_closed_loop` and its directional derivatives along a batch of `tangents`.
 
-    Forward mode: one `jax.jvp` of the scan per tangent, `vmap`ped over the tangents'
-    leading axis, so the primal is computed once and each derivative is carried along
-    the run beside it (memory O(rows), not O(steps) as reverse mode would need). It
-    differentiates the run itself, not its `custom_vmap` wrapper (`jax.jacfwd` of
-    `run_closed_loop` fails there). Mark `config` static under `jit`.
+    Forward mode with the tangents batched as lanes of one run
+    (`gyrojax.loop.tangent.closed_loop_lanes`): the primal is computed once, each
+    derivative is carried beside it through the same matrix products (memory O(rows),
+    not O(steps) as reverse mode would need), the block kernels' tangents built once per
+    rate change. A `time_varying_plant` falls back to `vmap` of `jax.jvp` of the run.
+    The same numbers as `jax.jacfwd`/`jax.jvp` of `run_closed_loop` (which use it).
+    Mark `config` static under `jit`.
 
     **Arguments:**
 
@@ -417,14 +448,9 @@ def closed_loop_jvp(params: LoopParams, config: LoopConfig, key, tangents: LoopP
     **Returns:** `(telemetry, derivatives)`: the primal `Telemetry` and a `Telemetry`
     whose channels have shape (k, rows), $\partial$channel$/\partial$tangent.
     """
+    from .tangent import _jvp_any
 
-    def run(p):
-        return _run(p, config, key, batched=False)
-
-    def one(t):
-        return jax.jvp(run, (params,), (t,))
-
-    return jax.vmap(one, out_axes=(None, 0))(tangents)
+    return _jvp_any(params, config, key, tangents)
 
 
 _chunk = jax.jit(scan_rows, static_argnums=(1, 5))

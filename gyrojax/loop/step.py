@@ -325,7 +325,6 @@ def control_block(
     `einsum` under `vmap` (batched GEMMs; the fused reduce is 4× slower at batch 64).
     """
     M = config.control_decimation
-    ts = config.sample_period_s
     filt = consts.filters
     kern, ref_amp, comp_gate, setpoint, nk = inputs
     f, a_d, v_rate, v_quad = st.drive_freq_hz, st.drive_amplitude, st.rate_out, st.quad_out
@@ -363,6 +362,23 @@ def control_block(
         lpf = jnp.sum(st.lpf[:, None, :] * filt.A, axis=2) + jnp.sum(
             mix[:, None, :] * filt.MT, axis=2
         )
+    integ, reg, dds, carrier = block_update(
+        dem, st.integ, st.dds, f, comp_gate, setpoint, consts, config
+    )
+    return LoopState(s_next, F[M:], dds, lpf, integ, reg, carrier, st.drift)
+
+
+def block_update(dem, integ, dds, f, comp_gate, setpoint, consts: StepConstants, config):
+    r"""The controller update at a block's end (step 4): the five PI loops, DDS, carriers.
+
+    From the block's LPF outputs `dem` (5,), the integrators, the DDS phases and the
+    block's frequency `f`: the new integrators, registers, DDS phases and the next
+    block's carriers. Elementwise on small vectors (`tangent.control_block_lanes`
+    differentiates it by `jax.jvp`).
+    """
+    M = config.control_decimation
+    ts = config.sample_period_s
+    st_integ, st_dds = integ, dds
     # Controllers, one vector PI update for all five loops.
     amp = jnp.hypot(dem[X_I], dem[X_Q])
     # The phase detector: atan2(D_I, -D_Q) + φs, wrapped, as the angle of the phasor
@@ -378,18 +394,18 @@ def control_block(
     # saturated in the direction it would move.
     lo, hi, kp = consts.lo, consts.hi, consts.kp
     step_i = consts.ki_block * err
-    pre = kp * err + st.integ
+    pre = kp * err + st_integ
     held = ((pre >= hi) & (step_i > 0)) | ((pre <= lo) & (step_i < 0))
-    integ = jnp.clip(jnp.where(held, st.integ, st.integ + step_i), lo, hi)
+    integ = jnp.clip(jnp.where(held, st_integ, st_integ + step_i), lo, hi)
     u = jnp.clip(kp * err + integ, lo, hi)
     # Registers REG_FREQ ... REG_PHASE from the loop outputs, then D_I, D_Q, D_ref.
     reg = jnp.concatenate(
         [consts.f_center_hz + u[: PLL + 1], u[AGC:], dem[X_I : X_Q + 1], dem[REF:]]
     )
     freqs = jnp.stack([f, f + consts.reference_offset_hz])
-    dds = st.dds + (M * ts) * freqs
+    dds = st_dds + (M * ts) * freqs
     dds = dds - jnp.floor(dds)
     # The next block's carriers, from the new registers: carried, so computed once
     # (XLA would otherwise recompute them inside every consumer fusion).
     carrier = block_carriers(consts, config, dds, reg[REG_FREQ], reg[REG_PHASE])
-    return LoopState(s_next, F[M:], dds, lpf, integ, reg, carrier, st.drift)
+    return integ, reg, dds, carrier
