@@ -3,6 +3,7 @@
 Usage::
 
     python benchmarks/bench_closed_loop_fit.py [--seconds S] [--repeat N] [--cli N]
+        [--baseline DIR]
 
 On a `pf-sweep` recording (`--seconds`, default the scenario's 24 s at 200 kHz, noise
 on) it measures, medians of `--repeat` calls after one warm-up call each:
@@ -16,12 +17,17 @@ on) it measures, medians of `--repeat` calls after one warm-up call each:
 
 and then `gyrojax fit REC.csv` as whole processes (`--cli` times, default 1), first
 with an empty JAX compilation cache, then with the cache it left: the number a user
-sees. Writes `benchmarks/results/closed_loop_fit.md`.
+sees. With `--baseline DIR` (a source tree of the code before, e.g. `git archive main |
+tar -x -C DIR`) every measurement runs for both trees in one invocation, alternated
+round by round (each tree's own subprocess, `PYTHONPATH=DIR`), and the table compares
+them: on a shared machine only ratios of one invocation mean anything. Writes
+`benchmarks/results/closed_loop_fit.md`.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import statistics
@@ -46,67 +52,119 @@ def timed(fn, repeat):
     return first, statistics.median(runs)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=None, help="pf-sweep duration (24 s)")
-    ap.add_argument("--repeat", type=int, default=3, help="timed calls per measurement")
-    ap.add_argument("--cli", type=int, default=1, help="whole-process fits per cache state")
-    args = ap.parse_args(argv)
+def _recording(seconds):
+    import jax
 
+    from gyrojax.loop import simulate_closed_loop
+    from gyrojax.scenario import build_scenario
+    from gyrojax.telemetry import write_telemetry
+
+    sc = build_scenario("pf-sweep", duration_s=seconds)
+    tmp = Path(tempfile.mkdtemp(prefix="bench_clfit_"))
+    tel = simulate_closed_loop(sc.params, sc.config, jax.random.PRNGKey(5))
+    write_telemetry(tmp / "pf", tel, sc.params, sc.config, seed=5, scenario=sc.name)
+    return sc, tmp / "pf.csv"
+
+
+def measure(csv: Path, repeat: int) -> dict:
+    """The in-process timings (first call, median of `repeat`) on the recording `csv`."""
     import jax
 
     from fitting.closed_loop_model import ClosedLoopModel, noise_realisations
     from fitting.closed_loop_start import pf_start
     from fitting.parameters import RESONATOR, ParameterReference
-    from gyrojax.loop import simulate_closed_loop
-    from gyrojax.scenario import build_scenario
-    from gyrojax.telemetry import read_telemetry, write_telemetry
+    from gyrojax.telemetry import read_telemetry
 
-    sc = build_scenario("pf-sweep", duration_s=args.seconds)
-    tmp = Path(tempfile.mkdtemp(prefix="bench_clfit_"))
-    tel = simulate_closed_loop(sc.params, sc.config, jax.random.PRNGKey(5))
-    write_telemetry(tmp / "pf", tel, sc.params, sc.config, seed=5, scenario=sc.name)
-    rec = read_telemetry(tmp / "pf.csv")
+    rec = read_telemetry(csv)
     start, _ = pf_start(rec)
     ref = ParameterReference.of(start)
     model = ClosedLoopModel(rec.params, rec.config, ref)
     theta = RESONATOR.from_device(start, ref)
+    out = {}
+    out["primal"] = timed(lambda: model.predict(theta), repeat)
+    out["jacobian"] = timed(lambda: model.predict_and_jacobian(theta), repeat)
+    keys = jax.random.split(jax.random.PRNGKey(1), 8)
+    out["noise8"] = timed(
+        lambda: noise_realisations(model, rec.config, theta, keys), max(1, repeat - 1)
+    )
+    return out
+
+
+def cli(csv: Path, cache_dir: Path, tree: Path | None):
+    """One whole `gyrojax fit` process (of `tree`'s code when given): wall s, stdout."""
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(cache_dir))
+    if tree is not None:
+        env["PYTHONPATH"] = str(tree)
+    t0 = time.perf_counter()
+    out = subprocess.run(
+        [sys.executable, "-m", "gyrojax.cli", "fit", str(csv), "--no-progress"],
+        capture_output=True,
+        text=True,
+        env=env,
+        check=True,
+        cwd=str(tree) if tree is not None else None,
+    )
+    return time.perf_counter() - t0, out.stdout
+
+
+def worker(csv: Path, repeat: int, tree: Path | None) -> dict:
+    """`measure` in a subprocess running `tree`'s code (this checkout's when None)."""
+    env = dict(os.environ)
+    if tree is not None:
+        env["PYTHONPATH"] = str(tree)
+    out = subprocess.run(
+        [
+            sys.executable,
+            str(Path(__file__).resolve()),
+            "--worker",
+            str(csv),
+            "--repeat",
+            str(repeat),
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        check=True,
+        cwd=str(tree) if tree is not None else str(HERE.parent),
+    )
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=None, help="pf-sweep duration (24 s)")
+    ap.add_argument("--repeat", type=int, default=3, help="timed calls per measurement")
+    ap.add_argument("--cli", type=int, default=1, help="whole-process fits per cache state")
+    ap.add_argument("--baseline", type=Path, default=None, help="source tree of the code before")
+    ap.add_argument("--worker", type=Path, default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.worker is not None:
+        print(json.dumps(measure(args.worker, args.repeat)))
+        return 0
+
+    import jax
+
+    sc, csv = _recording(args.seconds)
     steps = sc.config.n_steps
     load0 = os.getloadavg()[0]
-
-    primal_first, primal = timed(lambda: model.predict(theta), args.repeat)
-    jac_first, jac = timed(lambda: model.predict_and_jacobian(theta), args.repeat)
-    keys = jax.random.split(jax.random.PRNGKey(1), 8)
-    noise_first, noise = timed(
-        lambda: noise_realisations(model, rec.config, theta, keys), max(1, args.repeat - 1)
-    )
-
-    def cli(cache_dir):
-        env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(cache_dir))
-        t0 = time.perf_counter()
-        out = subprocess.run(
-            [sys.executable, "-m", "gyrojax.cli", "fit", str(tmp / "pf.csv"), "--no-progress"],
-            capture_output=True,
-            text=True,
-            env=env,
-            check=True,
-        )
-        return time.perf_counter() - t0, out.stdout
-
-    cold, warm = [], []
+    trees = {"this": None}
+    if args.baseline is not None:
+        trees = {"before": args.baseline.resolve(), "this": None}
+    inproc = {name: worker(csv, args.repeat, tree) for name, tree in trees.items()}
+    cold = {name: [] for name in trees}
+    warm = {name: [] for name in trees}
+    lines_fit = {}
     for _ in range(args.cli):
-        cache = Path(tempfile.mkdtemp(prefix="bench_clfit_cache_"))
-        cold.append(cli(cache)[0])
-        w, text = cli(cache)
-        warm.append(w)
-    evals = next((ln for ln in text.splitlines() if ln.startswith("model:")), "")
+        for name, tree in trees.items():
+            cache = Path(tempfile.mkdtemp(prefix="bench_clfit_cache_"))
+            cold[name].append(cli(csv, cache, tree)[0])
+            w, text = cli(csv, cache, tree)
+            warm[name].append(w)
+            lines_fit[name] = next((ln for ln in text.splitlines() if ln.startswith("model:")), "")
     load1 = os.getloadavg()[0]
 
-    rows = [
-        ("primal run (noise off, ideal ADC)", primal, primal_first, 1.0),
-        ("Jacobian: primal + 4 tangents", jac, jac_first, jac / primal),
-        ("8 simulated noise runs (vmap), per run", noise / 8, noise_first / 8, noise / 8 / primal),
-    ]
+    names = list(trees)
+    head = " | ".join(f"{n}: steady (s) | {n}: first (s) | {n}: vs its primal" for n in names)
     lines = [
         f"# Closed-loop fit ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())})",
         "",
@@ -114,25 +172,50 @@ def main(argv=None) -> int:
         f"Python {platform.python_version()}, "
         f"jax {jax.__version__}; load average {load0:.1f} -> {load1:.1f}. pf-sweep "
         f"{sc.config.duration_s:g} s at {sc.config.sample_rate_hz:g} Hz ({steps / 1e6:.1f} M "
-        f"controller steps, {sc.config.n_rows} rows). Medians of {args.repeat}.",
+        f"controller steps, {sc.config.n_rows} rows). Medians of {args.repeat}"
+        + (f"; `before` is {args.baseline}, run in the same invocation." if args.baseline else "."),
         "",
-        "| what | steady (s) | first call (s) | vs primal |",
-        "|---|---:|---:|---:|",
-        *(f"| {n} | {s:.2f} | {f:.2f} | {r:.2f}× |" for n, s, f, r in rows),
+        f"| what | {head} |",
+        "|---|" + "---:|" * (3 * len(names)),
+    ]
+    labels = (
+        ("primal", "primal run (noise off, ideal ADC)", 1),
+        ("jacobian", "Jacobian: primal + 4 tangents", 1),
+        ("noise8", "8 simulated noise runs (vmap), per run", 8),
+    )
+    for key, label, per in labels:
+        cells = []
+        for n in names:
+            first, steady = inproc[n][key]
+            cells += [
+                f"{steady / per:.2f}",
+                f"{first / per:.2f}",
+                f"{steady / per / inproc[n]['primal'][1]:.2f}×",
+            ]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines += [
         "",
-        "| `gyrojax fit pf.csv`, whole process | wall (s) |",
-        "|---|---:|",
-        f"| empty compilation cache (median of {len(cold)}) | {statistics.median(cold):.1f} |",
-        f"| warm cache (median of {len(warm)}) | {statistics.median(warm):.1f} |",
+        "| `gyrojax fit pf.csv`, whole process | "
+        + " | ".join(f"{n}: wall (s)" for n in names)
+        + " |",
+        "|---|" + "---:|" * len(names),
+        f"| empty compilation cache (median of {args.cli}) | "
+        + " | ".join(f"{statistics.median(cold[n]):.1f}" for n in names)
+        + " |",
+        f"| warm cache (median of {args.cli}) | "
+        + " | ".join(f"{statistics.median(warm[n]):.1f}" for n in names)
+        + " |",
         "",
-        f"The fit's own line: `{evals}`",
+        *(f"The fit's own line ({n}): `{lines_fit[n]}`" for n in names),
         "",
     ]
     text = "\n".join(lines)
     print(text)
     out = HERE / "results" / "closed_loop_fit.md"
     out.parent.mkdir(exist_ok=True)
-    out.write_text(text)
+    tmp_out = out.with_suffix(".md.tmp")
+    tmp_out.write_text(text)
+    tmp_out.replace(out)
     print(f"wrote {out}")
     return 0
 

@@ -18,7 +18,7 @@ from rest, as the recording's sidecar describes it, with the drive mode replaced
 The model has no noise and an ideal ADC: it is the mean of the recording (the ADC's
 rounding of a 16-bit drive signal averages out in the LPFs; `jnp.round` would also
 zero every derivative). Its Jacobian comes from `gyrojax.loop.closed_loop_jvp`: four
-forward-mode tangents carried through the run beside the primal.
+forward-mode tangents carried through the run as lanes beside the primal.
 """
 
 from __future__ import annotations
