@@ -38,7 +38,42 @@ def _basis(params, leaves, scales):
     return jax.tree.map(lambda *a: jnp.stack(a), *ts)
 
 
-def test_lanes_match_jax_forward_mode(case):
+CHANNELS = ("drive_freq_hz", "drive_amplitude", "d_i", "d_q", "rate_out", "quad_out")
+
+SENSE = (lambda q: q.resonator.fy_hz, lambda q: q.controller.ftr_ki)
+"""Leaves the drive loops do not see (for the central differences from rest)."""
+
+
+def _scales(params):
+    return (1.0, float(params.resonator.Qx), 1e-6, float(params.electronics.dac_gain_x))
+
+
+@pytest.fixture(scope="module")
+def lanes(case):
+    """`closed_loop_jvp` (lanes) along the four fitted leaves, scaled to O(1) steps."""
+    params, cfg, key = case
+    T = _basis(params, DRIVE, _scales(params))
+    return T, jax.jit(lambda p, t: closed_loop_jvp(p, cfg, key, t))(params, T)
+
+
+@pytest.fixture(scope="module")
+def through_run(case):
+    """`run(x)` of six leaves (the four fitted, then `SENSE`) by `run_closed_loop`, jitted,
+    and `jax.jacfwd` of it at x0: (channels, rows, 6)."""
+    params, cfg, key = case
+    leaves = DRIVE + SENSE
+
+    @jax.jit
+    def run(x):
+        p = eqx.tree_at(lambda q: tuple(f(q) for f in leaves), params, tuple(x))
+        tel = run_closed_loop(p, cfg, key)
+        return jnp.stack([getattr(tel, c) for c in CHANNELS])
+
+    x0 = jnp.stack([f(params) for f in leaves])
+    return run, x0, np.asarray(jax.jit(jax.jacfwd(run))(x0))
+
+
+def test_lanes_match_jax_forward_mode(case, lanes):
     """`closed_loop_jvp` (lanes) against `vmap(jax.jvp)` of the primal scan, 4 directions.
 
     Both differentiate the same arithmetic; they differ in summation order (one GEMM
@@ -46,16 +81,14 @@ def test_lanes_match_jax_forward_mode(case):
     run: measured ~1e-10 of each derivative's size; 1e-8 leaves room for other CPUs.
     """
     params, cfg, key = case
-    scales = (1.0, float(params.resonator.Qx), 1e-6, float(params.electronics.dac_gain_x))
-    T = _basis(params, DRIVE, scales)
+    T, (tel1, d1) = lanes
 
     def plain(p, t):
         run = lambda q: _run(q, cfg, key, batched=False)  # noqa: E731
         return jax.vmap(lambda x: jax.jvp(run, (p,), (x,)), out_axes=(None, 0))(t)
 
     tel0, d0 = jax.jit(plain)(params, T)
-    tel1, d1 = jax.jit(lambda p, t: closed_loop_jvp(p, cfg, key, t))(params, T)
-    for c in ("drive_freq_hz", "drive_amplitude", "d_i", "d_q", "rate_out", "quad_out"):
+    for c in CHANNELS:
         a, b = np.asarray(getattr(d0, c)), np.asarray(getattr(d1, c))
         size = np.max(np.abs(a), axis=1, keepdims=True)
         assert np.all(size > 0), c
@@ -64,29 +97,20 @@ def test_lanes_match_jax_forward_mode(case):
         assert np.max(np.abs(p0 - p1)) <= 1e-9 * np.max(np.abs(p0)), c
 
 
-def test_jacfwd_and_vmap_of_jvp_through_run_closed_loop(case):
-    """`jax.jacfwd` and `vmap(jax.jvp)` of `run_closed_loop` itself (through its
-    `custom_vmap` rule, which broke `jacfwd` before): the lanes' numbers."""
-    params, cfg, key = case
-
-    def d_i(x):
-        p = eqx.tree_at(lambda q: (q.resonator.fx_hz, q.resonator.Qx), params, (x[0], x[1]))
-        return run_closed_loop(p, cfg, key).d_i
-
-    x0 = jnp.stack([params.resonator.fx_hz, params.resonator.Qx])
-    jac = np.asarray(jax.jit(jax.jacfwd(d_i))(x0))  # (rows, 2)
-    T = _basis(params, DRIVE[:2], (1.0, 1.0))
-    _, ref = closed_loop_jvp(params, cfg, key, T)
-    ref = np.asarray(ref.d_i).T
-    np.testing.assert_allclose(jac, ref, rtol=0, atol=1e-9 * np.max(np.abs(ref)))
-    vj = jax.jit(
-        jax.vmap(lambda t: jax.jvp(d_i, (x0,), (t,))[1])  # one tangent per direction
-    )(jnp.eye(2))
-    np.testing.assert_allclose(np.asarray(vj).T, ref, rtol=0, atol=1e-9 * np.max(np.abs(ref)))
+def test_jacfwd_through_run_closed_loop(case, lanes, through_run):
+    """`jax.jacfwd` (`vmap` of `jvp`) of `run_closed_loop` itself, through its
+    `custom_vmap` rule (where it failed before): the lanes' numbers, to round-off."""
+    params, _, _ = case
+    _, (_, d) = lanes
+    _, _, jac = through_run
+    for i, s in enumerate(_scales(params)):
+        for ci, c in enumerate(CHANNELS):
+            ref = np.asarray(getattr(d, c))[i] / s
+            np.testing.assert_allclose(jac[ci, :, i], ref, rtol=0, atol=1e-9 * np.max(np.abs(ref)))
 
 
-def test_jacfwd_against_central_differences(case):
-    """`jax.jacfwd` of `run_closed_loop` against central differences of it.
+def test_jacfwd_against_central_differences(through_run):
+    """`jax.jacfwd` of `run_closed_loop` against central differences of it, from rest.
 
     Along the sense mode's frequency and the FTR's integral gain, which the drive
     loops do not see: the acquisition's discrete events (the AGC leaving its limit, the
@@ -96,20 +120,12 @@ def test_jacfwd_against_central_differences(case):
     the round-off 2ε/h with ε the run's own round-off (measured as the departure from
     linearity at a tiny step); both must stay below 1e-3 of the derivative.
     """
-    params, cfg, key = case
-    leaves = (lambda q: q.resonator.fy_hz, lambda q: q.controller.ftr_ki)
-    x0 = jnp.stack([params.resonator.fy_hz, params.controller.ftr_ki])
-
-    @jax.jit
-    def run(x):
-        p = eqx.tree_at(lambda q: (leaves[0](q), leaves[1](q)), params, (x[0], x[1]))
-        tel = run_closed_loop(p, cfg, key)
-        return jnp.stack([tel.rate_out, tel.quad_out])
-
-    jac = np.asarray(jax.jit(jax.jacfwd(run))(x0))  # (2, rows, 2)
+    run, x0, jac = through_run
     y = np.asarray(run(x0))
-    for i, h in enumerate((1e-2 * 1.0, 1e-3 * float(x0[1]))):
-        e = np.zeros(2)
+    sense = [CHANNELS.index("rate_out"), CHANNELS.index("quad_out")]
+    for i, rel in ((4, 1e-2 / float(x0[4]) * 1.0), (5, 1e-3)):
+        h = rel * float(x0[i])
+        e = np.zeros(x0.shape[0])
         e[i] = h
 
         def central(s, e=e, h=h):
@@ -118,7 +134,7 @@ def test_jacfwd_against_central_differences(case):
         d1, d2 = central(1.0), central(0.5)
         tiny = 1e-5
         eps = np.max(np.abs(np.asarray(run(x0 + tiny * e)) - y - tiny * h * jac[..., i]), 1)
-        for c in range(2):
+        for c in sense:
             allowance = np.max(np.abs(d1[c] - d2[c])) / 3 + 4 * eps[c] / h
             size = np.max(np.abs(jac[c, :, i]))
             assert size > 0 and allowance < 1e-3 * size, (i, c, allowance, size)
