@@ -23,6 +23,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.stats
 from jaxtyping import Array, Float
 
 from gyrojax.errors import (
@@ -44,7 +45,8 @@ from .table_result import MODEL_NAME as MODEL_NAME
 from .table_result import OUTLIER_SIGMA as OUTLIER_SIGMA
 from .table_result import PARAMETER_UNITS as PARAMETER_UNITS
 from .table_result import ResponseFit as ResponseFit
-from .table_start import Layout, Start, starting_point
+from .table_start import Layout, ModeCandidate, Start, starting_point
+from .table_start import mode_candidate
 
 __all__ = [
     "GROSS_FACTOR",
@@ -72,6 +74,20 @@ PRECISION_FLOOR = 1e-12
 is rounding: a table computed from the model)."""
 ROBUST_PASSES = 6
 """At most this many robust solves, re-estimating the scale between them."""
+MAX_MODES = 4
+"""The most modes `fit_response_table` chooses by itself (`modes=N` fits any number)."""
+MODES_ALPHA = 1e-3
+"""The false-alarm probability of the modes test over its whole grid of trials."""
+MODES_GRID = (400, 40)
+"""Trial frequencies × linewidths of the residual's peak test (`mode_candidate`)."""
+MODES_EXPLAINED = 0.5
+"""A further mode must remove at least this fraction of the residual's excess over the
+noise reference (repeats or second differences, `fitting.table_quality.point_noise`)."""
+MODES_CRITERION = (
+    "the residual's peak test (the best resonator in the residual, chi2 with 2 dof against "
+    "the noise, Bonferroni over its grid at 1e-3), confirmed by an F test of the fit with "
+    "the mode and its removing at least half the residual's excess over the noise"
+)
 IDENTIFICATION_LIMITS = {
     "f_hz": "the linewidth f/Q",
     "Q": "Q/2",
@@ -96,6 +112,7 @@ def fit_response_table(
     reference_freq_hz: float | None = None,
     max_evaluations: int = 2000,
     conjugate: bool | None = None,
+    modes: int | None = None,
 ) -> ResponseFit:
     """Fit the steady-state resonator model to a frequency-response table.
 
@@ -119,6 +136,10 @@ def fit_response_table(
       phase convention is $e^{+i\\omega t}$), `False` the table as it is, `None`
       (default) decides from the sense in which the response circles with frequency
       (module docstring) and says so in a note when it conjugates.
+    - `modes`: fit this many resonances (each its own f, Q, gain and phase under the
+      common delay and background), or `None` (default): as many as the residual holds,
+      up to `MAX_MODES`, by `MODES_CRITERION` (a mode the test finds but a fit with it
+      cannot identify is `NotIdentified`, naming its frequency).
 
     **Returns:** a `ResponseFit`.
 
@@ -146,6 +167,8 @@ def fit_response_table(
         raise ConfigError(
             f"reference_freq_hz must be a finite number >= 0, got {reference_freq_hz!r}"
         )
+    if modes is not None and (isinstance(modes, bool) or not isinstance(modes, int) or modes < 1):
+        raise ConfigError(f"modes must be an integer >= 1 or None (chosen), got {modes!r}")
     kw = dict(
         fit_background=bool(fit_background),
         robust=bool(robust),
@@ -153,31 +176,166 @@ def fit_response_table(
         reference_freq_hz=reference_freq_hz,
         max_evaluations=max_evaluations,
     )
-    if fit_delay is not None:
-        result = _fit_once(table, fit_delay=fit_delay, **kw)
-    else:
+    result = _fit_delay_or_not(table, fit_delay, kw)
+    want = MAX_MODES if modes is None else modes
+    while result.n_modes < want:
+        test = _another_mode(table, result)
+        if modes is None and not test["found"]:
+            break
+        cand = test["candidate"]
         try:
-            result = _fit_once(table, fit_delay=True, **kw)
-        except (NotIdentified, RecordingError) as e:
-            # RecordingError: too few frequencies for the delay's extra parameter.
-            result = _fit_once(table, fit_delay=False, **kw)
-            if getattr(e, "parameter", None) == "delay_slope_s":
-                why = (
-                    f"fitted, tau = {e.value:.3g} ± {e.std:.3g} s: its phase at "
-                    f"the resonance, 360 f tau, is known only to ±{360 * e.f_hz * e.std:.3g}°"
-                )
-            else:
-                why = "with it fitted: " + str(e).split(": ", 1)[-1]
-            result = replace(
-                result,
-                notes=(
-                    *result.notes,
-                    f"the delay slope is not identified by this band and is held at 0 "
-                    f"(reference_phase_deg includes the delay's phase at reference_freq_hz; "
-                    f"across a few linewidths a delay looks like a background); {why}",
-                ),
+            more = _fit_delay_or_not(
+                table, fit_delay, {**kw, "previous": result, "candidate": cand}
             )
+        except (NotIdentified, FitNotConverged, ResonanceNotInSweep, RecordingError) as e:
+            n = result.n_modes
+            raise NotIdentified(
+                f"{table.name}: the residual of the {n}-mode fit holds another resonance "
+                f"near {cand.f_hz:.6g} Hz (Q ~ {cand.Q:.3g}, "
+                f"{math.sqrt(test['statistic']):.3g}σ), but a {n + 1}-mode fit does not "
+                f"identify it: {str(e).split(': ', 1)[-1]}"
+                + (f"; modes={n} (CLI --modes {n}) fits {n} anyway" if modes is None else "")
+            ) from e
+        if modes is None:
+            verdict = _accept_mode(result, more, test)
+            if not verdict["accepted"]:
+                result = replace(
+                    result,
+                    notes=(*result.notes, verdict["note"]),
+                    quality={**result.quality, "modes_test": verdict["record"]},
+                )
+                break
+            more = replace(more, quality={**more.quality, "modes_test": verdict["record"]})
+        result = more
+    if modes is None and result.n_modes > 1:
+        result = replace(
+            result,
+            notes=(
+                *result.notes,
+                f"{result.n_modes} modes are fitted: the residual of the "
+                f"{result.n_modes - 1}-mode fit held another resonance "
+                f"(chosen by {MODES_CRITERION}); modes=1 (CLI --modes 1) fits one",
+            ),
+        )
+    elif modes is None and result.n_modes == MAX_MODES:
+        pass
     return replace(result, wall_s=time.perf_counter() - t0)
+
+
+def _fit_delay_or_not(table: ResponseTable, fit_delay, kw) -> ResponseFit:
+    """`_fit_once` with the delay fitted, held, or (None) fitted where the band resolves it."""
+    if fit_delay is not None:
+        return _fit_once(table, fit_delay=fit_delay, **kw)
+    previous = kw.get("previous")
+    if previous is not None and "delay_slope_s" in previous.fixed:
+        # The delay was held for fewer modes: one more mode does not resolve it better.
+        return _fit_once(table, fit_delay=False, **kw)
+    try:
+        return _fit_once(table, fit_delay=True, **kw)
+    except (NotIdentified, RecordingError) as e:
+        # RecordingError: too few frequencies for the delay's extra parameter.
+        result = _fit_once(table, fit_delay=False, **kw)
+        if getattr(e, "parameter", None) == "delay_slope_s":
+            why = (
+                f"fitted, tau = {e.value:.3g} ± {e.std:.3g} s: its phase at "
+                f"the resonance, 360 f tau, is known only to ±{360 * e.f_hz * e.std:.3g}°"
+            )
+        else:
+            why = "with it fitted: " + str(e).split(": ", 1)[-1]
+        return replace(
+            result,
+            notes=(
+                *result.notes,
+                f"the delay slope is not identified by this band and is held at 0 "
+                f"(reference_phase_deg includes the delay's phase at reference_freq_hz; "
+                f"across a few linewidths a delay looks like a background); {why}",
+            ),
+        )
+
+
+def _start_from(previous: ResponseFit, st: Start, cand: ModeCandidate | None, fit_delay):
+    """The start of a fit with the modes of `previous` (at its values) and `cand`."""
+    v = previous.value
+    tau = v("delay_slope_s") if fit_delay else 0.0
+    extra = tuple(
+        (v(f"f_hz_{k}"), v(f"Q_{k}"), v(f"gain_{k}"), v(f"reference_phase_deg_{k}"))
+        for k in range(2, previous.n_modes + 1)
+    )
+    if cand is not None:
+        extra = (*extra, cand.start(tau, previous.reference_freq_hz))
+    return replace(
+        st,
+        f_hz=v("f_hz"),
+        Q=v("Q"),
+        gain=v("gain"),
+        tau_s=tau,
+        phase_deg=v("reference_phase_deg"),
+        background=complex(v("background_re"), v("background_im")),
+        reference_freq_hz=previous.reference_freq_hz,
+        extra=extra,
+    )
+
+
+def _another_mode(table: ResponseTable, result: ResponseFit) -> dict:
+    r"""The residual's peak test: the resonator closest to the residual (`mode_candidate`)
+    and its $T = \Delta\mathrm{RSS}/\sigma^2$ ($\chi^2_2$ for one trial under white noise,
+    σ the fit's noise) against $2\ln(M/\alpha)$, α = `MODES_ALPHA` over the M trials of
+    the grid (Bonferroni)."""
+    order = np.argsort(table.freq_hz, kind="stable")
+    f = np.asarray(table.freq_hz, dtype=np.float64)[order]
+    res = np.asarray(result.residual)[order]
+    keep = ~np.isin(np.asarray(table.rows)[order], np.asarray(result.outlier_rows, int))
+    cand = mode_candidate(f[keep], res[keep], n_freq=MODES_GRID[0], n_q=MODES_GRID[1])
+    sigma = float(result.noise)
+    if cand is None or not sigma > 0:
+        return {"found": False, "candidate": cand, "statistic": 0.0, "threshold": math.inf}
+    stat = cand.delta_rss / sigma**2
+    threshold = 2.0 * math.log(MODES_GRID[0] * MODES_GRID[1] / MODES_ALPHA)
+    return {"found": stat > threshold, "candidate": cand, "statistic": stat, "threshold": threshold}
+
+
+def _accept_mode(fewer: ResponseFit, more: ResponseFit, test: dict) -> dict:
+    r"""Whether the fit with one mode more is the table's description (`MODES_CRITERION`):
+    an F test of the residual sums, $F = (\Delta\mathrm{RSS}/4)/(\mathrm{RSS}'/\nu')$
+    against the same Bonferroni level as the peak test, and the new mode explaining at
+    least `MODES_EXPLAINED` of the residual's excess over the noise reference (a smooth
+    misfit that a resonance only partly mimics is no mode)."""
+    rss0 = fewer.residual_rms**2 * 2 * fewer.diagnostics["points_fitted"]
+    rss1 = more.residual_rms**2 * 2 * more.diagnostics["points_fitted"]
+    dof1 = more.diagnostics["dof"]
+    f_stat = ((rss0 - rss1) / 4.0) / (rss1 / dof1) if rss1 > 0 else math.inf
+    f_limit = float(scipy.stats.f.isf(MODES_ALPHA / (MODES_GRID[0] * MODES_GRID[1]), 4, dof1))
+    ref = (fewer.quality or {}).get("noise", {}).get("sigma_reference")
+    ref = float(ref) * fewer.diagnostics.get("peak_scale", 1.0) if ref else 0.0
+    excess = rss0 - 2 * fewer.diagnostics["points_fitted"] * ref**2
+    explained = (rss0 - rss1) / excess if excess > 0 else 1.0
+    accepted = f_stat > f_limit and explained >= MODES_EXPLAINED
+    cand = test["candidate"]
+    k = more.n_modes
+    record = {
+        "criterion": MODES_CRITERION,
+        "candidate_f_hz": cand.f_hz,
+        "candidate_Q": cand.Q,
+        "peak_statistic": test["statistic"],
+        "peak_threshold": test["threshold"],
+        "f_statistic": f_stat,
+        "f_limit": f_limit,
+        "explained_fraction": explained,
+        "explained_limit": MODES_EXPLAINED,
+        "accepted": bool(accepted),
+    }
+    note = (
+        f"the residual looks like a resonance near {cand.f_hz:.6g} Hz (peak test "
+        f"{test['statistic']:.3g} > {test['threshold']:.3g}), but a {k}-mode fit "
+        + (
+            f"explains only {100 * explained:.0f} % of the residual's excess over the noise"
+            if f_stat > f_limit
+            else f"does not improve the residual enough (F = {f_stat:.3g} ≤ {f_limit:.3g})"
+        )
+        + f": {k - 1} mode{'s are' if k > 2 else ' is'} kept, the misfit widens the std; "
+        f"modes={k} (CLI --modes {k}) fits {k}"
+    )
+    return {"accepted": bool(accepted), "record": record, "note": note}
 
 
 def circle_sense(freq_hz, response) -> float:
@@ -233,14 +391,18 @@ def _fit_once(
     loss: str,
     reference_freq_hz: float | None,
     max_evaluations: int,
+    previous: ResponseFit | None = None,
+    candidate: ModeCandidate | None = None,
 ) -> ResponseFit:
-    """One fit with a fixed set of parameters (`fit_response_table`'s arguments)."""
+    """One fit with a fixed set of parameters (`fit_response_table`'s arguments); with
+    `previous` and `candidate`, one mode more than `previous`, started from its values."""
     name = table.name
     order = np.argsort(table.freq_hz, kind="stable")
     f = np.asarray(table.freq_hz, dtype=np.float64)[order]
     z = np.asarray(table.response, dtype=np.complex128)[order]
     rows = np.asarray(table.rows)[order]
-    lay = Layout(fit_delay, fit_background)
+    n_modes = 1 if previous is None else previous.n_modes + (candidate is not None)
+    lay = Layout(fit_delay, fit_background, n_modes)
     p = lay.p
     n_distinct = int(np.unique(f).size)
     if n_distinct < p:
@@ -250,6 +412,8 @@ def _fit_once(
             f"and many more across the resonance for useful errors"
         )
     st = starting_point(f, z, rows, name, lay, reference_freq_hz)
+    if previous is not None:
+        st = _start_from(previous, st, candidate, fit_delay)
     notes = list(table.notes)
     gross = np.abs(z) > GROSS_FACTOR * st.scale
     if np.any(gross):
@@ -338,17 +502,21 @@ def _fit_once(
     inflation = {
         nm: float(ratio[i]) if np.isfinite(ratio[i]) else 1.0 for i, nm in enumerate(names)
     }
-    quality["std_inflation"] = max(inflation[k] for k in ("f_hz", "Q", "gain"))
+    quality["std_inflation"] = max(
+        v for k, v in inflation.items() if _base(k) in ("f_hz", "Q", "gain")
+    )
     quality["std_inflation_by_parameter"] = inflation
     get = dict(zip(names, values, strict=True))
-    f0, q = get["f_hz"], get["Q"]
-    lo, hi = f0 - 0.5 * f0 / q, f0 + 0.5 * f0 / q
-    if lo < f[0] or hi > f[-1]:
-        raise ResonanceNotInSweep(
-            f"{name}: the fitted resonance f = {f0:.6f} Hz with half-power points "
-            f"{lo:.6f}–{hi:.6f} Hz (Q = {q:.4g}) is not inside the table's band "
-            f"{f[0]:.6f}–{f[-1]:.6f} Hz: a table must hold both half-power points"
-        )
+    for sfx in ["", *(f"_{k}" for k in range(2, lay.n_modes + 1))]:
+        f0, q = get["f_hz" + sfx], get["Q" + sfx]
+        lo, hi = f0 - 0.5 * f0 / q, f0 + 0.5 * f0 / q
+        if lo < f[0] or hi > f[-1]:
+            which = "resonance" if lay.n_modes == 1 else f"mode {sfx[1:] or 1}"
+            raise ResonanceNotInSweep(
+                f"{name}: the fitted {which} f = {f0:.6f} Hz with half-power points "
+                f"{lo:.6f}–{hi:.6f} Hz (Q = {q:.4g}) is not inside the table's band "
+                f"{f[0]:.6f}–{f[-1]:.6f} Hz: a table must hold both half-power points"
+            )
     span = float(f[-1] - f[0])
     _check_identified(name, names, values, cov)
 
@@ -409,6 +577,7 @@ def _fit_once(
         "band_hz": [float(f[0]), float(f[-1])],
         "dof": int(n - p),
         "noise_mad": float(s_mad * st.scale),
+        "peak_scale": float(st.scale),
         "lag1_correlation_rows": float(rho_rows),
         "lag1_correlation_freq": float(rho_freq),
         "lag1_limit": float(rho_limit),
@@ -453,42 +622,58 @@ class _Problem:
         self.f, self.z, self.lay, self.st = f, z, lay, st
         self.w = 2.0 * math.pi * f
 
-    def _parts(self, theta):
+    def _modes(self, theta):
+        """`(w0, q, h, z)` of each mode, `z` its term in units of the peak (with the delay)."""
         lay, st = self.lay, self.st
-        f0 = st.f_hz + theta[0]
-        q = st.Q * math.exp(min(max(theta[1], -50.0), 50.0))
-        g = st.gain * math.exp(min(max(theta[2], -50.0), 50.0))
         tau = theta[lay.i_tau] * 1e-6 if lay.fit_delay else 0.0
-        phi = math.radians(st.phase_deg + theta[lay.i_phi])
-        w, w0 = self.w, 2.0 * math.pi * f0
-        h = 1.0 / ((w0 - w) * (w0 + w) + 1j * w * w0 / q)
-        rot = np.exp(-1j * (2.0 * math.pi * (self.f - st.reference_freq_hz) * tau + phi))
-        zr = g * h * rot / st.scale
-        b = complex(theta[lay.i_b], theta[lay.i_b + 1]) if lay.fit_background else 0.0
-        return w0, q, h, zr, b
+        rot = np.exp(-2j * math.pi * (self.f - st.reference_freq_hz) * tau)
+        starts = [(st.f_hz, st.Q, st.gain, st.phase_deg), *st.extra]
+        at = [(0, 1, 2, lay.i_phi)] + [
+            tuple(lay.i_extra + 4 * k + j for j in range(4)) for k in range(len(st.extra))
+        ]
+        out = []
+        for (f_s, q_s, g_s, phi_s), (i_f, i_q, i_g, i_p) in zip(starts, at, strict=True):
+            f0 = f_s + theta[i_f]
+            q = q_s * math.exp(min(max(theta[i_q], -50.0), 50.0))
+            g = g_s * math.exp(min(max(theta[i_g], -50.0), 50.0))
+            phi = math.radians(phi_s + theta[i_p])
+            w0 = 2.0 * math.pi * f0
+            h = 1.0 / ((w0 - self.w) * (w0 + self.w) + 1j * self.w * w0 / q)
+            out.append((w0, q, h, g * h * rot * np.exp(-1j * phi) / st.scale))
+        return out
 
     def residual(self, theta) -> np.ndarray:
+        lay = self.lay
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-            _, _, _, zr, b = self._parts(np.asarray(theta, dtype=np.float64))
-            d = zr + b - self.z / self.st.scale
+            theta = np.asarray(theta, dtype=np.float64)
+            d = sum(m[3] for m in self._modes(theta)) - self.z / self.st.scale
+            if lay.fit_background:
+                d = d + complex(theta[lay.i_b], theta[lay.i_b + 1])
         return np.concatenate([d.real, d.imag])
 
     def jacobian(self, theta) -> np.ndarray:
         lay = self.lay
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-            w0, q, h, zr, _ = self._parts(np.asarray(theta, dtype=np.float64))
+            modes = self._modes(np.asarray(theta, dtype=np.float64))
             w = self.w
-            cols = [
-                zr * h * (-(2.0 * w0 + 1j * w / q)) * 2.0 * math.pi,  # d/d f0 (Hz)
-                zr * h * (1j * w * w0 / q),  # d/d ln Q
-                zr,  # d/d ln g
-            ]
+
+            def mode_columns(w0, q, h, zr):
+                return [
+                    zr * h * (-(2.0 * w0 + 1j * w / q)) * 2.0 * math.pi,  # d/d f0 (Hz)
+                    zr * h * (1j * w * w0 / q),  # d/d ln Q
+                    zr,  # d/d ln g
+                ]
+
+            cols = mode_columns(*modes[0])
             if lay.fit_delay:
-                cols.append(zr * (-2j * math.pi * (self.f - self.st.reference_freq_hz)) * 1e-6)
-            cols.append(zr * (-1j * math.pi / 180.0))  # d/d phi (deg)
+                zsum = sum(m[3] for m in modes)
+                cols.append(zsum * (-2j * math.pi * (self.f - self.st.reference_freq_hz)) * 1e-6)
+            cols.append(modes[0][3] * (-1j * math.pi / 180.0))  # d/d phi (deg)
             if lay.fit_background:
-                one = np.ones_like(zr)
+                one = np.ones_like(modes[0][3])
                 cols += [one, 1j * one]
+            for m in modes[1:]:
+                cols += [*mode_columns(*m), m[3] * (-1j * math.pi / 180.0)]
             c = np.stack(cols, axis=-1)
         return np.concatenate([c.real, c.imag], axis=0)
 
@@ -523,6 +708,8 @@ class _TableProblem(ResidualProblem):
     i_tau: int | None = eqx.field(static=True)
     i_phi: int = eqx.field(static=True)
     i_b: int | None = eqx.field(static=True)
+    extra: Float[Array, "m 4"]  # f, Q, gain, phase (deg) of each further mode's start
+    i_extra: int = eqx.field(static=True)
 
     @classmethod
     def of(cls, problem: _Problem, theta0, weights=None):
@@ -541,6 +728,8 @@ class _TableProblem(ResidualProblem):
             i_tau=lay.i_tau,
             i_phi=lay.i_phi,
             i_b=lay.i_b,
+            extra=jnp.asarray(np.reshape(np.asarray(st.extra, float), (-1, 4))),
+            i_extra=lay.i_extra,
         )
 
     def residual_theta(self, theta):
@@ -552,7 +741,16 @@ class _TableProblem(ResidualProblem):
         phi = jnp.deg2rad(phi_s + theta[self.i_phi])
         w, w0 = 2.0 * jnp.pi * self.f, 2.0 * jnp.pi * f0
         h = 1.0 / ((w0 - w) * (w0 + w) + 1j * w * w0 / q)
-        zr = g * h * jnp.exp(-1j * (2.0 * jnp.pi * (self.f - f_ref) * tau + phi)) / peak
+        zr = g * h * jnp.exp(-1j * phi)
+        for k in range(self.extra.shape[0]):
+            f_k, q_k, g_k, phi_k = self.extra[k]
+            t = theta[self.i_extra + 4 * k : self.i_extra + 4 * k + 4]
+            w_k = 2.0 * jnp.pi * (f_k + t[0])
+            q_k = q_k * jnp.exp(jnp.clip(t[1], -50.0, 50.0))
+            g_k = g_k * jnp.exp(jnp.clip(t[2], -50.0, 50.0))
+            h_k = 1.0 / ((w_k - w) * (w_k + w) + 1j * w * w_k / q_k)
+            zr = zr + g_k * h_k * jnp.exp(-1j * jnp.deg2rad(phi_k + t[3]))
+        zr = zr * jnp.exp(-2j * jnp.pi * (self.f - f_ref) * tau) / peak
         if self.i_b is not None:
             zr = zr + theta[self.i_b] + 1j * theta[self.i_b + 1]
         d = jnp.concatenate([zr.real - self.z[0], zr.imag - self.z[1]])
@@ -631,59 +829,78 @@ def _psi(u, loss):
 
 
 def _reported(theta, cov_theta, lay: Layout, st: Start):
-    """Values, covariance and names of the reported quantities (delta method)."""
+    """Values, covariance and names of the reported quantities (delta method): the fitted
+    parameters, then `bandwidth_hz`, `peak_amplitude` of each mode (`_2`, ... after the first)."""
     p = lay.p
-    f0 = st.f_hz + theta[0]
-    q = st.Q * math.exp(theta[1])
-    g = st.gain * math.exp(theta[2])
-    w0 = 2.0 * math.pi * f0
-    names = [*lay.names, "bandwidth_hz", "peak_amplitude"]
+    names = list(lay.names)
+    for k in range(1, lay.n_modes + 1):
+        sfx = "" if k == 1 else f"_{k}"
+        names += [f"bandwidth_hz{sfx}", f"peak_amplitude{sfx}"]
     values = np.zeros(len(names))
     D = np.zeros((len(names), p))
-    values[0], D[0, 0] = f0, 1.0
-    values[1], D[1, 1] = q, q
-    values[2], D[2, 2] = g, g
     if lay.fit_delay:
         values[lay.i_tau], D[lay.i_tau, lay.i_tau] = theta[lay.i_tau] * 1e-6, 1e-6
-    phi = st.phase_deg + theta[lay.i_phi]
-    values[lay.i_phi], D[lay.i_phi, lay.i_phi] = wrap_degrees(phi), 1.0
     if lay.fit_background:
         for k in (lay.i_b, lay.i_b + 1):
             values[k], D[k, k] = theta[k] * st.scale, st.scale
-    bw = f0 / q
-    values[p], D[p, 0], D[p, 1] = bw, 1.0 / q, -bw
-    peak = g * q / w0**2
-    values[p + 1] = peak
-    D[p + 1, 0], D[p + 1, 1], D[p + 1, 2] = -2.0 * peak / f0, peak, peak
+    starts = [(st.f_hz, st.Q, st.gain, st.phase_deg), *st.extra]
+    at = [(0, 1, 2, lay.i_phi)] + [
+        tuple(lay.i_extra + 4 * k + j for j in range(4)) for k in range(lay.n_modes - 1)
+    ]
+    for k, ((f_s, q_s, g_s, phi_s), (i_f, i_q, i_g, i_p)) in enumerate(
+        zip(starts, at, strict=True)
+    ):
+        f0 = f_s + theta[i_f]
+        q = q_s * math.exp(theta[i_q])
+        g = g_s * math.exp(theta[i_g])
+        w0 = 2.0 * math.pi * f0
+        values[i_f], D[i_f, i_f] = f0, 1.0
+        values[i_q], D[i_q, i_q] = q, q
+        values[i_g], D[i_g, i_g] = g, g
+        values[i_p], D[i_p, i_p] = wrap_degrees(phi_s + theta[i_p]), 1.0
+        j = p + 2 * k
+        bw = f0 / q
+        values[j], D[j, i_f], D[j, i_q] = bw, 1.0 / q, -bw
+        peak = g * q / w0**2
+        values[j + 1] = peak
+        D[j + 1, i_f], D[j + 1, i_q], D[j + 1, i_g] = -2.0 * peak / f0, peak, peak
     with np.errstate(invalid="ignore"):
         cov = D @ cov_theta @ D.T
     return values, cov, tuple(names)
 
 
+def _base(name: str) -> str:
+    """`f_hz_2` -> `f_hz`: the quantity a mode's parameter is."""
+    head, _, tail = name.rpartition("_")
+    return head if tail.isdigit() and head else name
+
+
 def _check_identified(name, names, values, cov):
     get = dict(zip(names, values, strict=True))
     for i, n in enumerate(names):
-        if n in ("bandwidth_hz", "peak_amplitude"):
+        if _base(n) in ("bandwidth_hz", "peak_amplitude"):
             continue
         var = cov[i, i]
         if not (np.isfinite(var) and var >= 0):
             raise NotIdentified(
-                f"{name}: {n} is not identified: its variance is {float(var)!r} (the table does "
+                f"{name}: {n} is not identified: its variance is {float(var)} (the table does "
                 f"not constrain it, or it is degenerate with another parameter)"
             )
     for i, n in enumerate(names):
         s, v = math.sqrt(cov[i, i]), values[i]
+        base = _base(n)
+        sfx = n[len(base) :]
         limit = {
-            "f_hz": get["f_hz"] / get["Q"],
-            "Q": 0.5 * get["Q"],
-            "gain": 0.5 * get["gain"],
+            "f_hz": get["f_hz" + sfx] / get["Q" + sfx] if base == "f_hz" else None,
+            "Q": 0.5 * v,
+            "gain": 0.5 * v,
             "delay_slope_s": 90.0 / (360.0 * get["f_hz"]),
             "reference_phase_deg": 90.0,
-        }.get(n)
+        }.get(base)
         if limit is not None and s > limit:
             err = NotIdentified(
-                f"{name}: {n} = {v:{FORMATS[n]}} ± {s:.3g} is not identified by this table "
-                f"(refused when its std exceeds {IDENTIFICATION_LIMITS[n]}); "
+                f"{name}: {n} = {v:{FORMATS[base]}} ± {s:.3g} is not identified by this table "
+                f"(refused when its std exceeds {IDENTIFICATION_LIMITS[base]}); "
                 + (
                     "fit_delay=False holds the delay slope at 0 (a band this narrow cannot "
                     "tell a delay from the background)"

@@ -17,6 +17,7 @@ from .table_model import response_model
 __all__ = [
     "FORMATS",
     "IDENTIFIES",
+    "MODE_QUANTITIES",
     "MODEL_NAME",
     "OUTLIER_SIGMA",
     "PARAMETER_UNITS",
@@ -58,7 +59,17 @@ FORMATS = {
     "bandwidth_hz": ".6f",
     "peak_amplitude": ".6g",
 }
-"""Print format of each reported quantity (text table, error messages)."""
+"""Print format of each reported quantity (text table, error messages); a further mode's
+`f_hz_2`, ... has the format and unit of `f_hz`."""
+MODE_QUANTITIES = (
+    "f_hz",
+    "Q",
+    "gain",
+    "reference_phase_deg",
+    "bandwidth_hz",
+    "peak_amplitude",
+)
+"""What each mode reports (`ResponseFit.modes_json`)."""
 
 
 @dataclass(frozen=True)
@@ -112,6 +123,16 @@ class ResponseFit:
     covariance_unwidened: np.ndarray | None = field(default=None, repr=False, compare=False)
     residual: np.ndarray | None = field(default=None, repr=False, compare=False)
 
+    @property
+    def n_modes(self) -> int:
+        """How many resonances the fit holds (`f_hz`, then `f_hz_2`, ...)."""
+        return 1 + sum(1 for n in self.names if n.startswith("f_hz_"))
+
+    def mode_names(self, k: int) -> dict:
+        """`{quantity: name}` of mode `k` (1: `f_hz`, ...; 2: `f_hz_2`, ...)."""
+        sfx = "" if k == 1 else f"_{k}"
+        return {q: q + sfx for q in MODE_QUANTITIES}
+
     def index(self, name: str) -> int:
         try:
             return self.names.index(name)
@@ -141,17 +162,21 @@ class ResponseFit:
             return self.covariance / np.outer(d, d)
 
     def model(self, freq_hz):
-        """The fitted complex response at `freq_hz` (Hz)."""
-        return response_model(
-            freq_hz,
-            f_hz=self.value("f_hz"),
-            Q=self.value("Q"),
-            gain=self.value("gain"),
-            delay_slope_s=self.value("delay_slope_s"),
-            reference_phase_deg=self.value("reference_phase_deg"),
-            background=complex(self.value("background_re"), self.value("background_im")),
-            reference_freq_hz=self.reference_freq_hz,
-        )
+        """The fitted complex response at `freq_hz` (Hz): every mode, the delay, the
+        background."""
+        out = complex(self.value("background_re"), self.value("background_im"))
+        for k in range(1, self.n_modes + 1):
+            m = self.mode_names(k)
+            out = out + response_model(
+                freq_hz,
+                f_hz=self.value(m["f_hz"]),
+                Q=self.value(m["Q"]),
+                gain=self.value(m["gain"]),
+                delay_slope_s=self.value("delay_slope_s"),
+                reference_phase_deg=self.value(m["reference_phase_deg"]),
+                reference_freq_hz=self.reference_freq_hz,
+            )
+        return out
 
     def to_json(self) -> dict:
         """The `gyrojax-fit/1` object of a table fit (the sweep fit's shape, plus the
@@ -170,7 +195,7 @@ class ResponseFit:
                 }
                 for n in self.names
             },
-            "units": {n: PARAMETER_UNITS[n] for n in (*self.names, *self.fixed)},
+            "units": {n: PARAMETER_UNITS[_base(n)] for n in (*self.names, *self.fixed)},
             "fixed": {k: float(v) for k, v in self.fixed.items()},
             "reference_freq_hz": float(self.reference_freq_hz),
             "residual_rms": float(self.residual_rms),
@@ -189,7 +214,25 @@ class ResponseFit:
             "wall_s": float(self.wall_s),
             "notes": list(self.notes),
             "quality": _finite(self.quality),
+            **({"modes": self.modes_json()} if self.n_modes > 1 else {}),
         }
+
+    def modes_json(self) -> list:
+        """Per mode (mode 1 first: the one whose peak the start found), `{quantity:
+        {value, std, std_unwidened}}` of f_hz, Q, gain, reference_phase_deg,
+        bandwidth_hz and peak_amplitude."""
+        return [
+            {
+                q: {
+                    "name": n,
+                    "value": self.value(n),
+                    "std": self.std(n),
+                    "std_unwidened": self.std_unwidened(n),
+                }
+                for q, n in self.mode_names(k).items()
+            }
+            for k in range(1, self.n_modes + 1)
+        ]
 
     def table(self, truth: dict | None = None) -> str:
         """A text table: value ±1σ per quantity (the value to the digits its std supports),
@@ -201,10 +244,10 @@ class ResponseFit:
             head += f" {'truth':>20} {'error':>11} {'err/std':>8}"
         lines = [head]
         for n in (*self.names, *self.fixed):
-            fmt = FORMATS[n]
+            fmt = FORMATS[_base(n)]
             v, s = self.value(n), self.std(n)
             shown = format_at_spread(v, s) if n in self.names and s > 0 else f"{v:{fmt}}"
-            line = f"{n:<20} {PARAMETER_UNITS[n]:<9} {shown:>20} "
+            line = f"{n:<20} {PARAMETER_UNITS[_base(n)]:<9} {shown:>20} "
             line += f"{format_spread(s):>11}" if n in self.names else f"{'(fixed)':>11}"
             if truth and n in truth:
                 t = float(truth[n])
@@ -218,6 +261,12 @@ class ResponseFit:
                 f"±1σ widened ×{q['std_inflation']:.3g} ({', '.join(q['flags'])}; see the notes)"
             )
         return "\n".join(lines)
+
+
+def _base(name: str) -> str:
+    """`f_hz_2` -> `f_hz`: the quantity a further mode's parameter is."""
+    head, _, tail = name.rpartition("_")
+    return head if tail.isdigit() and head else name
 
 
 def _finite(obj):

@@ -5,6 +5,8 @@ running median of $|z|$ is taken (a single spike cannot become the peak); its pe
 $f_0$, its half-power width $Q$; a grid over $(f_0, Q)$ around them, each point solved
 exactly for the linear $(g e^{-i\varphi}, b)$ (variable projection), picks the best; the
 weighted slope of the phase left after dividing out that resonator gives $\tau$.
+A further mode starts from `mode_candidate`, the resonator that best describes a fit's
+residual (docs/design.md §5, "Lab tables: several modes").
 """
 
 from __future__ import annotations
@@ -18,21 +20,30 @@ from gyrojax.errors import ResonanceNotInSweep
 
 from .parameters import wrap_degrees
 
-__all__ = ["Layout", "Start", "starting_point"]
+__all__ = ["Layout", "ModeCandidate", "Start", "mode_candidate", "starting_point"]
+
+MODE_PARAMETERS = ("f_hz", "Q", "gain", "reference_phase_deg")
+"""What each mode after the first adds, named with its number: `f_hz_2`, `Q_2`, ..."""
 
 
 class Layout:
-    """Which parameters are fitted, and where each sits in $\\theta$."""
+    """Which parameters are fitted, and where each sits in $\\theta$: the first mode's
+    f, Q, gain, [delay slope], reference phase, [background], then four per further mode
+    (`MODE_PARAMETERS`, from index `i_extra`)."""
 
-    def __init__(self, fit_delay: bool, fit_background: bool):
+    def __init__(self, fit_delay: bool, fit_background: bool, n_modes: int = 1):
         self.fit_delay = bool(fit_delay)
         self.fit_background = bool(fit_background)
+        self.n_modes = int(n_modes)
         names = ["f_hz", "Q", "gain"]
         if self.fit_delay:
             names.append("delay_slope_s")
         names.append("reference_phase_deg")
         if self.fit_background:
             names += ["background_re", "background_im"]
+        self.i_extra = len(names)
+        for k in range(2, self.n_modes + 1):
+            names += [f"{n}_{k}" for n in MODE_PARAMETERS]
         self.names = tuple(names)
         self.p = len(names)
         self.i_tau = names.index("delay_slope_s") if self.fit_delay else None
@@ -61,6 +72,8 @@ class Start:
     background: complex
     scale: float
     reference_freq_hz: float
+    extra: tuple = ()
+    """`(f_hz, Q, gain, phase_deg)` of each mode after the first."""
 
 
 def _median3(a: np.ndarray) -> np.ndarray:
@@ -161,3 +174,58 @@ def starting_point(f, z, rows, name, lay: Layout, reference_freq_hz) -> Start:
         scale=peak,
         reference_freq_hz=fr,
     )
+
+
+@dataclass(frozen=True)
+class ModeCandidate:
+    """The resonator that best describes a residual: its `f_hz`, `Q`, complex amplitude
+    `c` ($c\\,H(f)$, table unit), and `delta_rss`, the residual's squared norm it removes."""
+
+    f_hz: float
+    Q: float
+    c: complex
+    delta_rss: float
+
+    def start(self, tau_s: float, reference_freq_hz: float) -> tuple:
+        """`(f_hz, Q, gain, phase_deg)` for `Start.extra`, under the common delay."""
+        c = self.c * np.exp(2j * math.pi * (self.f_hz - reference_freq_hz) * tau_s)
+        return (self.f_hz, self.Q, abs(c), wrap_degrees(-math.degrees(np.angle(c))))
+
+
+def mode_candidate(f, res, *, n_freq: int = 400, n_q: int = 40):
+    r"""The resonator $c\,H(f; f_1, Q_1)$ closest to the complex residual `res` at the
+    sorted frequencies `f`: a grid of $f_1$ over the band and $Q_1$ from a linewidth of
+    the band's span down to one of two frequency steps (both half-power points inside
+    the band), $c$ solved exactly (projection). None when no grid point fits the band."""
+    f = np.asarray(f, dtype=np.float64)
+    res = np.asarray(res, dtype=np.complex128)
+    lo, hi = float(f[0]), float(f[-1])
+    span = hi - lo
+    steps = np.diff(np.unique(f))
+    if not span > 0 or steps.size == 0:
+        return None
+    step = max(float(np.median(steps)), 1e-12 * hi)
+    f1 = np.linspace(lo, hi, n_freq)
+    bw = np.exp(np.linspace(math.log(span), math.log(2.0 * step), n_q))
+    F1, BW = np.meshgrid(f1, bw, indexing="ij")
+    inside = (F1 - 0.5 * BW >= lo) & (F1 + 0.5 * BW <= hi)
+    F1, BW = F1[inside], BW[inside]
+    if F1.size == 0:
+        return None
+    best = None
+    w = 2.0 * math.pi * f
+    for chunk in np.array_split(np.arange(F1.size), max(1, F1.size * f.size // 2_000_000)):
+        w0 = 2.0 * math.pi * F1[chunk]
+        q = F1[chunk] / BW[chunk]
+        h = 1.0 / (
+            (w0[None, :] - w[:, None]) * (w0[None, :] + w[:, None])
+            + 1j * w[:, None] * (w0 / q)[None, :]
+        )
+        norm2 = np.sum(np.abs(h) ** 2, axis=0)
+        proj = np.conj(h).T @ res
+        gain = np.abs(proj) ** 2 / norm2
+        k = int(np.argmax(gain))
+        if best is None or gain[k] > best[0]:
+            best = (float(gain[k]), float(F1[chunk][k]), float(q[k]), complex(proj[k] / norm2[k]))
+    d, f_best, q_best, c = best
+    return ModeCandidate(f_hz=f_best, Q=q_best, c=c, delta_rss=d)
