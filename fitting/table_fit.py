@@ -45,8 +45,7 @@ from .table_result import MODEL_NAME as MODEL_NAME
 from .table_result import OUTLIER_SIGMA as OUTLIER_SIGMA
 from .table_result import PARAMETER_UNITS as PARAMETER_UNITS
 from .table_result import ResponseFit as ResponseFit
-from .table_start import Layout, ModeCandidate, Start, starting_point
-from .table_start import mode_candidate
+from .table_start import Layout, ModeCandidate, Start, mode_candidate, starting_point
 
 __all__ = [
     "GROSS_FACTOR",
@@ -80,13 +79,17 @@ MODES_ALPHA = 1e-3
 """The false-alarm probability of the modes test over its whole grid of trials."""
 MODES_GRID = (400, 40)
 """Trial frequencies × linewidths of the residual's peak test (`mode_candidate`)."""
-MODES_EXPLAINED = 0.5
-"""A further mode must remove at least this fraction of the residual's excess over the
-noise reference (repeats or second differences, `fitting.table_quality.point_noise`)."""
+MODES_EXPLAINED = 0.9
+"""A further mode must leave a residual at the noise reference (repeats or second
+differences, `fitting.table_quality.point_noise`) within `MODES_LEFT_SD` of its spread,
+or remove at least this fraction of the residual's excess over it: a misfit of the peak's
+shape (a nonlinear or drifting resonance) that a second resonance only partly mimics is
+not taken for one."""
+MODES_LEFT_SD = 3.0
 MODES_CRITERION = (
     "the residual's peak test (the best resonator in the residual, chi2 with 2 dof against "
     "the noise, Bonferroni over its grid at 1e-3), confirmed by an F test of the fit with "
-    "the mode and its removing at least half the residual's excess over the noise"
+    "the mode, which must leave a residual at the noise or remove 90 % of its excess"
 )
 IDENTIFICATION_LIMITS = {
     "f_hz": "the linewidth f/Q",
@@ -207,6 +210,20 @@ def fit_response_table(
                 break
             more = replace(more, quality={**more.quality, "modes_test": verdict["record"]})
         result = more
+    if modes is not None:
+        test = _another_mode(table, result)
+        if test["found"]:
+            c = test["candidate"]
+            result = replace(
+                result,
+                notes=(
+                    *result.notes,
+                    f"the residual of this {result.n_modes}-mode fit holds another resonance "
+                    f"near {c.f_hz:.6g} Hz (Q ~ {c.Q:.3g}; the residual's peak test "
+                    f"{test['statistic']:.3g} > {test['threshold']:.3g}): modes=None (CLI "
+                    f"--modes auto) decides whether to fit it",
+                ),
+            )
     if modes is None and result.n_modes > 1:
         result = replace(
             result,
@@ -217,8 +234,6 @@ def fit_response_table(
                 f"(chosen by {MODES_CRITERION}); modes=1 (CLI --modes 1) fits one",
             ),
         )
-    elif modes is None and result.n_modes == MAX_MODES:
-        pass
     return replace(result, wall_s=time.perf_counter() - t0)
 
 
@@ -300,16 +315,23 @@ def _accept_mode(fewer: ResponseFit, more: ResponseFit, test: dict) -> dict:
     against the same Bonferroni level as the peak test, and the new mode explaining at
     least `MODES_EXPLAINED` of the residual's excess over the noise reference (a smooth
     misfit that a resonance only partly mimics is no mode)."""
-    rss0 = fewer.residual_rms**2 * 2 * fewer.diagnostics["points_fitted"]
-    rss1 = more.residual_rms**2 * 2 * more.diagnostics["points_fitted"]
-    dof1 = more.diagnostics["dof"]
+    q0, q1 = fewer.quality["noise"], more.quality["noise"]
+    dof0, dof1 = fewer.diagnostics["dof"], more.diagnostics["dof"]
+    rss0, rss1 = q0["sigma_residual"] ** 2 * dof0, q1["sigma_residual"] ** 2 * dof1  # peak units
     f_stat = ((rss0 - rss1) / 4.0) / (rss1 / dof1) if rss1 > 0 else math.inf
     f_limit = float(scipy.stats.f.isf(MODES_ALPHA / (MODES_GRID[0] * MODES_GRID[1]), 4, dof1))
-    ref = (fewer.quality or {}).get("noise", {}).get("sigma_reference")
-    ref = float(ref) * fewer.diagnostics.get("peak_scale", 1.0) if ref else 0.0
-    excess = rss0 - 2 * fewer.diagnostics["points_fitted"] * ref**2
-    explained = (rss0 - rss1) / excess if excess > 0 else 1.0
-    accepted = f_stat > f_limit and explained >= MODES_EXPLAINED
+    # What is left above the noise reference, against its own spread (chi2 and the
+    # reference's uncertainty): white noise leaves 0 ± sd.
+    ref, ref_dof = q1["sigma_reference"], q1["reference_dof"]
+    if math.isfinite(ref) and ref > 0 and ref_dof > 0:
+        left = rss1 - dof1 * ref**2
+        sd = ref**2 * math.sqrt(2.0 * dof1 + 2.0 * dof1**2 / ref_dof)
+        excess = rss0 - dof0 * ref**2
+        explained = (rss0 - rss1) / excess if excess > 0 else 1.0
+        white = left <= MODES_LEFT_SD * sd
+    else:
+        explained, white = 1.0, True
+    accepted = f_stat > f_limit and (white or explained >= MODES_EXPLAINED)
     cand = test["candidate"]
     k = more.n_modes
     record = {
@@ -325,15 +347,16 @@ def _accept_mode(fewer: ResponseFit, more: ResponseFit, test: dict) -> dict:
         "accepted": bool(accepted),
     }
     note = (
-        f"the residual looks like a resonance near {cand.f_hz:.6g} Hz (peak test "
-        f"{test['statistic']:.3g} > {test['threshold']:.3g}), but a {k}-mode fit "
+        f"the residual has structure near {cand.f_hz:.6g} Hz that one more resonance "
         + (
-            f"explains only {100 * explained:.0f} % of the residual's excess over the noise"
+            f"would describe only in part ({100 * explained:.0f} % of the residual's excess "
+            f"over the noise)"
             if f_stat > f_limit
-            else f"does not improve the residual enough (F = {f_stat:.3g} ≤ {f_limit:.3g})"
+            else f"does not describe (F = {f_stat:.3g} ≤ {f_limit:.3g})"
         )
-        + f": {k - 1} mode{'s are' if k > 2 else ' is'} kept, the misfit widens the std; "
-        f"modes={k} (CLI --modes {k}) fits {k}"
+        + f": no further mode is fitted (a peak whose shape is not a resonator's: a "
+        f"nonlinear or drifting resonance?), the misfit widens the std; modes={k} "
+        f"(CLI --modes {k}) fits {k} modes anyway"
     )
     return {"accepted": bool(accepted), "record": record, "note": note}
 
@@ -577,7 +600,6 @@ def _fit_once(
         "band_hz": [float(f[0]), float(f[-1])],
         "dof": int(n - p),
         "noise_mad": float(s_mad * st.scale),
-        "peak_scale": float(st.scale),
         "lag1_correlation_rows": float(rho_rows),
         "lag1_correlation_freq": float(rho_freq),
         "lag1_limit": float(rho_limit),

@@ -183,6 +183,16 @@ def register(subparsers) -> None:
         "it is conjugated",
     )
     table.add_argument(
+        "--modes",
+        type=modes_count,
+        default=None,
+        metavar="N|auto",
+        help="fit N resonances (each its own f, Q, gain and phase, under a common delay "
+        "slope and background); default auto: as many as the residual holds (up to 4), "
+        "by the residual's peak test confirmed by an F test (docs/design.md §5); a mode the "
+        "test finds but the fit cannot identify exits 6, naming its frequency",
+    )
+    table.add_argument(
         "--no-background",
         dest="background",
         action="store_false",
@@ -204,6 +214,19 @@ def register(subparsers) -> None:
     )
     add_progress(parser)
     parser.set_defaults(func=run)
+
+
+def modes_count(text: str) -> int | None:
+    """`--modes 2` -> 2, `--modes auto` -> None."""
+    if text.strip().lower() == "auto":
+        return None
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1 or 'auto', got {text!r}")
+    return n
 
 
 def column_map(text: str) -> dict[str, str]:
@@ -268,6 +291,7 @@ def fit_table_file(args, path):
         fit_background=args.background,
         robust=args.robust,
         conjugate=args.conjugate,
+        modes=args.modes,
     )
     return table, with_clock(args, result)
 
@@ -324,6 +348,7 @@ def check_telemetry_options(args) -> None:
         ("--no-background", not args.background),
         ("--s-param", args.s_param is not None),
         ("--conjugate", args.conjugate is not None),
+        ("--modes", args.modes is not None),
     ):
         if given:
             raise UsageError(f"{flag} does not apply to closed-loop telemetry recordings")
@@ -383,6 +408,7 @@ def check_sweep_options(args) -> None:
         ("--no-background", not args.background),
         ("--s-param", args.s_param is not None),
         ("--conjugate", args.conjugate is not None),
+        ("--modes", args.modes is not None),
     ):
         if given:
             raise UsageError(f"{flag} applies to frequency-response tables (see --table)")
