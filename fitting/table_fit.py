@@ -201,6 +201,11 @@ def fit_response_table(
             ) from e
         if modes is None:
             verdict = _accept_mode(result, more, test)
+            if not verdict["accepted"] and verdict["f_passed"] and more.n_modes < want:
+                # Several modes: one more may explain only part; two more a white residual.
+                ahead = _look_ahead(table, fit_delay, kw, result, more)
+                if ahead is not None:
+                    more, verdict = ahead
             if not verdict["accepted"]:
                 result = replace(
                     result,
@@ -291,6 +296,25 @@ def _start_from(previous: ResponseFit, st: Start, cand: ModeCandidate | None, fi
     )
 
 
+def _look_ahead(table, fit_delay, kw, fewer: ResponseFit, more: ResponseFit):
+    """`(fit, verdict)` with two modes more than `fewer` when the second of them is found
+    by the peak test and leaves a residual at the noise (`_accept_mode`'s `white`), else
+    None."""
+    test = _another_mode(table, more)
+    if not test["found"]:
+        return None
+    try:
+        two = _fit_delay_or_not(
+            table, fit_delay, {**kw, "previous": more, "candidate": test["candidate"]}
+        )
+    except (NotIdentified, FitNotConverged, ResonanceNotInSweep, RecordingError):
+        return None
+    verdict = _accept_mode(more, two, test)
+    if not (verdict["f_passed"] and verdict["white"]):
+        return None
+    return two, verdict
+
+
 def _another_mode(table: ResponseTable, result: ResponseFit) -> dict:
     r"""The residual's peak test: the resonator closest to the residual (`mode_candidate`)
     and its $T = \Delta\mathrm{RSS}/\sigma^2$ ($\chi^2_2$ for one trial under white noise,
@@ -358,7 +382,13 @@ def _accept_mode(fewer: ResponseFit, more: ResponseFit, test: dict) -> dict:
         f"nonlinear or drifting resonance?), the misfit widens the std; modes={k} "
         f"(CLI --modes {k}) fits {k} modes anyway"
     )
-    return {"accepted": bool(accepted), "record": record, "note": note}
+    return {
+        "accepted": bool(accepted),
+        "f_passed": bool(f_stat > f_limit),
+        "white": bool(white),
+        "record": record,
+        "note": note,
+    }
 
 
 def circle_sense(freq_hz, response) -> float:
@@ -725,7 +755,7 @@ class _TableProblem(ResidualProblem):
     scale: Float[Array, " p"]
     f: Float[Array, " n"]
     z: Float[Array, "2 n"]  # real and imaginary parts, in units of the peak
-    weights: Float[Array, " 2n"]
+    weights: Float[Array, " r"]  # 2n: the real then imaginary parts
     start: Float[Array, " 6"]
     i_tau: int | None = eqx.field(static=True)
     i_phi: int = eqx.field(static=True)
