@@ -5,12 +5,13 @@ result `fitting.table_result.ResponseFit`. A table identifies $f_0$, $Q$, $g$, t
 slope and a reference phase, not a sweep's absolute $\varphi_e$; a delay not identified
 across a narrow band is held at 0 with a note. The fit is `fitting.solver.solve` on the
 real and imaginary residuals, iid or robust (Huber, `soft_l1`, with Huber's sandwich
-covariance); outliers are reported by file row, drift by lag-1 correlations.
+covariance); outliers are reported by file row, drift by lag-1 correlations. Several
+modes: as many as the residual's peak test, confirmed by an F test, finds, or `modes=N`.
 
 Public names: `fit_response_table`, `circle_sense`, `HUBER_C`, `LOSSES`, `GROSS_FACTOR`,
-`IDENTIFICATION_LIMITS`, `OUTLIER_SIGMA`.
+`IDENTIFICATION_LIMITS`, `OUTLIER_SIGMA`, `MAX_MODES`, `MODES_ALPHA`, `MODES_CRITERION`.
 
-docs/design.md §5 ("Lab tables": what they identify, fit and errors, refusals).
+docs/design.md §5 ("Lab tables": fit and errors, quality, several modes).
 """
 
 from __future__ import annotations

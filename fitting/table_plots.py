@@ -15,7 +15,8 @@ __all__ = ["plot_response_fit"]
 
 
 def plot_response_fit(table: ResponseTable, result: ResponseFit, path=None):
-    """Three panels against frequency: $|z|$ (log), phase, and standardised residuals.
+    """Three panels against frequency, $|z|$ (log), phase and standardised residuals, and
+    the complex plane (the resonance circle) beside them.
 
     Data are points, the model a line over the band; outlier rows are circled and named.
     The data's phase is drawn on the model's branch (within ±180° of it), so a table
@@ -52,9 +53,21 @@ def plot_response_fit(table: ResponseTable, result: ResponseFit, path=None):
     res = (z - model_data) / sigma
     is_out = np.isin(rows, np.asarray(result.outlier_rows, dtype=np.int64))
 
-    fig, (ax_a, ax_p, ax_r) = plt.subplots(
-        3, 1, figsize=(8.0, 9.0), sharex=True, constrained_layout=True
-    )
+    fig = plt.figure(figsize=(13.0, 9.0), constrained_layout=True)
+    grid = fig.add_gridspec(3, 2, width_ratios=(1.6, 1.0))
+    ax_a = fig.add_subplot(grid[0, 0])
+    ax_p = fig.add_subplot(grid[1, 0], sharex=ax_a)
+    ax_r = fig.add_subplot(grid[2, 0], sharex=ax_a)
+    ax_c = fig.add_subplot(grid[:, 1])
+    # The complex plane: a resonance is a circle, the background its offset from 0.
+    ax_c.plot(z.real, z.imag, ".", color="k", ms=4)
+    ax_c.plot(model_dense.real, model_dense.imag, color="tab:orange", lw=1.2)
+    ax_c.plot([0.0], [0.0], "+", color="0.4")
+    ax_c.set_aspect("equal", adjustable="datalim")
+    ax_c.set_xlabel("Re z (table unit)")
+    ax_c.set_ylabel("Im z (table unit)")
+    ax_c.set_title("complex plane")
+    ax_c.grid(alpha=0.3)
     amp = np.abs(z)
     pos = amp > 0
     ax_a.semilogy(f[pos], amp[pos], ".", color="k", ms=4, label="data")
@@ -72,6 +85,7 @@ def plot_response_fit(table: ResponseTable, result: ResponseFit, path=None):
         ring = dict(ms=10, mfc="none", mec="tab:red", mew=1.2, ls="none")
         ax_a.plot(f[is_out & pos], amp[is_out & pos], "o", label="outlier", **ring)
         ax_p.plot(f[is_out], phase_data[is_out], "o", **ring)
+        ax_c.plot(z.real[is_out], z.imag[is_out], "o", **ring)
         # Outliers beyond the axis are drawn at its edge (triangles) and labelled.
         edge = 0.93 * lim
         for fx, row, r in zip(f[is_out], rows[is_out], res[is_out], strict=True):

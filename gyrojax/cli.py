@@ -157,8 +157,16 @@ def enable_compilation_cache() -> None:
             os.environ.setdefault(name.upper(), str(value))
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """An argparse parser whose usage errors are one line and a `--help` hint (exit 2);
+    its subcommands' parsers are of the same class."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="gyrojax",
         description=(
             "Differentiable model of a MEMS Coriolis vibratory gyroscope and its digital "
