@@ -23,9 +23,9 @@ __all__ = ["response_model"]
 def response_model(
     freq_hz,
     *,
-    f_hz: float,
+    f_hz: float | np.ndarray,
     Q: float,
-    gain: float,
+    gain: float | np.ndarray,
     delay_slope_s: float = 0.0,
     reference_phase_deg: float = 0.0,
     background: complex = 0.0,
