@@ -507,7 +507,9 @@ def test_json_shape(tmp_path):
     assert obj["outliers"] == [42] and obj["outlier_threshold_sigma"] == OUTLIER_SIGMA
     assert obj["covariance"]["names"] == list(params)
     assert obj["residual_rms"] > 0 and obj["noise"] > 0
-    off = fit_response_table(ResponseTable.from_arrays(f, z), fit_background=False)
+    # One mode asked for: the background left unfitted would pass the peak test for a
+    # second mode (which the refit then cannot hold: a refusal naming it).
+    off = fit_response_table(ResponseTable.from_arrays(f, z), fit_background=False, modes=1)
     assert "background_re" not in off.to_json()["parameters"]
     assert off.value("background_im") == 0.0 and off.std("background_im") == 0.0
     assert "(fixed)" in off.table()
