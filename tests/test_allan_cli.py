@@ -244,7 +244,7 @@ def test_telemetry_recording(capsys):
 @pytest.mark.parametrize(
     "columns, extra, message",
     [
-        (None, [], "file not found"),
+        (None, [], "does not exist"),
         ({"time_s": [0.0, 0.1, 0.2, 0.3], "w": [1.0] * 4}, [], "missing column 'rate_dps'"),
         ({"time_s": [0.0, 0.1, 0.1, 0.3], "rate_dps": [1.0] * 4}, [], "row 4.*does not increase"),
         ({"time_s": [0.0, 0.1, 0.2, 0.4, 0.5], "rate_dps": [1.0] * 5}, [], "row 5.*time step"),

@@ -36,7 +36,8 @@ def _interrupted(argv, delay_s: float, cwd: Path) -> subprocess.CompletedProcess
         capture_output=True,
         text=True,
         timeout=120,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        # JAX_PLATFORMS=cpu: no probe for accelerators, whose warnings would reach stderr.
+        env={**os.environ, "PYTHONUNBUFFERED": "1", "JAX_PLATFORMS": "cpu"},
     )
 
 
