@@ -269,19 +269,8 @@ def test_device_far_from_the_controller_centre_fits_to_round_off(tmp_path):
     assert r.quality.fit_from_s > 1.0  # the acquisition (|phase error| > 2°) is not fitted
 
 
-@pytest.fixture
-def no_persistent_cache():
-    """JAX's persistent compilation cache off for one test: in a full-suite run (two
-    workers and the CLI calls sharing one cache folder) a worker crashed with a
-    segmentation fault inside JAX's read of a cached executable during this test."""
-    was = jax.config.jax_enable_compilation_cache
-    jax.config.update("jax_enable_compilation_cache", False)
-    yield
-    jax.config.update("jax_enable_compilation_cache", was)
-
-
 @pytest.mark.slow
-def test_coverage_over_seeds(short_sweep, tmp_path, no_persistent_cache):
+def test_coverage_over_seeds(short_sweep, tmp_path):
     """The reported std are honest: 20 seeds of the short pf-sweep.
 
     Every error within 4σ; per quantity, the count within 1σ and 2σ inside the central
