@@ -12,8 +12,7 @@ Measures, on the bundled 20 s chirp (4 M controller steps):
 Times are medians of `--repeats` calls after a warm-up call. Writes
 `benchmarks/results/posterior.md`.
 
-Usage: `python benchmarks/bench_posterior.py [--repeats N] [--output PATH]`.
-"""
+Usage: `python benchmarks/bench_posterior.py [--repeats N] [--output PATH]`."""
 
 from __future__ import annotations
 

@@ -12,8 +12,7 @@ Public API (the rest is private to its module; docs/design.md §6, §10, §11):
   `NotIdentified` (alias `ParameterNotIdentified`), `ChainNotConverged`, `SurrogateMismatch`
 - posterior: `sweep_posterior`, `PosteriorResult`, `plot_corner`
 - the online compensator: `online_reading`, `posterior_draws`, `compare_online`,
-  `predict_online_phase`, `plot_compare`
-"""
+  `predict_online_phase`, `plot_compare`"""
 
 from gyrojax import _x64  # noqa: F401
 

@@ -1,41 +1,12 @@
-r"""Identify $f$, $Q$, loop delay and drive gain from closed-loop telemetry (docs/design.md §15).
+r"""Identify $f$, $Q$, loop delay and drive gain from closed-loop telemetry.
 
-`fit_closed_loop` fits a `gyrojax-telemetry/1` recording (a P-F sweep of the phase
-setpoint, or any run where the lock phase moves, such as the compensator switching on)
-by differentiating the closed-loop simulator (`fitting.closed_loop_model`) through the
-recorded locked frequency, drive level, $D_I$, $D_Q$ (and $\varphi_0$, $D_{ref}$ when the
-compensator runs): every row from the drive loops' first lock (`first_lock_row`; the
-acquisition from rest switches the loops' limits, so it is simulated but not fitted),
-the transients after each setpoint step included.
-
-**Estimator.** Weighted least squares, each channel scaled by its noise level
-$\sigma_c$ (`channel_noise`: the robust spread of the data at a 25-row lag, fixed before
-the fit so that the objective does not move under the solver), solved by the project's
-optimistix solver stepped from the host (`fitting.solver.solve_stepwise`: one
-forward-mode Jacobian per trial point; every evaluation shows in a tqdm bar) from the
-P-F start (`fitting.closed_loop_start`).
-
-**Uncertainty.** The telemetry's noise is filtered by the loops and the demodulator
-LPFs: the residuals are correlated over tens of rows (the LPF), over the resonator's
-$2Q/\omega_x$ (the force noise moves amplitude and phase), and across channels (the
-PLL's frequency and $D_I$ move together). Treating rows as independent would understate
-the std 20-30 fold. The covariance is the sandwich $A^{-1}\hat\Omega A^{-1}$,
-$A = J^\top J$, with $\hat\Omega$ the second moment of the score $J^\top e_k$ over
-`noise_runs` simulated noise realisations $e_k$ of the recording's own configuration at
-the fit (`_simulated_covariance`, `fitting.closed_loop_model.noise_realisations`),
-scaled per channel to the data's residual variance. Without them (`noise_runs=0`, or a
-recording whose noise is off) it is the Newey–West (Bartlett-kernel) long-run covariance
-of the per-row score $s_n = \sum_c J_{cn}r_{cn}$ (all channels of a row together),
-bandwidth `hac_bandwidth` from the residual's own correlation length: no noise model,
-but a bandwidth of hundreds of rows against the resonator's correlation time, so ~20 %
-scatter; it is reported beside the default (`ClosedLoopQuality.hac_ratio`). Coverage is
-tested over seeds (tests/test_closed_loop_fit.py).
-
-**Goodness of fit.** The settled levels of the residual (each dwell's tail, frequency
-and drive level) are tested against the noise of such a mean (from the realisations,
-else the long-run variance): a $\chi^2$ that the noise
-alone would exceed with probability $< 10^{-3}$ flags a model mismatch, and the std are
-then widened by $\sqrt{\chi^2/\mathrm{dof}}$ (a $\chi^2$-scaled covariance).
+`fit_closed_loop(recording)` fits a `gyrojax-telemetry/1` recording whose lock phase
+moves (a P-F sweep of the phase setpoint, or the compensator switching on) by
+differentiating the closed-loop simulator, rows from the first lock on, each channel in
+units of its noise (`channel_noise`); `ClosedLoopProblem` is solved by
+`fitting.solver.solve_stepwise`. The covariance is the score's sandwich over simulated
+noise runs or Newey–West (`long_run_covariance`, `hac_bandwidth`); a settled-level χ²
+test flags a mismatch (`ClosedLoopQuality`). docs/design.md §15.
 """
 
 from __future__ import annotations

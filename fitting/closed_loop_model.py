@@ -1,24 +1,11 @@
 r"""The closed-loop simulator as a differentiable model of a telemetry recording.
 
-`ClosedLoopModel` maps the fit's $\theta$ (`fitting.parameters.RESONATOR`: $f$, $\log Q$,
-$\tau$ in µs, $\log g$ around a `ParameterReference`) to the recorded channels by
-running the whole loop of `gyrojax.loop` (PLL, AGC, FTR, compensator, demodulator LPFs)
-from rest, as the recording's sidecar describes it, with the drive mode replaced:
-
-- $f$, $Q$ and $\tau$ are the device at the temperature of $t = 0$ (the sidecar's
-  `truth` convention); the `Thermal` coefficients map them to the reference temperature
-  the resonator holds;
-- the gain $g$ = ADC gain × DAC gain of the drive: the model scales the drive DAC and
-  keeps the ADC, which fixes the displacement the AGC holds (only the product is
-  identified, and the sense mode sees the drive through the displacement);
-- everything else (sense mode, couplings, converters of the sense axis, controller
-  gains, the phase-setpoint program, rate and temperature tables) is read from the
-  sidecar; its `truth` block is never read.
-
-The model has no noise and an ideal ADC: it is the mean of the recording (the ADC's
-rounding of a 16-bit drive signal averages out in the LPFs; `jnp.round` would also
-zero every derivative). Its Jacobian comes from `gyrojax.loop.closed_loop_jvp`: four
-forward-mode tangents carried through the run as lanes beside the primal.
+`ClosedLoopModel` maps the fit's $\theta$ ($f$, $\log Q$, $\tau$, $\log g$ about a
+`ParameterReference`) to the recorded channels by running the recording's own loop from
+rest, noise-free with an ideal ADC, the drive mode replaced (`params_at`), and gives its
+Jacobian by forward-mode tangents (`values_and_jacobian`); `noise_realisations`
+simulates what the recording's noise does to the channels; `fit_channels`,
+`model_config`. Its `truth` block is never read. docs/design.md §15.
 """
 
 from __future__ import annotations

@@ -1,24 +1,10 @@
-r"""The start of a closed-loop fit: settled levels and the P-F relations they obey.
+r"""Where a closed-loop fit starts: settled levels and the P-F relations.
 
-In a settled lock the drive PLL holds the resonator where its phase plus the loop's
-equals the controller's (docs/design.md §15). With $\psi = \varphi_e(f) + \varphi_s -
-\varphi_0$ (electronics phase at the locked frequency, phase setpoint, demodulation
-phase) the locked frequency and the AGC's drive level $a_d$ obey, exactly for the
-linear resonator of Eq. 1 without the sense mode,
-
-$$\frac{Q(\omega^2 - \omega_x^2)}{\omega\,\omega_x} = \tan\psi, \qquad
-A_\mathrm{ref} = \tfrac12\, g\, |H(\omega)|\, a_d\, \mathrm{sinc}(f/f_s),$$
-
-$|H(\omega)| = 1/\sqrt{(\omega_x^2-\omega^2)^2 + (\omega\omega_x/Q)^2}$, $g$ the drive
-gain (ADC × DAC), $A_\mathrm{ref}$ the AGC setpoint: so $f \approx f_x(1 +
-\tan\psi/2Q)$ and $a_d \propto 1/\cos\psi$, smallest where $\psi = 0$ (the P-F
-characteristic). Every settled level (the tail of each dwell of the setpoint program;
-with the compensator on, before it starts and after it has settled) gives two such
-equations; two levels at different $\psi$ fix $f_x$, $Q$, $\varphi_e$ and $g$.
-`pf_start` solves them: a grid over $\varphi_e$ with the rest linear, then scipy's
-`least_squares` on the exact relations. Its answer starts the closed-loop fit; it is
-not the estimate (it ignores the transients, and its precision is set by a handful of
-averages).
+`settled_levels` reads each dwell's settled frequency and drive level, `locked_state`
+evaluates the P-F relations of a linear resonator at a level, `pf_start` solves them for
+$f_x$, $Q$, $\tau$ and the gain (a grid over $\varphi_e$, then the project's solver),
+and `first_lock_row` finds where the drive loops first lock (the acquisition before it
+is simulated, not fitted; `at_a_loop_limit`). docs/design.md §15.
 """
 
 from __future__ import annotations

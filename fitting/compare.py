@@ -12,8 +12,7 @@ the online estimate biased?"
   posterior draws with the sidecar's compensator and drift model.
 
 Why the bias has that form and what the z-scores assume: docs/design.md §11 ("The
-comparison").
-"""
+comparison")."""
 
 from __future__ import annotations
 

@@ -12,8 +12,7 @@ Importing the package turns on float64 in JAX; the names below load on first use
 - recordings: `read_sweep`, `write_sweep`, `SweepRecording`, `read_telemetry`,
   `write_telemetry`
 - failures: `GyrojaxError` and its subclasses (`gyrojax.errors`)
-- modules: `analytic` (the paper's equations as oracles), `allan`, `paper`
-"""
+- modules: `analytic` (the paper's equations as oracles), `allan`, `paper`"""
 
 from __future__ import annotations
 

@@ -12,8 +12,7 @@ Public names: `discretize`, `discretize_rate_expansion`, `discretize_drive_mode`
 `split_delay`, `drive_mode_matrices`, `resonator_matrices`, `DiscretePlant`,
 `RateExpansion`.
 
-docs/design.md §2 (the equations), §11 (balancing).
-"""
+docs/design.md §2 (the equations), §11 (balancing)."""
 
 from __future__ import annotations
 

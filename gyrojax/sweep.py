@@ -1,23 +1,10 @@
 r"""Open-loop frequency sweep of the drive mode: the chain the fit differentiates.
 
-At controller step $k$ (docs/design.md §3): the ADC reads $x_m = g\,x(kT_s)$ (+ noise,
-rounded to LSB); the DDS gives $\theta_k$; $D_I = \mathrm{LPF}[x_m\sin(\theta_k+\varphi_0)]$,
-$D_Q = \mathrm{LPF}[x_m\cos(\theta_k+\varphi_0)]$; the drive code $u_k = a\sin\theta_k$
-acts through the delayed ZOH of `gyrojax.plant`. Row $n$ of the recording is sample
-$k = (n+1)D - 1$ for decimation $D$.
-
-Two evaluations of the same chain:
-
-- `simulate_sweep_reference`: the literal per-sample recurrence, a nested `lax.scan`
-  (outer over output rows, inner over the decimation), memory $O(\text{rows})$. It is the
-  reference the fast path is tested against.
-- `SweepModel`: the same arithmetic reorganised for speed. The chain is linear in
-  $x$ apart from the known mixer references, so each block of $D$ samples is solved
-  from zero state for all blocks at once (a scan of length $D$ over vectors of length
-  rows), block-start states are propagated by a scan over rows with $A_d^D$, and the
-  LPF is evaluated only where the recording samples it, through precomputed block
-  kernels (`gyrojax.dsp.block_filter`). Results agree with the reference to
-  round-off (tests: 1e-10 relative).
+`SweepConfig` (stimulus, controller, LPF, decimation), `simulate_sweep_reference` (the
+literal per-sample recurrence, the oracle) and `SweepModel` (the same arithmetic solved
+block-parallel with the LPF's block kernels, agreeing with the reference to round-off),
+`adc_noise`, `check_memory`, `delayed_codes`. The chain, its timing and the block
+reorganisation: docs/design.md §3 and §5.
 """
 
 from __future__ import annotations

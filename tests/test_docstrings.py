@@ -12,16 +12,8 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 MAX_LINES = 15
 
-# Modules another engineer was editing in the session that shortened the others
-# (closed-loop identification, the loop package, the sweep chain). Their docstrings are
-# still longer than MAX_LINES; the next session shortens them and removes them here.
-EXCLUDED = {
-    "fitting/closed_loop_fit.py",
-    "fitting/closed_loop_model.py",
-    "fitting/closed_loop_start.py",
-    "gyrojax/loop/__init__.py",
-    "gyrojax/sweep.py",
-}
+# Modules allowed a longer docstring (none now; a module added here must say why).
+EXCLUDED: set[str] = set()
 
 MODULES = sorted(
     str(p.relative_to(ROOT))
@@ -31,8 +23,14 @@ MODULES = sorted(
 
 
 def docstring_lines(path: Path) -> int:
-    doc = ast.get_docstring(ast.parse(path.read_text(encoding="utf-8")), clean=False)
-    return 0 if doc is None else len(doc.strip("\n").splitlines())
+    """Source lines of the module docstring, its quotes included."""
+    body = ast.parse(path.read_text(encoding="utf-8")).body
+    first = body[0] if body else None
+    if not (isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant)):
+        return 0
+    if not isinstance(first.value.value, str):
+        return 0
+    return first.end_lineno - first.lineno + 1
 
 
 @pytest.mark.parametrize("module", [m for m in MODULES if m not in EXCLUDED])
@@ -50,7 +48,8 @@ def test_exclusions_are_current():
 
 
 def test_counts_lines_as_the_issue_does(tmp_path):
-    """The count is of the docstring's own lines, blank lines included."""
+    """The count is of the docstring's source lines: blank lines and the closing quotes'
+    own line included, as a reader counts them."""
     f = tmp_path / "m.py"
     f.write_text('"""One.\n\nThree.\n"""\n', encoding="utf-8")
-    assert docstring_lines(f) == 3
+    assert docstring_lines(f) == 4

@@ -12,8 +12,7 @@ ARW-penalty and jitter limits. If no setting is feasible the one with the smalle
 relative violation is named, and the summary says that nothing met the limits.
 
 The Pareto front is the set of settings (all devices locked and settled) that no other
-beats in all of |bias|, settling time and ripple at once.
-"""
+beats in all of |bias|, settling time and ripple at once."""
 
 from __future__ import annotations
 

@@ -12,8 +12,7 @@ its last finished chunk and never reads a half-written file. Blocks are
 `Study.device_batch` trajectories whatever the number of devices, so a study may
 resume on another device count or process count: in a multi-process run each process
 writes the blocks it computed and process 0 the manifest (`owner`). A folder holding
-another study's chunks (another digest) is refused.
-"""
+another study's chunks (another digest) is refused."""
 
 from __future__ import annotations
 
