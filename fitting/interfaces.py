@@ -48,11 +48,8 @@ class AbstractResult(abc.ABC):
     accessors are shared here (one implementation).
     """
 
-    @property
-    @abc.abstractmethod
-    def names(self) -> tuple[str, ...]:
-        """The reported quantities, in the order of `values`."""
-
+    names: tuple[str, ...]
+    """The reported quantities, in the order of `values` (a field or a property)."""
     values: np.ndarray
     covariance: np.ndarray
 

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .interfaces import AbstractResult
 from .result import FIT_FORMAT
 from .table_model import response_model
 
@@ -73,7 +74,7 @@ MODE_QUANTITIES = (
 
 
 @dataclass(frozen=True)
-class ResponseFit:
+class ResponseFit(AbstractResult):
     """One fitted frequency-response table.
 
     **Arguments:**
@@ -133,33 +134,21 @@ class ResponseFit:
         sfx = "" if k == 1 else f"_{k}"
         return {q: q + sfx for q in MODE_QUANTITIES}
 
-    def index(self, name: str) -> int:
-        try:
-            return self.names.index(name)
-        except ValueError:
-            raise KeyError(f"fit result has no parameter {name!r} (has {self.names})") from None
-
     def value(self, name: str) -> float:
         if name not in self.names and name in self.fixed:
             return float(self.fixed[name])
-        return float(self.values[self.index(name)])
+        return super().value(name)
 
     def std(self, name: str) -> float:
         if name not in self.names and name in self.fixed:
             return 0.0
-        i = self.index(name)
-        return float(math.sqrt(max(self.covariance[i, i], 0.0)))
+        return super().std(name)
 
     def std_unwidened(self, name: str) -> float:
         if self.covariance_unwidened is None or name not in self.names:
             return self.std(name)
         i = self.index(name)
         return float(math.sqrt(max(self.covariance_unwidened[i, i], 0.0)))
-
-    def correlation(self) -> np.ndarray:
-        d = np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
-        with np.errstate(invalid="ignore", divide="ignore"):
-            return self.covariance / np.outer(d, d)
 
     def model(self, freq_hz):
         """The fitted complex response at `freq_hz` (Hz): every mode, the delay, the
