@@ -1,6 +1,9 @@
 """Strict test setup: float64 on, deterministic keys, shared problems in `helpers.py`."""
 
+import faulthandler
 import os
+import tempfile
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -9,7 +12,9 @@ import pytest
 import gyrojax  # noqa: F401  (turns on x64)
 
 
+@pytest.hookimpl(trylast=True)  # after pytest's faulthandler plugin: see `_record_crashes`
 def pytest_configure(config):
+    _record_crashes(config)
     assert jax.config.jax_enable_x64, "gyrojax must enable float64 on import"
     # JAX's persistent compilation cache is off in the suite (for this process, the xdist
     # workers and every CLI call or notebook kernel they start, through the environment).
@@ -20,6 +25,64 @@ def pytest_configure(config):
     # unchanged for users.
     os.environ["JAX_ENABLE_COMPILATION_CACHE"] = "false"
     jax.config.update("jax_enable_compilation_cache", False)
+
+
+# A worker that dies of a fatal signal is reported by xdist only as "crashed"; the stack
+# faulthandler prints goes to the worker's stderr, whose head is lost in a long log. Each
+# worker writes its dump to a file here instead, and the controller prints the files' heads
+# in the terminal summary, where the end of a CI log shows them.
+_CRASH_FILES: list = []
+
+
+def _record_crashes(config):
+    worker = getattr(config, "workerinput", None)
+    if worker is None:
+        os.environ.setdefault("GYROJAX_CRASH_DIR", tempfile.mkdtemp(prefix="gyrojax-crash-"))
+        return
+    folder = os.environ.get("GYROJAX_CRASH_DIR")
+    if folder:
+        handle = open(Path(folder) / f"{worker['workerid']}-{os.getpid()}.txt", "w")
+        _CRASH_FILES.append(handle)
+        faulthandler.enable(file=handle, all_threads=True)
+
+
+# A test whose worker died of a fatal signal runs once more: with `--dist loadfile` xdist
+# puts the rest of its file, that test included, back in the queue for the replacement
+# worker. The crash is reported (below) but fails the run only if the test crashes again or
+# fails when rerun. The crashes seen were inside XLA's native code, at random places (the
+# dumps printed here say where).
+_CRASHED: list[str] = []
+
+
+def pytest_handlecrashitem(crashitem, report, sched):
+    if crashitem in _CRASHED:  # the second crash of the same test is a failure
+        return
+    _CRASHED.append(crashitem)
+    report.outcome = "rerun"
+
+
+def pytest_report_teststatus(report):
+    if report.outcome == "rerun":
+        return "rerun", "R", "RERUN"
+
+
+def pytest_terminal_summary(terminalreporter):
+    if getattr(terminalreporter.config, "workerinput", None) is not None:
+        return
+    if _CRASHED:
+        terminalreporter.section("crashed workers", sep="-")
+        for nodeid in _CRASHED:
+            terminalreporter.write_line(f"worker crashed in {nodeid}; the test was run again")
+    folder = os.environ.get("GYROJAX_CRASH_DIR")
+    if not folder:
+        return
+    dumps = [p for p in sorted(Path(folder).glob("*.txt")) if p.stat().st_size]
+    for dump in dumps[:3]:  # the head of each: the crashing thread's innermost frames
+        lines = dump.read_text(errors="replace").splitlines()
+        lines = [line for line in lines if line and not line.startswith("Extension modules")]
+        terminalreporter.section(f"fatal signal in worker {dump.stem}", sep="-")
+        for line in lines[:25]:
+            terminalreporter.write_line(line)
 
 
 @pytest.fixture

@@ -9,6 +9,8 @@ one-step plant matrices are shared (they are `gyrojax.plant`'s, tested there).
 """
 
 import importlib.util
+import subprocess
+import sys
 from pathlib import Path
 
 import jax
@@ -18,28 +20,49 @@ import pytest
 from gyrojax.loop import LoopConfig, run_closed_loop_jit
 from gyrojax.scenario import paper_params
 
-pytest.importorskip("numba")
-
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_closed_loop.py"
 
+# The numba reference runs in a process of its own: numba's LLVM and XLA's then never share
+# a test worker (two LLVMs in one process is a known source of crashes, numba issue 7857),
+# and the worker keeps only JAX's.
+_REFERENCE_SCRIPT = """
+import sys, importlib.util
+import numpy as np
+from gyrojax.loop import LoopConfig
+from gyrojax.scenario import paper_params
+spec = importlib.util.spec_from_file_location("bench_closed_loop", sys.argv[1])
+bench = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(bench)
+cfg = LoopConfig(duration_s=1.5, noise=False, compensation=True, adc_bits=None)
+design = {"compensation_on_s": 0.5, "compensator_time_constant_s": 0.25}
+ref = bench.run_reference(paper_params(cfg, design=design), cfg)
+np.savez(sys.argv[2], ref=ref, columns=np.array(bench.REFERENCE_COLUMNS))
+"""
 
-def _reference_module():
-    spec = importlib.util.spec_from_file_location("bench_closed_loop", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+
+def _run_reference(tmp_path) -> tuple[np.ndarray, list[str]]:
+    """The per-sample reference's channels, and their names, from a subprocess."""
+    if importlib.util.find_spec("numba") is None:
+        pytest.skip("numba is not installed")
+    out = tmp_path / "reference.npz"
+    subprocess.run(
+        [sys.executable, "-c", _REFERENCE_SCRIPT, str(BENCH), str(out)],
+        check=True,
+        timeout=600,
+    )
+    with np.load(out) as saved:
+        return saved["ref"], [str(c) for c in saved["columns"]]
 
 
-def test_block_solution_matches_per_sample_loop():
+def test_block_solution_matches_per_sample_loop(tmp_path):
     """1.5 s from rest (startup, lock, compensator switched on at 0.5 s), noise-free and
     unrounded: every channel within 1e-7 of its range. Round-off through 3e5 steps of
     the IIR filters (whose feed-forward coefficients are 1e-13) and the two orders of
     summation is what remains: measured 5e-9."""
-    bench = _reference_module()
     cfg = LoopConfig(duration_s=1.5, noise=False, compensation=True, adc_bits=None)
     design = {"compensation_on_s": 0.5, "compensator_time_constant_s": 0.25}
     params = paper_params(cfg, design=design)
-    ref = bench.run_reference(params, cfg)
+    ref, columns = _run_reference(tmp_path)
     tel = jax.tree.map(np.asarray, run_closed_loop_jit(params, cfg, jax.random.PRNGKey(0)))
     ours = {
         "drive_freq_hz": tel.drive_freq_hz,
@@ -52,7 +75,7 @@ def test_block_solution_matches_per_sample_loop():
         "rate_out": tel.rate_out,
         "quad_out": tel.quad_out,
     }
-    for i, name in enumerate(bench.REFERENCE_COLUMNS):
+    for i, name in enumerate(columns):
         scale = np.max(np.abs(ref[:, i]))
         assert np.max(np.abs(ours[name] - ref[:, i])) < 1e-7 * scale, name
     # The run did what it should: locked, amplitude held, φ0 moved by ≈ 5.5°.
