@@ -263,7 +263,7 @@ def read_csv_columns(path: Path, columns) -> dict[str, np.ndarray]:
     is always row $i + 2$ of the file in messages.
     """
     try:
-        fh = open(path, newline="", encoding="utf-8")
+        fh = open(path, newline="", encoding="utf-8-sig")  # a BOM (Excel) is not data
     except FileNotFoundError:
         raise RecordingError(f"{path}: file not found") from None
     except OSError as e:

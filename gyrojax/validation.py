@@ -283,7 +283,7 @@ def read_sidecar(path) -> tuple[dict, Path]:
             f"{side}: missing sidecar for {csv_file} (expected STEM.json beside it)"
         )
     try:
-        meta = json.loads(side.read_text(encoding="utf-8"))
+        meta = json.loads(side.read_text(encoding="utf-8-sig"))
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise RecordingError(f"{side}: not valid JSON ({e})") from None
     if not isinstance(meta, dict):

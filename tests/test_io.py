@@ -188,6 +188,19 @@ def test_trailing_blank_lines_are_fine(tiny):
     assert read_sweep(tiny).time_s.shape == (TINY.n_rows,)
 
 
+def test_utf8_byte_order_marks_are_not_data(tiny):
+    # Excel and Windows tools start a UTF-8 file with U+FEFF; the CSV and the sidecar read
+    # with one give exactly what they give without.
+    plain = read_sweep(tiny)
+    side = tiny.with_suffix(".json")
+    for path in (tiny, side):
+        path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())
+    marked = read_sweep(tiny)
+    for name in ("time_s", "freq_hz", "d_i", "d_q"):
+        np.testing.assert_array_equal(getattr(marked, name), getattr(plain, name))
+    assert marked.config == plain.config and marked.sidecar == plain.sidecar
+
+
 def test_time_not_increasing(tiny):
     previous = tiny.read_text().splitlines()[8].split(",")[0]
     _edit_csv(tiny, _set_cell(10, "time_s", previous))
