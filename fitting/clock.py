@@ -13,6 +13,7 @@ docs/design.md §11 ("The clock") derives it; `tests/test_clock.py` checks the e
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import numpy as np
 
@@ -27,13 +28,15 @@ CLOCK_EXPONENT = {
 ($Q$, $\\varphi_e$, phases, offsets, backgrounds, the table's peak amplitude $gQ/\\omega^2$)."""
 
 
+def clock_exponent(name: str) -> int:
+    """`CLOCK_EXPONENT` of a reported name; a later mode's `f_hz_2`, `gain_3`, … as its first's."""
+    return CLOCK_EXPONENT.get(re.sub(r"_\d+$", "", name), 0)
+
+
 def clock_direction(result) -> np.ndarray:
     """$v$: the change of each reported value per unit $\\varepsilon$ of the true one."""
     return np.array(
-        [
-            CLOCK_EXPONENT.get(n, 0) * float(v)
-            for n, v in zip(result.names, result.values, strict=True)
-        ]
+        [clock_exponent(n) * float(v) for n, v in zip(result.names, result.values, strict=True)]
     )
 
 

@@ -106,3 +106,29 @@ def test_cli_clock_ppm(tmp_path, capsys):
     with pytest.raises(SystemExit) as info:
         main(["fit", f"{stem}.csv", "--clock-ppm", "-1"])
     assert info.value.code == 2
+
+
+def test_clock_uncertainty_reaches_every_mode():
+    """A two-mode table's second f, bandwidth and gain widen like the first's (same
+    exponents); its Q and phase do not. Oracle: var + (1e-6·ppm·exponent·value)²."""
+    import dataclasses
+
+    import numpy as np
+
+    @dataclasses.dataclass(frozen=True)
+    class TwoModes:
+        names: tuple
+        values: np.ndarray
+        covariance: np.ndarray
+        notes: tuple = ()
+
+    names = ("f_hz", "Q", "gain", "f_hz_2", "Q_2", "gain_2", "reference_phase_deg_2")
+    values = np.array([1000.0, 700.0, 3.0, 1002.0, 650.0, 0.5, 12.0])
+    var = np.full(len(names), 1e-6)
+    fit = TwoModes(names, values, np.diag(var))
+    ppm = 50.0
+    w = with_clock_uncertainty(fit, ppm)
+    exponent = {"f_hz": 1, "gain": 2, "f_hz_2": 1, "gain_2": 2}
+    for i, name in enumerate(names):
+        expected = var[i] + (1e-6 * ppm * exponent.get(name, 0) * values[i]) ** 2
+        assert w.covariance[i, i] == pytest.approx(expected, rel=1e-12), name
