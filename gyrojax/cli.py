@@ -14,6 +14,7 @@ and exit 130 (`install_interrupt_handler`; docs/design.md, "Interrupts").
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 
@@ -98,12 +99,21 @@ def install_interrupt_handler() -> None:
         signal.signal(signal.SIGINT, _on_interrupt if _in_main else _before_main)
 
 
+def _launched_as_command() -> bool:
+    """Whether this process is the `gyrojax` command (its console script, or
+    `python -m gyrojax.cli`), not a program that imported this module."""
+    path = getattr(sys.modules.get("__main__"), "__file__", None) or ""
+    name = os.path.basename(path)
+    return name in ("gyrojax", "gyrojax.exe", "gyrojax-script.py") or path.endswith(
+        os.path.join("gyrojax", "cli.py")
+    )
+
+
 try:
-    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler and _launched_as_command():
         install_interrupt_handler()
     import argparse
     import importlib
-    import os
     from importlib import metadata
 
     from gyrojax.commands import COMMAND_MODULES
@@ -184,8 +194,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """Run one `gyrojax` command line (`argv`, by default `sys.argv[1:]`); the exit code.
+
+    Called from another program (a test, a notebook), it leaves that process's signal
+    handlers as it found them."""
     global _in_main
     _in_main = True
+    handlers = None
+    if not _launched_as_command() and threading_is_main():
+        handlers = (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGALRM))
     install_interrupt_handler()
     command = "?"
     try:
@@ -209,6 +226,19 @@ def main(argv=None) -> int:
         label = "error" if code == 2 else f"{type(e).__name__}"
         print(f"gyrojax {command}: {label}: {e}", file=sys.stderr)
         return code
+    finally:
+        if handlers is not None:
+            _in_main = False
+            if hasattr(signal, "setitimer"):
+                signal.setitimer(signal.ITIMER_REAL, 0)
+            signal.signal(signal.SIGINT, handlers[0])
+            signal.signal(signal.SIGALRM, handlers[1])
+
+
+def threading_is_main() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
 
 
 if __name__ == "__main__":

@@ -66,9 +66,24 @@ def pytest_report_teststatus(report):
         return "rerun", "R", "RERUN"
 
 
+_FILE_SECONDS: dict[str, float] = {}
+
+
+def pytest_runtest_logreport(report):
+    """Seconds per test file (setup, call and teardown), for the summary's slowest files."""
+    path = report.nodeid.split("::")[0]
+    _FILE_SECONDS[path] = _FILE_SECONDS.get(path, 0.0) + report.duration
+
+
 def pytest_terminal_summary(terminalreporter):
     if getattr(terminalreporter.config, "workerinput", None) is not None:
         return
+    if len(_FILE_SECONDS) > 1:
+        slowest = sorted(_FILE_SECONDS.items(), key=lambda kv: -kv[1])[:12]
+        total = sum(_FILE_SECONDS.values())
+        terminalreporter.section(f"slowest files (of {total:.0f} worker-seconds)", sep="-")
+        for path, seconds in slowest:
+            terminalreporter.write_line(f"{seconds:7.1f} s  {path}")
     if _CRASHED:
         terminalreporter.section("crashed workers", sep="-")
         for nodeid in _CRASHED:

@@ -138,3 +138,22 @@ def test_handler_leaves_a_library_process_alone():
     )
     assert proc.stdout.strip() == "True"
     assert signal.getsignal(signal.SIGINT) is not None
+
+
+def test_import_and_main_leave_a_host_process_alone(tmp_path):
+    # A program (a test worker, a notebook) that imports gyrojax.cli or calls its `main`
+    # keeps its own SIGINT/SIGALRM handling: only the gyrojax command installs its handler.
+    script = (
+        "import signal\n"
+        "import gyrojax.cli as cli\n"
+        "assert signal.getsignal(signal.SIGINT) is signal.default_int_handler\n"
+        "code = cli.main(['fit', 'no-such-recording.csv'])\n"
+        "assert signal.getsignal(signal.SIGINT) is signal.default_int_handler\n"
+        "assert signal.getsignal(signal.SIGALRM) is signal.SIG_DFL\n"
+        "print(code)\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120, cwd=tmp_path
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() not in ("", "0"), proc.stdout  # the fit failed: a non-zero code
