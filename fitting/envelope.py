@@ -28,7 +28,6 @@ from jaxtyping import Array, Complex, Float
 from gyrojax.dsp import block_filter
 from gyrojax.io import SweepRecording
 from gyrojax.params import DriveMode, loop_delay_from_phase
-from gyrojax.stimulus import Multisine
 from gyrojax.sweep import SweepConfig
 
 from .parameters import wrap_degrees
@@ -228,7 +227,7 @@ def fit_envelope(recording: SweepRecording, start: StartEstimate) -> EnvelopeFit
     Levenberg–Marquardt refinement of the profiled residual.
     """
     cfg = recording.config
-    if isinstance(cfg.stimulus, Multisine):  # its start already models the transient
+    if not cfg.stimulus.swept:  # a multisine's start already models the transient
         return EnvelopeFit(device=start.device, relative_residual=float("nan"), evaluations=0)
     model = EnvelopeModel(cfg)
     data = np.asarray(recording.d_i) + 1j * np.asarray(recording.d_q)

@@ -345,14 +345,9 @@ def family_candidates(family: str, spec: dict, base: SweepConfig, centre_hz: flo
 def peak_reading_lsb(config: SweepConfig, device: DriveMode) -> float:
     r"""Bound on the steady-state $|x_m|$: $a g|H(f)|$ at the peak $Q/\omega^2$ for a sweep,
     $\sum_m a_m g|H(f_m)|$ for a multisine (each tone at its own gain; triangle inequality)."""
-    st = config.stimulus
-    w0 = 2.0 * math.pi * float(device.f_hz)
-    g = float(device.gain)
-    if isinstance(st, Multisine):
-        w = 2.0 * math.pi * st.tone_hz
-        h = 1.0 / np.abs(w0 * w0 - w * w + 1j * w * w0 / float(device.Q))
-        return float(st.tone_amplitude * g * np.sum(h))
-    return st.amplitude * g * float(device.Q) / w0**2
+    return config.stimulus.peak_reading_bound(
+        float(device.f_hz), float(device.Q), float(device.gain)
+    )
 
 
 def check_constraints(candidate: Candidate, devices: DeviceClass) -> list[str]:

@@ -29,7 +29,6 @@ from jaxtyping import Array, Float
 from gyrojax.errors import ConfigError
 from gyrojax.io import SweepRecording
 from gyrojax.params import DriveMode, loop_delay_from_phase
-from gyrojax.stimulus import Multisine
 from gyrojax.sweep import SweepConfig
 
 from .covariance import covariance_from_jacobian
@@ -79,7 +78,7 @@ def estimate_start(recording: SweepRecording) -> StartEstimate:
     **Raises:** `ResonanceNotInSweep`, `RecordingTooShort` (see the module docstring).
     """
     cfg = recording.config
-    if isinstance(cfg.stimulus, Multisine):  # no swept frequency: the tones' responses
+    if not cfg.stimulus.swept:  # a multisine: no swept frequency, the tones' responses
         from .multisine import multisine_start
 
         return multisine_start(recording)
@@ -238,7 +237,7 @@ def fit_steady_state(
     **Raises:** the errors of `estimate_start`; `FitNotConverged`.
     """
     t0 = time.perf_counter()
-    if isinstance(recording.config.stimulus, Multisine):
+    if not recording.config.stimulus.swept:
         raise ConfigError(
             f"{recording.name}: the steady-state model knows one drive frequency per row; a "
             f"multisine recording is fitted with the time-domain model"

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import RecordingError
-from .stimulus import Chirp, Multisine, Stepped
+from .stimulus import STIMULUS_KINDS, stimulus_kind_names
 from .sweep import SweepConfig
 from .validation import (
     LPF_KIND,
@@ -93,11 +93,8 @@ _SWEEP_CONFIG_KEYS = {
     "stimulus.dwell_s": "stimulus.dwell_s",
 }
 """The sidecar key of each `SweepConfig` field, for messages."""
-_STIMULUS_KEYS = {
-    k: f"stimulus.{k}"
-    for k in ("start_hz", "stop_hz", "duration_s", "step_hz", "dwell_s", "n_tones")
-} | {"amplitude": "stimulus.amplitude"}
-"""The sidecar key of each stimulus field, for messages."""
+_STIMULUS_COMMON = ("amplitude", "start_hz", "stop_hz")
+"""The keys every stimulus has, read (and checked) before the kind's own."""
 
 
 @dataclass
@@ -155,35 +152,29 @@ def config_from_sidecar(meta: dict, file: Path) -> SweepConfig:
     adc_bits = adc_bits_key(ctl, "controller", file)
 
     stim = section(meta, "stimulus", "", file)
-    kinds = "'chirp', 'stepped' or 'multisine'"
+    kinds = stimulus_kind_names()
     if "kind" not in stim:
         raise RecordingError(f"{file}: missing key 'stimulus.kind' (expected {kinds})")
     kind = stim["kind"]
-    if kind not in (Chirp.kind, Stepped.kind, Multisine.kind):
+    if not isinstance(kind, str) or kind not in STIMULUS_KINDS:
         raise RecordingError(f"{file}: key 'stimulus.kind' is {kind!r}, expected {kinds}")
-    amplitude = number(stim, "amplitude", "stimulus", file)
-    start = number(stim, "start_hz", "stimulus", file)
-    stop = number(stim, "stop_hz", "stimulus", file)
-    with config_errors_at(file, _STIMULUS_KEYS):
-        if kind == Chirp.kind:
-            dur = number(stim, "duration_s", "stimulus", file)
-            stimulus = Chirp(start, stop, dur, amplitude)
-        elif kind == Multisine.kind:
-            dur = number(stim, "duration_s", "stimulus", file)
-            tones = number(stim, "n_tones", "stimulus", file, integer=True)
-            stimulus = Multisine(start, stop, tones, dur, amplitude)
-        else:
-            step = number(stim, "step_hz", "stimulus", file)
-            dwell = number(stim, "dwell_s", "stimulus", file)
-            stimulus = Stepped(start, stop, step, dwell, amplitude)
-    if kind == Stepped.kind and "duration_s" in stim:
-        # Optional for a stepped sweep; when given it must agree with nsteps * dwell.
-        dur = number(stim, "duration_s", "stimulus", file)
-        if not math.isclose(dur, stimulus.duration_s, rel_tol=1e-9):
+    cls = STIMULUS_KINDS[kind]
+    keys = {name: number(stim, name, "stimulus", file) for name in _STIMULUS_COMMON}
+    for name in cls.sidecar_keys:
+        integer = name in cls.integer_keys
+        keys[name] = number(stim, name, "stimulus", file, integer=integer)
+    with config_errors_at(file, {name: f"stimulus.{name}" for name in keys}):
+        stimulus = cls(**keys)
+    # Keys a stimulus derives (a stepped sweep's duration_s) are optional; when given they
+    # must agree with what the other keys make.
+    for name, expected in stimulus.to_json().items():
+        if name == "kind" or name in keys or name not in stim:
+            continue
+        given = number(stim, name, "stimulus", file)
+        if not math.isclose(given, expected, rel_tol=1e-9):
             raise RecordingError(
-                f"{file}: key 'stimulus.duration_s' = {dur!r} contradicts "
-                f"{stimulus.n_levels} steps of dwell_s {stimulus.dwell_s!r} "
-                f"(expected {stimulus.duration_s!r})"
+                f"{file}: key 'stimulus.{name}' = {given!r} contradicts the other "
+                f"'stimulus' keys, {stimulus.describe()} (expected {expected!r})"
             )
 
     order, cutoff = lpf_block(meta, "lpf", "", file, sample_rate_hz=fs)

@@ -1,26 +1,116 @@
 r"""Sweep stimuli of docs/design.md §5: the DDS frequency $f_k$ and phase $\theta_k$ per sample.
 
-$\theta_0 = 0$ and $\theta_{k+1} = \theta_k + 2\pi f_k T_s$, so $\theta_k = 2\pi T_s\sum_{j<k} f_j$;
-`Chirp` and `Stepped` have that sum in closed form, evaluated here in float64 on integer
-sample indices (exact integer arithmetic for $k(k-1)/2$), wrapped to cycles in [0, 1);
-their drive code is $u_k = a\sin\theta_k$. `Multisine` drives a sum of tones with
-Schroeder phases (`Multisine.drive`) and demodulates at its band centre (§5).
+`AbstractStimulus` is what the simulator, the fits, the planner and the sidecar reader ask
+of a stimulus; `AbstractSweptSine` adds $u_k = a\sin\theta_k$. `Chirp` and `Stepped` have
+$\theta_k = 2\pi T_s\sum_{j<k} f_j$ in closed form on integer sample indices, wrapped to
+cycles in [0, 1); `Multisine` drives a sum of Schroeder-phased tones and demodulates at its
+band centre. `STIMULUS_KINDS` maps a sidecar's `stimulus.kind` to its class. Adding a
+stimulus: docs/design.md §6, "Extension points".
 """
 
-from __future__ import annotations
-
+import abc
 import math
-from dataclasses import dataclass
+from collections.abc import Callable
 from typing import ClassVar
 
+import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
 
+from . import _x64  # noqa: F401
 from .errors import ConfigError
 from .validation import check_band, check_positive
 
+__all__ = ["STIMULUS_KINDS", "AbstractStimulus", "AbstractSweptSine", "Chirp", "Multisine"]
+__all__ += ["Stepped", "stimulus_from_keys", "stimulus_kind_names"]
 
-@dataclass(frozen=True)
-class Chirp:
+
+class AbstractStimulus(eqx.Module):
+    r"""A drive that a `SweepConfig` plays from sample $k = 0$, and its demodulation reference.
+
+    Every method takes the controller rate $f_s$ (`sample_rate_hz`); `k` are integer sample
+    indices. Concrete stimuli fill every abstract part and are final.
+
+    Class attributes:
+
+    - `kind`: the sidecar's `stimulus.kind`.
+    - `sidecar_keys`: the constructor's keys besides `start_hz`, `stop_hz` and
+      `amplitude`, in the order a reader reads them; `integer_keys` those that are integers.
+    - `swept`: True when the drive is one sine at the row's `freq_hz` (the steady-state and
+      envelope models of `fitting` apply); False for a drive the time-domain model alone fits.
+    """
+
+    start_hz: eqx.AbstractVar[float]
+    stop_hz: eqx.AbstractVar[float]
+    duration_s: eqx.AbstractVar[float]
+    amplitude: eqx.AbstractVar[float]
+    kind: eqx.AbstractClassVar[str]
+    sidecar_keys: eqx.AbstractClassVar[tuple[str, ...]]
+    integer_keys: eqx.AbstractClassVar[tuple[str, ...]]
+    swept: eqx.AbstractClassVar[bool]
+
+    @abc.abstractmethod
+    def n_steps(self, sample_rate_hz: float) -> int:
+        """Controller samples the stimulus lasts."""
+
+    @abc.abstractmethod
+    def freq_hz(self, k, sample_rate_hz: float) -> np.ndarray:
+        """The reference frequency $f_k$ (numpy)."""
+
+    @abc.abstractmethod
+    def phase_cycles(self, k, sample_rate_hz: float) -> np.ndarray:
+        r"""The reference phase $\theta_k/2\pi$ in [0, 1) (numpy)."""
+
+    @abc.abstractmethod
+    def drive(self, k, sample_rate_hz: float) -> np.ndarray:
+        """The drive code $u_k$ at the sample indices `k` >= 0 (numpy)."""
+
+    @abc.abstractmethod
+    def freq_fn(self, sample_rate_hz: float) -> Callable:
+        """$k \\mapsto f_k$ on traced sample indices, for the per-sample recurrence."""
+
+    @abc.abstractmethod
+    def drive_fn(self, sample_rate_hz: float) -> Callable:
+        """`(k, phase_cycles) -> u_k` on traced values, for the per-sample recurrence (the
+        phase is the recurrence's own NCO, $\\theta_k/2\\pi$)."""
+
+    @abc.abstractmethod
+    def check_sample_rate(self, sample_rate_hz: float) -> None:
+        """Raise `ConfigError` if the stimulus cannot be played at this rate."""
+
+    @abc.abstractmethod
+    def peak_reading_bound(self, f_hz: float, q: float, gain: float) -> float:
+        r"""Bound on the steady-state $|x_m|$ of a resonator ($f$, $Q$, gain) this drives."""
+
+    @abc.abstractmethod
+    def describe(self) -> str:
+        """The stimulus in a few words, for messages."""
+
+    @abc.abstractmethod
+    def to_json(self) -> dict:
+        """The sidecar's `stimulus` object."""
+
+
+class AbstractSweptSine(AbstractStimulus):
+    r"""A single sine $u_k = a\sin\theta_k$ whose frequency is the reference's $f_k$."""
+
+    swept: ClassVar[bool] = True
+
+    def drive(self, k, sample_rate_hz: float) -> np.ndarray:
+        phase = self.phase_cycles(k, sample_rate_hz)
+        return self.amplitude * np.sin(2.0 * np.pi * phase)
+
+    def drive_fn(self, sample_rate_hz: float) -> Callable:
+        amp = self.amplitude
+        return lambda k, phase: amp * jnp.sin(2.0 * jnp.pi * phase)
+
+    def peak_reading_bound(self, f_hz: float, q: float, gain: float) -> float:
+        # a g |H| at the peak, |H| <= Q/omega^2.
+        w0 = 2.0 * math.pi * f_hz
+        return self.amplitude * gain * q / w0**2
+
+
+class Chirp(AbstractSweptSine):
     """Linear chirp: $f_k = f_0 + (f_1 - f_0)\\,k/N$, $N = \\mathrm{round}(T f_s)$."""
 
     start_hz: float
@@ -28,7 +118,8 @@ class Chirp:
     duration_s: float
     amplitude: float = 1.0
     kind: ClassVar[str] = "chirp"
-    """The sidecar's `stimulus.kind`; fixed by the class, not a field."""
+    sidecar_keys: ClassVar[tuple[str, ...]] = ("duration_s",)
+    integer_keys: ClassVar[tuple[str, ...]] = ()
 
     def __post_init__(self):
         check_band(self.start_hz, self.stop_hz)
@@ -42,6 +133,11 @@ class Chirp:
         n = self.n_steps(sample_rate_hz)
         return self.start_hz + (self.stop_hz - self.start_hz) * (np.asarray(k) / n)
 
+    def freq_fn(self, sample_rate_hz: float) -> Callable:
+        n = self.n_steps(sample_rate_hz)
+        f0, f1 = self.start_hz, self.stop_hz
+        return lambda k: f0 + (f1 - f0) * (k / n)
+
     def phase_cycles(self, k, sample_rate_hz: float):
         k = np.asarray(k, dtype=np.int64)
         n = self.n_steps(sample_rate_hz)
@@ -51,6 +147,12 @@ class Chirp:
         a = _frac(self.start_hz * ts * k.astype(np.float64))
         b = _frac((self.stop_hz - self.start_hz) * ts / n * tri)
         return _frac(a + b)
+
+    def check_sample_rate(self, sample_rate_hz: float) -> None:
+        pass
+
+    def describe(self) -> str:
+        return f"a chirp {self.start_hz:g}–{self.stop_hz:g} Hz in {self.duration_s:g} s"
 
     def to_json(self) -> dict:
         return {
@@ -62,8 +164,7 @@ class Chirp:
         }
 
 
-@dataclass(frozen=True)
-class Stepped:
+class Stepped(AbstractSweptSine):
     """Stepped sine: $f_k = f_0 + \\Delta f\\,\\min(\\lfloor k/M\\rfloor, S-1)$, $M$ per dwell."""
 
     start_hz: float
@@ -72,7 +173,8 @@ class Stepped:
     dwell_s: float
     amplitude: float = 1.0
     kind: ClassVar[str] = "stepped"
-    """The sidecar's `stimulus.kind`; fixed by the class, not a field."""
+    sidecar_keys: ClassVar[tuple[str, ...]] = ("step_hz", "dwell_s")
+    integer_keys: ClassVar[tuple[str, ...]] = ()
 
     def __post_init__(self):
         check_band(self.start_hz, self.stop_hz)
@@ -101,6 +203,11 @@ class Stepped:
     def freq_hz(self, k, sample_rate_hz: float):
         return self.start_hz + self.step_hz * self.level(k, sample_rate_hz)
 
+    def freq_fn(self, sample_rate_hz: float) -> Callable:
+        m = self.dwell_steps(sample_rate_hz)
+        f0, step, last = self.start_hz, self.step_hz, self.n_levels - 1
+        return lambda k: f0 + step * jnp.minimum(k // m, last)
+
     def phase_cycles(self, k, sample_rate_hz: float):
         k = np.asarray(k, dtype=np.int64)
         ts = 1.0 / sample_rate_hz
@@ -114,6 +221,16 @@ class Stepped:
         b = _frac(self.step_hz * ts * levels.astype(np.float64))
         return _frac(a + b)
 
+    def check_sample_rate(self, sample_rate_hz: float) -> None:
+        if self.dwell_steps(sample_rate_hz) < 1:
+            raise ConfigError(
+                f"stimulus.dwell_s = {self.dwell_s:g} s is shorter than one controller sample "
+                f"(1/{sample_rate_hz:g} s)"
+            )
+
+    def describe(self) -> str:
+        return f"{self.n_levels} steps of dwell_s {self.dwell_s!r} from {self.start_hz:g} Hz"
+
     def to_json(self) -> dict:
         return {
             "kind": self.kind,
@@ -126,8 +243,7 @@ class Stepped:
         }
 
 
-@dataclass(frozen=True)
-class Multisine:
+class Multisine(AbstractStimulus):
     r"""Schroeder-phased multisine: `n_tones` equally spaced tones from `start_hz` to `stop_hz`.
 
     Tone $m = 1..M$ at $f_m = f_0 + (m-1)(f_1 - f_0)/(M-1)$ with phase
@@ -143,7 +259,9 @@ class Multisine:
     duration_s: float
     amplitude: float = 1.0
     kind: ClassVar[str] = "multisine"
-    """The sidecar's `stimulus.kind`; fixed by the class, not a field."""
+    sidecar_keys: ClassVar[tuple[str, ...]] = ("duration_s", "n_tones")
+    integer_keys: ClassVar[tuple[str, ...]] = ("n_tones",)
+    swept: ClassVar[bool] = False
 
     def __post_init__(self):
         check_band(self.start_hz, self.stop_hz)
@@ -184,6 +302,10 @@ class Multisine:
     def freq_hz(self, k, sample_rate_hz: float):
         return np.full(np.shape(k), self.centre_hz, dtype=np.float64)
 
+    def freq_fn(self, sample_rate_hz: float) -> Callable:
+        centre = self.centre_hz
+        return lambda k: centre + 0.0 * k
+
     def phase_cycles(self, k, sample_rate_hz: float):
         k = np.asarray(k, dtype=np.int64)
         return _frac(self.centre_hz / sample_rate_hz * k.astype(np.float64))
@@ -196,6 +318,33 @@ class Multisine:
             u += np.sin(2.0 * np.pi * _frac(f / sample_rate_hz * k) + phi)
         return self.tone_amplitude * u
 
+    def drive_fn(self, sample_rate_hz: float) -> Callable:
+        # The tone sum, each tone's phase wrapped as the DDS does.
+        tones = jnp.asarray(self.tone_hz) * (1.0 / sample_rate_hz)
+        phis = jnp.asarray(self.tone_phase_rad)
+        amp = self.tone_amplitude
+
+        def drive(k, phase):
+            cyc = tones * k.astype(jnp.float64)
+            return amp * jnp.sum(jnp.sin(2.0 * jnp.pi * (cyc - jnp.floor(cyc)) + phis))
+
+        return drive
+
+    def check_sample_rate(self, sample_rate_hz: float) -> None:
+        pass
+
+    def peak_reading_bound(self, f_hz: float, q: float, gain: float) -> float:
+        # sum_m a_m g |H(f_m)|: each tone at its own gain (triangle inequality).
+        w0 = 2.0 * math.pi * f_hz
+        w = 2.0 * math.pi * self.tone_hz
+        h = 1.0 / np.abs(w0 * w0 - w * w + 1j * w * w0 / q)
+        return float(self.tone_amplitude * gain * np.sum(h))
+
+    def describe(self) -> str:
+        return (
+            f"{self.n_tones} tones {self.start_hz:g}–{self.stop_hz:g} Hz for {self.duration_s:g} s"
+        )
+
     def to_json(self) -> dict:
         return {
             "kind": self.kind,
@@ -207,7 +356,24 @@ class Multisine:
         }
 
 
-Stimulus = Chirp | Stepped | Multisine
+STIMULUS_KINDS: dict[str, type[AbstractStimulus]] = {
+    cls.kind: cls for cls in (Chirp, Stepped, Multisine)
+}
+"""The stimulus class of each sidecar `stimulus.kind`: a new stimulus is one entry here."""
+
+
+def stimulus_from_keys(kind: str, keys: dict) -> AbstractStimulus:
+    """Build the stimulus of `kind` from its keys (`start_hz`, `stop_hz`, `amplitude` and
+    the class's `sidecar_keys`); raises `ConfigError` for an unknown kind."""
+    if kind not in STIMULUS_KINDS:
+        raise ConfigError(f"unknown stimulus kind {kind!r} (expected {stimulus_kind_names()})")
+    return STIMULUS_KINDS[kind](**keys)
+
+
+def stimulus_kind_names() -> str:
+    """The known kinds for a message: `'chirp', 'stepped' or 'multisine'`."""
+    names = [repr(k) for k in STIMULUS_KINDS]
+    return ", ".join(names[:-1]) + " or " + names[-1] if len(names) > 1 else names[0]
 
 
 def _frac(x):

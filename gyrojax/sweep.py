@@ -24,7 +24,7 @@ from .dsp import LowPass, block_filter, nco_step, references, sos_init, sos_step
 from .errors import ConfigError
 from .params import DriveMode
 from .plant import discretize_drive_mode
-from .stimulus import Chirp, Multisine, Stepped, Stimulus
+from .stimulus import AbstractStimulus, Chirp
 from .validation import (
     check_adc_bits,
     check_decimation,
@@ -49,8 +49,8 @@ class SweepConfig:
 
     **Arguments:**
 
-    - `stimulus`: `Chirp`, `Stepped` or `Multisine` (a stepped sweep's dwell must last
-      at least one controller sample).
+    - `stimulus`: an `AbstractStimulus` (`Chirp`, `Stepped`, `Multisine`) that can be
+      played at `sample_rate_hz` (a stepped sweep's dwell lasts a controller sample or more).
     - `sample_rate_hz`: controller rate $f_s$, > 0.
     - `demod_phase_deg`: demodulation initial phase $\\varphi_0$, finite.
     - `lpf_order`, `lpf_cutoff_hz`: Butterworth LPF of both demodulator channels; order
@@ -60,7 +60,7 @@ class SweepConfig:
     - `adc_bits`: ADC width in 2..32; `None` for an unquantised ADC.
     """
 
-    stimulus: Stimulus
+    stimulus: AbstractStimulus
     sample_rate_hz: float = 200_000.0
     demod_phase_deg: float = 0.0
     lpf_order: int = 2
@@ -69,9 +69,10 @@ class SweepConfig:
     adc_bits: int | None = None
 
     def __post_init__(self):
-        if not isinstance(self.stimulus, Chirp | Stepped | Multisine):
+        if not isinstance(self.stimulus, AbstractStimulus):
             raise ConfigError(
-                f"stimulus must be a Chirp, a Stepped or a Multisine, got {self.stimulus!r}"
+                f"stimulus must be a gyrojax.stimulus.AbstractStimulus (a Chirp, a Stepped or "
+                f"a Multisine), got {self.stimulus!r}"
             )
         fs = check_sample_rate_hz(self.sample_rate_hz)
         check_finite(self.demod_phase_deg, "demod_phase_deg")
@@ -80,11 +81,7 @@ class SweepConfig:
         check_decimation(self.decimation)
         check_adc_bits(self.adc_bits)
         st = self.stimulus
-        if isinstance(st, Stepped) and st.dwell_steps(fs) < 1:
-            raise ConfigError(
-                f"stimulus.dwell_s = {st.dwell_s:g} s is shorter than one controller sample "
-                f"(1/{fs:g} s)"
-            )
+        st.check_sample_rate(fs)
         check_has_rows(self.n_steps, self.decimation)
         nyquist = 0.5 * fs
         if max(st.start_hz, st.stop_hz) >= nyquist:
@@ -128,15 +125,10 @@ class SweepConfig:
         return int(math.ceil(MAX_LOOP_DELAY_S * self.sample_rate_hz)) + 2
 
     def drive_code(self, k) -> np.ndarray:
-        """$u_k = a\\sin\\theta_k$ for $k\\ge0$ (a `Multisine`: its tone sum), 0 before
+        """The stimulus's drive $u_k$ (a swept sine: $a\\sin\\theta_k$) for $k\\ge0$, 0 before
         the sweep starts."""
         k = np.asarray(k, dtype=np.int64)
-        st = self.stimulus
-        if isinstance(st, Multisine):
-            u = st.drive(np.maximum(k, 0), self.sample_rate_hz)
-        else:
-            phase = st.phase_cycles(np.maximum(k, 0), self.sample_rate_hz)
-            u = st.amplitude * np.sin(2.0 * np.pi * phase)
+        u = self.stimulus.drive(np.maximum(k, 0), self.sample_rate_hz)
         return np.where(k >= 0, u, 0.0)
 
 
@@ -147,20 +139,6 @@ def paper_chirp_config(duration_s: float = 20.0, span_hz: float = 2.0, **kw) -> 
 
 
 # --- the literal recurrence -------------------------------------------------------
-
-
-def _freq_fn(config: SweepConfig):
-    st = config.stimulus
-    fs = config.sample_rate_hz
-    if isinstance(st, Chirp):
-        n = st.n_steps(fs)
-        return lambda k: st.start_hz + (st.stop_hz - st.start_hz) * (k / n)
-    if isinstance(st, Stepped):
-        m = st.dwell_steps(fs)
-        return lambda k: st.start_hz + st.step_hz * jnp.minimum(k // m, st.n_levels - 1)
-    if isinstance(st, Multisine):
-        return lambda k: st.centre_hz + 0.0 * k
-    raise TypeError(f"unknown stimulus {st!r}")
 
 
 BYTES_PER_STEP = 80
@@ -225,8 +203,7 @@ def _reference(device, config, adc_noise_lsb):
     dec = config.decimation
     rows = config.n_rows
     sos = jnp.asarray(config.lowpass.sos())
-    freq = _freq_fn(config)
-    amp = config.stimulus.amplitude
+    freq = config.stimulus.freq_fn(fs)
     phi0 = np.deg2rad(config.demod_phase_deg)
     nbuf = config.delay_line_length
     plant, d = discretize_drive_mode(device, fs)
@@ -235,20 +212,7 @@ def _reference(device, config, adc_noise_lsb):
     g1 = plant.gamma1[:, 0]
     if adc_noise_lsb is None:
         adc_noise_lsb = jnp.zeros((rows, dec))
-    st = config.stimulus
-    if isinstance(st, Multisine):  # the tone sum, each tone's phase wrapped as the DDS does
-        tones = jnp.asarray(st.tone_hz) * ts
-        phis = jnp.asarray(st.tone_phase_rad)
-
-        def drive(k, phase):
-            cyc = tones * k.astype(jnp.float64)
-            return st.tone_amplitude * jnp.sum(
-                jnp.sin(2.0 * jnp.pi * (cyc - jnp.floor(cyc)) + phis)
-            )
-    else:
-
-        def drive(k, phase):
-            return amp * jnp.sin(2.0 * jnp.pi * phase)
+    drive = config.stimulus.drive_fn(fs)
 
     def inner(carry, xs):
         s, buf, phase, zi, zq = carry

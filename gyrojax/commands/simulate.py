@@ -66,12 +66,16 @@ DELAY_OPTIONS = (
         "device: phase delay phi_e at f_hz, sets tau (docs/design.md §3)",
     ),
 )
+STIMULUS_KIND_NAMES = ("chirp", "stepped", "multisine")
+"""`--kind`'s choices: the keys of `gyrojax.stimulus.STIMULUS_KINDS`, written out so that
+`--help` does not import jax (a test checks they agree)."""
 KIND_ONLY = {
     "duration_s": ("chirp", "multisine"),
     "n_tones": ("multisine",),
     "step_hz": ("stepped",),
     "dwell_s": ("stepped",),
 }
+"""The options only some kinds take: each kind's `sidecar_keys` (a test checks they agree)."""
 
 
 def _dest(flag: str) -> str:
@@ -124,7 +128,7 @@ def _register_sweep(sub) -> None:
     add_seed(p, default=None, what="the noise (default: 0, or the seed the --like sidecar records)")
     group = p.add_argument_group("new sweep (not with --like)")
     for flag, kind, default, text in SWEEP_OPTIONS:
-        extra = {"choices": ("chirp", "stepped", "multisine")} if flag == "--kind" else {}
+        extra = {"choices": STIMULUS_KIND_NAMES} if flag == "--kind" else {}
         if default is not None:
             text = f"{text} (default: {default:g})" if kind is not str else f"{text} ({default})"
         group.add_argument(flag, type=kind, default=None, help=text, **extra)
@@ -220,7 +224,7 @@ def _like(args):
 
 def _new(args):
     from gyrojax.params import loop_delay_from_phase
-    from gyrojax.stimulus import Chirp, Multisine, Stepped
+    from gyrojax.stimulus import STIMULUS_KINDS
     from gyrojax.sweep import SweepConfig
     from gyrojax.validation import check_adc_bits, check_band, check_positive
 
@@ -243,16 +247,12 @@ def _new(args):
     stop = round(f_hz + span, 9) if opt["stop_hz"] is None else opt["stop_hz"]
     # The library's rules, named by the options (ConfigError: exit 2).
     check_band(start, stop, "--start-hz", "--stop-hz")
-    if kind == "chirp":
-        check_positive(opt["duration_s"], "--duration-s")
-        stimulus = Chirp(start, stop, opt["duration_s"], opt["amplitude"])
-    elif kind == "multisine":
-        check_positive(opt["duration_s"], "--duration-s")
-        stimulus = Multisine(start, stop, opt["n_tones"], opt["duration_s"], opt["amplitude"])
-    else:
-        check_positive(opt["step_hz"], "--step-hz")
-        check_positive(opt["dwell_s"], "--dwell-s")
-        stimulus = Stepped(start, stop, opt["step_hz"], opt["dwell_s"], opt["amplitude"])
+    cls = STIMULUS_KINDS[kind]
+    for name in cls.sidecar_keys:
+        if name not in cls.integer_keys:
+            check_positive(opt[name], f"--{name.replace('_', '-')}")
+    own = {name: opt[name] for name in cls.sidecar_keys}
+    stimulus = cls(start_hz=start, stop_hz=stop, amplitude=opt["amplitude"], **own)
     check_adc_bits(opt["adc_bits"] or None, "--adc-bits", ideal="0")
     config = SweepConfig(
         stimulus=stimulus,
