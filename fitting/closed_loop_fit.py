@@ -26,6 +26,7 @@ from gyrojax.params import DriveMode
 
 from .closed_loop_model import ClosedLoopModel, noise_realisations
 from .closed_loop_start import SettledLevel, at_a_loop_limit, first_lock_row, pf_start
+from .interfaces import AbstractQuality
 from .parameters import RESONATOR, ParameterReference
 from .result import FitResult
 from .solver import ResidualProblem, solve_stepwise
@@ -104,7 +105,7 @@ def long_run_covariance(scores: np.ndarray, bandwidth: int) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class ClosedLoopQuality:
+class ClosedLoopQuality(AbstractQuality):
     """Goodness of a closed-loop fit: noise, correlation, the settled-level test.
 
     - `channels`, `noise`: the compared channels and their residual rms (channel units).
@@ -144,6 +145,15 @@ class ClosedLoopQuality:
         return self.std_inflation > 1.0
 
     widening_reason = "the settled levels are off the model by more than the noise"
+
+    @property
+    def flags(self) -> tuple[str, ...]:
+        return ("settled-level-mismatch",) if self.widened else ()
+
+    @property
+    def chi2_dof(self) -> float:
+        """The settled-level test's $\\chi^2$ over its degrees of freedom."""
+        return self.level_chi2 / self.level_dof if self.level_dof else float("nan")
 
     def summary(self) -> str:
         rms = ", ".join(f"{c} {v:.3g}" for c, v in zip(self.channels, self.noise, strict=True))

@@ -1,9 +1,10 @@
 r"""What every fit returns: one abstract result and one abstract quality.
 
-`AbstractResult` (names, values, covariance; `value`, `std`, `index`, `correlation`;
-`to_json`, `table`) and `AbstractQuality` (`widened`, `std_inflation`, `summary`, `notes`,
-`to_json`) are what the sweep, table and closed-loop fits share and what `--summary` and
-the CLI read. Concrete results implement the abstract parts, as equinox's
+`AbstractResult` (`model`, names, values, covariance, `quality`, `notes`, `wall_s`;
+`value`, `std`, `index`, `correlation`, `summary_name`; `to_json`, `table`) and
+`AbstractQuality` (`widened`, `widening_reason`, `flags`, `std_inflation`, `chi2_dof`,
+`summary`, `notes`, `to_json`) are what the sweep, table and closed-loop fits share and
+what `--summary` and the CLI read. Concrete results implement the abstract parts, as equinox's
 abstract-or-final rule asks: they are never subclassed further. docs/design.md §6.
 """
 
@@ -25,8 +26,21 @@ class AbstractQuality(abc.ABC):
     def widened(self) -> bool:
         """Whether the reported std are widened for a misfit."""
 
+    @property
+    @abc.abstractmethod
+    def widening_reason(self) -> str:
+        """Why the std are widened, in a few words (for the result's table)."""
+
+    @property
+    @abc.abstractmethod
+    def flags(self) -> tuple[str, ...]:
+        """Short names of what widened the std (empty when not widened)."""
+
     std_inflation: float
     """The factor the std were widened by (1 when not widened): a field of every quality."""
+    chi2_dof: float | None
+    """The misfit statistic over its degrees of freedom against the fit's noise reference
+    (None where the fit has none): a field or property of every quality."""
 
     @abc.abstractmethod
     def summary(self) -> str:
@@ -48,10 +62,20 @@ class AbstractResult(abc.ABC):
     accessors are shared here (one implementation).
     """
 
+    model: str
+    """The model's name, as in the JSON (`time-domain`, `response-table`, ...)."""
     names: tuple[str, ...]
     """The reported quantities, in the order of `values` (a field or a property)."""
     values: np.ndarray
     covariance: np.ndarray
+    quality: AbstractQuality | None
+    notes: tuple[str, ...]
+    wall_s: float
+
+    @abc.abstractmethod
+    def summary_name(self, quantity: str) -> str | None:
+        """The name under which this result reports a sweep quantity (`f_hz`, `Q`,
+        `loop_delay_s`, `gain`, `phase_delay_deg`: the `--summary` columns), or None."""
 
     @abc.abstractmethod
     def to_json(self) -> dict:

@@ -355,6 +355,12 @@ class FitQuality(AbstractQuality):
     def widened(self) -> bool:
         return self.std_inflation > 1.0
 
+    widening_reason = "the residual is not white"
+
+    @property
+    def flags(self) -> tuple[str, ...]:
+        return ("not-white",) if self.widened else ()
+
     def summary(self) -> str:
         """One line: whiteness, noise level, spikes, widening."""
         rho1 = ", ".join(f"{r:.3f}" for r in self.autocorrelation[0])

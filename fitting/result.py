@@ -10,9 +10,8 @@ import numpy as np
 
 from gyrojax.params import DriveMode
 
-from .interfaces import AbstractResult
+from .interfaces import AbstractQuality, AbstractResult
 from .parameters import ParameterReference, ParameterSpace
-from .quality import FitQuality
 
 __all__ = ["FIT_FORMAT", "FitResult", "format_table"]
 
@@ -43,9 +42,10 @@ class FitResult(AbstractResult):
     - `residual_rows`: model − data per row, shape (rows, 2) (for plots).
     - `final_step_sigma`: the last Gauss–Newton step, in standard deviations (how far
       from the optimum the solver's previous point was; `None` for scipy's fits).
-    - `quality`: the time-domain fit's goodness of fit (`fitting.quality.FitQuality`:
-      whiteness, noise level, spikes, the std's widening; `None` for the steady-state
-      baseline). Where the residual is not white, `covariance` is the widened one.
+    - `quality`: the goodness of fit, an `AbstractQuality` (the time-domain fit's
+      `fitting.quality.FitQuality`: whiteness, noise level, spikes, the std's widening;
+      the closed-loop fit's `ClosedLoopQuality`; `None` for the steady-state baseline).
+      Where the std are widened, `covariance` is the widened one.
     """
 
     model: str
@@ -64,7 +64,7 @@ class FitResult(AbstractResult):
     notes: tuple[str, ...] = field(default_factory=tuple)
     residual_rows: np.ndarray | None = field(default=None, repr=False, compare=False)
     final_step_sigma: float | None = None
-    quality: FitQuality | None = field(default=None, compare=False)
+    quality: AbstractQuality | None = field(default=None, compare=False)
 
     @classmethod
     def from_theta(
@@ -105,6 +105,9 @@ class FitResult(AbstractResult):
     def names(self) -> tuple[str, ...]:
         """The reported quantities, in the order of `values` (`space.reported_names`)."""
         return self.space.reported_names
+
+    def summary_name(self, quantity: str) -> str | None:
+        return quantity if quantity in self.names else None
 
     def to_json(self) -> dict:
         """The `gyrojax-fit/1` object of docs/design.md §5 (plus covariance and noise)."""
@@ -148,8 +151,7 @@ class FitResult(AbstractResult):
         text = format_table(self.space, columns, rows)
         q = self.quality
         if q is not None and q.widened:
-            why = getattr(q, "widening_reason", "the residual is not white")
-            text += f"\n±1σ widened ×{q.std_inflation:.3g}: {why} (see the notes)"
+            text += f"\n±1σ widened ×{q.std_inflation:.3g}: {q.widening_reason} (see the notes)"
         return text
 
 

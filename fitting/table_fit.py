@@ -213,10 +213,10 @@ def fit_response_table(
                 result = replace(
                     result,
                     notes=(*result.notes, verdict["note"]),
-                    quality={**result.quality, "modes_test": verdict["record"]},
+                    quality=replace(result.quality, modes_test=verdict["record"]),
                 )
                 break
-            more = replace(more, quality={**more.quality, "modes_test": verdict["record"]})
+            more = replace(more, quality=replace(more.quality, modes_test=verdict["record"]))
         result = more
     if modes is not None:
         test = _another_mode(table, result)
@@ -258,10 +258,11 @@ def _fit_delay_or_not(table: ResponseTable, fit_delay, kw) -> ResponseFit:
     except (NotIdentified, RecordingError) as e:
         # RecordingError: too few frequencies for the delay's extra parameter.
         result = _fit_once(table, fit_delay=False, **kw)
-        if getattr(e, "parameter", None) == "delay_slope_s":
+        if isinstance(e, NotIdentified) and e.parameters == ("delay_slope_s",):
+            f_hz = result.value("f_hz")
             why = (
                 f"fitted, tau = {e.value:.3g} ± {e.std:.3g} s: its phase at "
-                f"the resonance, 360 f tau, is known only to ±{360 * e.f_hz * e.std:.3g}°"
+                f"the resonance, 360 f tau, is known only to ±{360 * f_hz * e.std:.3g}°"
             )
         else:
             why = "with it fitted: " + str(e).split(": ", 1)[-1]
@@ -347,14 +348,14 @@ def _accept_mode(fewer: ResponseFit, more: ResponseFit, test: dict) -> dict:
     against the same Bonferroni level as the peak test, and the new mode explaining at
     least `MODES_EXPLAINED` of the residual's excess over the noise reference (a smooth
     misfit that a resonance only partly mimics is no mode)."""
-    q0, q1 = fewer.quality["noise"], more.quality["noise"]
+    q0, q1 = fewer.quality, more.quality
     dof0, dof1 = fewer.diagnostics["dof"], more.diagnostics["dof"]
-    rss0, rss1 = q0["sigma_residual"] ** 2 * dof0, q1["sigma_residual"] ** 2 * dof1  # peak units
+    rss0, rss1 = q0.sigma_residual**2 * dof0, q1.sigma_residual**2 * dof1  # peak units
     f_stat = ((rss0 - rss1) / 4.0) / (rss1 / dof1) if rss1 > 0 else math.inf
     f_limit = float(scipy.stats.f.isf(MODES_ALPHA / (MODES_GRID[0] * MODES_GRID[1]), 4, dof1))
     # What is left above the noise reference, against its own spread (chi2 and the
     # reference's uncertainty): white noise leaves 0 ± sd.
-    ref, ref_dof = q1["sigma_reference"], q1["reference_dof"]
+    ref, ref_dof = q1.sigma_reference, q1.reference_dof
     if math.isfinite(ref) and ref > 0 and ref_dof > 0:
         left = rss1 - dof1 * ref**2
         sd = ref**2 * math.sqrt(2.0 * dof1 + 2.0 * dof1**2 / ref_dof)
@@ -563,10 +564,11 @@ def _fit_once(
     inflation = {
         nm: float(ratio[i]) if np.isfinite(ratio[i]) else 1.0 for i, nm in enumerate(names)
     }
-    quality["std_inflation"] = max(
-        v for k, v in inflation.items() if _base(k) in ("f_hz", "Q", "gain")
+    quality = replace(
+        quality,
+        std_inflation=max(v for k, v in inflation.items() if _base(k) in ("f_hz", "Q", "gain")),
+        std_inflation_by_parameter=inflation,
     )
-    quality["std_inflation_by_parameter"] = inflation
     get = dict(zip(names, values, strict=True))
     for sfx in ["", *(f"_{k}" for k in range(2, lay.n_modes + 1))]:
         f0, q = get["f_hz" + sfx], get["Q" + sfx]
@@ -960,7 +962,7 @@ def _check_identified(name, names, values, cov):
             "reference_phase_deg": 90.0,
         }.get(base)
         if limit is not None and s > limit:
-            err = NotIdentified(
+            raise NotIdentified(
                 f"{name}: {n} = {v:{FORMATS[base]}} ± {s:.3g} is not identified by this table "
                 f"(refused when its std exceeds {IDENTIFICATION_LIMITS[base]}); "
                 + (
@@ -968,10 +970,13 @@ def _check_identified(name, names, values, cov):
                     "tell a delay from the background)"
                     if n == "delay_slope_s"
                     else "the table needs more points, or less noise, across the half-power band"
-                )
+                ),
+                parameters=(n,),
+                relative_std=float(s / abs(v)) if v else None,
+                value=float(v),
+                std=float(s),
+                reason="std",
             )
-            err.parameter, err.value, err.std, err.f_hz = n, float(v), float(s), get["f_hz"]
-            raise err
 
 
 def _clip(r: np.ndarray, limit: float) -> np.ndarray:
@@ -991,11 +996,11 @@ def _lag1(r: np.ndarray) -> float:
 
 
 def _drift_notes(rho_rows, rho_freq, limit, monotone, quality) -> list[str]:
-    k = quality["std_inflation"]
+    k = quality.std_inflation
     widened = (
         f"every std is widened ×{k:.3g} (f, Q, gain: the largest; Newey–West in frequency "
         f"order, the unwidened std kept as std_unwidened)"
-        if quality["flags"]
+        if quality.widened
         else "the std are not widened"
     )
 

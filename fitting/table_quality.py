@@ -1,7 +1,7 @@
 r"""The quality verdict of a table fit, and the std widened when the residual is not white.
 
-`assess(f, J, r, cov, n_params)` returns the widened covariance and the `quality` object
-of the JSON (docs/design.md, "Lab tables: quality"). The noise reference is the spread of
+`assess(f, J, r, cov, n_params)` returns the widened covariance and a `TableQuality`
+(an `AbstractQuality`; docs/design.md, "Lab tables: quality"). The noise reference is the spread of
 repeated frequencies where the table has them, else the residual's point-to-point
 scatter (second differences in frequency order, which a smooth misfit does not reach);
 `chi2_dof` is the residual's variance over it. The std are widened by a Newey–West
@@ -14,14 +14,103 @@ larger of the iid and the HAC one, without a cap.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.stats
 
-__all__ = ["assess", "point_noise"]
+from .interfaces import AbstractQuality
+
+__all__ = ["TableQuality", "assess", "point_noise"]
 
 CHI2_ALPHA = 1e-3
 """A `chi2_dof` above its upper `CHI2_ALPHA` point says the residual exceeds the noise."""
+
+
+@dataclass(frozen=True)
+class TableQuality(AbstractQuality):
+    """The verdict of a table fit: the noise reference, the residual's correlation, flags.
+
+    **Arguments:**
+
+    - `flags`: `"correlated-residual"`, `"residual-exceeds-noise"` (empty: not widened).
+    - `sigma_residual`: the residual's σ per real component; `sigma_reference`,
+      `reference` (how it was found), `reference_dof`: the noise reference.
+    - `chi2_dof`, `chi2_limit`: their variance ratio and its 0.1 % point.
+    - `lag1_correlation`, `lag1_limit`: the residual's lag-1 correlation in frequency order.
+    - `bandwidth`: the Newey–West bandwidth (0 when not widened).
+    - `std_inflation`: the largest widening of f, Q and gain; `std_inflation_by_parameter`
+      each reported quantity's.
+    - `modes_test`: the record of the test for one more mode, when one was run.
+    """
+
+    flags: tuple[str, ...]
+    sigma_residual: float
+    sigma_reference: float
+    reference: str
+    reference_dof: int
+    chi2_dof: float
+    chi2_limit: float
+    lag1_correlation: float
+    lag1_limit: float
+    bandwidth: int
+    std_inflation: float = 1.0
+    std_inflation_by_parameter: dict = field(default_factory=dict)
+    modes_test: dict | None = None
+
+    @property
+    def widened(self) -> bool:
+        return bool(self.flags)
+
+    @property
+    def widening_reason(self) -> str:
+        return ", ".join(self.flags)
+
+    def summary(self) -> str:
+        verdict = (
+            f"std widened ×{self.std_inflation:.3g} ({self.widening_reason})"
+            if self.widened
+            else "std not widened"
+        )
+        return (
+            f"quality: χ²/dof = {self.chi2_dof:.4g} against the noise of the {self.reference} "
+            f"(limit {self.chi2_limit:.3g}); lag-1 correlation {self.lag1_correlation:.3f} in "
+            f"frequency order (limit {self.lag1_limit:.3f}); {verdict}"
+        )
+
+    def notes(self) -> tuple[str, ...]:
+        # The table fit writes its remarks on drift and widening into the result's notes.
+        return ()
+
+    def to_json(self) -> dict:
+        """The `quality` block of a table's `gyrojax-fit/1`."""
+        flags = list(self.flags)
+        out = {
+            "verdict": "widened" if flags else "ok",
+            "flags": flags,
+            "noise": {
+                "sigma_residual": self.sigma_residual,
+                "sigma_reference": self.sigma_reference,
+                "reference": self.reference,
+                "reference_dof": self.reference_dof,
+                "chi2_dof": self.chi2_dof,
+                "chi2_limit": self.chi2_limit,
+            },
+            "lag1_correlation": self.lag1_correlation,
+            "lag1_limit": self.lag1_limit,
+            "widening": {
+                "method": "Newey-West (HAC) in frequency order, Bartlett kernel, Andrews AR(1) "
+                "bandwidth; each std the larger of the iid and the HAC one"
+                if flags
+                else "none",
+                "bandwidth": self.bandwidth if flags else 0,
+            },
+            "std_inflation": self.std_inflation,
+            "std_inflation_by_parameter": dict(self.std_inflation_by_parameter),
+        }
+        if self.modes_test is not None:
+            out["modes_test"] = self.modes_test
+        return out
 
 
 def point_noise(f: np.ndarray, res: np.ndarray):
@@ -64,7 +153,7 @@ def hac_covariance(J: np.ndarray, r: np.ndarray, n_points: int, bandwidth: int) 
 
 
 def assess(f, J, r, cov_theta, n_params: int, clip: float = float("inf")):
-    """`(cov_widened_theta, quality)` for the fit in frequency order (`f` sorted, `r` the
+    """`(cov_widened_theta, quality, inflation)` for the fit in frequency order (`f` sorted, `r` the
     $2N$ real residuals, `J` their Jacobian, `cov_theta` the iid covariance; residuals
     beyond `clip` are shortened to it for the correlation, as outliers)."""
     n = f.size
@@ -105,25 +194,16 @@ def assess(f, J, r, cov_theta, n_params: int, clip: float = float("inf")):
         cov_w = corr * np.outer(s, s)
         cov_w = np.where(np.isfinite(cov_w), cov_w, cov_theta)
         inflation = k
-    quality = {
-        "verdict": "widened" if flags else "ok",
-        "flags": flags,
-        "noise": {
-            "sigma_residual": sigma,
-            "sigma_reference": noise,
-            "reference": how,
-            "reference_dof": noise_dof,
-            "chi2_dof": chi2,
-            "chi2_limit": chi2_limit,
-        },
-        "lag1_correlation": rho,
-        "lag1_limit": rho_limit,
-        "widening": {
-            "method": "Newey-West (HAC) in frequency order, Bartlett kernel, Andrews AR(1) "
-            "bandwidth; each std the larger of the iid and the HAC one"
-            if flags
-            else "none",
-            "bandwidth": bandwidth if flags else 0,
-        },
-    }
+    quality = TableQuality(
+        flags=tuple(flags),
+        sigma_residual=sigma,
+        sigma_reference=noise,
+        reference=how,
+        reference_dof=noise_dof,
+        chi2_dof=chi2,
+        chi2_limit=chi2_limit,
+        lag1_correlation=rho,
+        lag1_limit=rho_limit,
+        bandwidth=bandwidth,
+    )
     return cov_w, quality, inflation

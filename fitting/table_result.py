@@ -8,12 +8,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .interfaces import AbstractResult
 from .result import FIT_FORMAT
 from .table_model import response_model
+
+if TYPE_CHECKING:
+    from .table_quality import TableQuality
 
 __all__ = [
     "FORMATS",
@@ -96,8 +100,8 @@ class ResponseFit(AbstractResult):
     - `start`: the starting values.
     - `input`, `columns`, `phase_unit`: where the table came from and how it was read.
     - `notes`: remarks on the result; `wall_s`: fit time.
-    - `quality`: the verdict (`fitting.table_quality.assess`): flags, noise reference,
-      `chi2_dof`, `std_inflation`; `covariance` is then the widened one and
+    - `quality`: the verdict, a `fitting.table_quality.TableQuality`: flags, noise
+      reference, `chi2_dof`, `std_inflation`; `covariance` is then the widened one and
       `covariance_unwidened` the iid one.
     - `residual`: data − model per row in file order (complex, for plots).
     """
@@ -120,7 +124,7 @@ class ResponseFit(AbstractResult):
     phase_unit: str | None = None
     notes: tuple[str, ...] = ()
     wall_s: float = float("nan")
-    quality: dict | None = None
+    quality: TableQuality | None = None
     covariance_unwidened: np.ndarray | None = field(default=None, repr=False, compare=False)
     residual: np.ndarray | None = field(default=None, repr=False, compare=False)
 
@@ -150,7 +154,16 @@ class ResponseFit(AbstractResult):
         i = self.index(name)
         return float(math.sqrt(max(self.covariance_unwidened[i, i], 0.0)))
 
-    def model(self, freq_hz):
+    model = MODEL_NAME
+    """The model's name, as in the JSON (a class attribute: one model for every table)."""
+
+    def summary_name(self, quantity: str) -> str | None:
+        # The delay slope is the table's loop delay; its phase reference is the
+        # instrument's, not the controller's, so it reports no phase delay.
+        name = {"loop_delay_s": "delay_slope_s", "phase_delay_deg": None}.get(quantity, quantity)
+        return name if name in self.names else None
+
+    def response(self, freq_hz):
         """The fitted complex response at `freq_hz` (Hz): every mode, the delay, the
         background."""
         out = complex(self.value("background_re"), self.value("background_im"))
@@ -202,7 +215,7 @@ class ResponseFit(AbstractResult):
             "start": {k: float(v) for k, v in self.start.items()},
             "wall_s": float(self.wall_s),
             "notes": list(self.notes),
-            "quality": _finite(self.quality),
+            "quality": None if self.quality is None else _finite(self.quality.to_json()),
             **({"modes": self.modes_json()} if self.n_modes > 1 else {}),
         }
 
@@ -244,11 +257,9 @@ class ResponseFit(AbstractResult):
                 ratio = f"{err / s:>8.2f}" if s > 0 else f"{'-':>8}"
                 line += f" {t:>20{fmt}} {err:>11.3g} {ratio}"
             lines.append(line)
-        q = self.quality or {}
-        if q.get("flags"):
-            lines.append(
-                f"±1σ widened ×{q['std_inflation']:.3g} ({', '.join(q['flags'])}; see the notes)"
-            )
+        q = self.quality
+        if q is not None and q.widened:
+            lines.append(f"±1σ widened ×{q.std_inflation:.3g} ({q.widening_reason}; see the notes)")
         return "\n".join(lines)
 
 

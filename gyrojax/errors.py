@@ -73,8 +73,9 @@ class NotIdentified(FitError):
 
     **Arguments:** the message, and keywords `parameters` (the names not identified, a
     tuple; empty when unknown), `relative_std` (the offending relative std, if that is
-    the reason) and `reason` (`"std"`, `"singular"` or `"design"`: the recording cannot
-    separate them by its design, e.g. a lock phase that never moves).
+    the reason), `value` and `std` (the offending parameter's value and std, when one
+    parameter's std is the reason) and `reason` (`"std"`, `"singular"` or `"design"`: the
+    recording cannot separate them by its design, e.g. a lock phase that never moves).
     """
 
     def __init__(
@@ -83,11 +84,15 @@ class NotIdentified(FitError):
         *,
         parameters: tuple[str, ...] = (),
         relative_std: float | None = None,
+        value: float | None = None,
+        std: float | None = None,
         reason: str | None = None,
     ):
         super().__init__(message)
         self.parameters = tuple(parameters)
         self.relative_std = relative_std
+        self.value = value
+        self.std = std
         self.reason = reason
 
 

@@ -77,7 +77,7 @@ def test_two_modes_are_found_and_fitted(sep, ratio):
     result = fit_response_table(table)
     assert_modes_match(result, truth)
     assert any("2 modes are fitted" in n for n in result.notes)
-    assert result.quality["modes_test"]["accepted"]
+    assert result.quality.modes_test["accepted"]
 
 
 @pytest.mark.slow
@@ -97,7 +97,7 @@ def test_a_second_mode_is_fitted_or_undetected_never_blended_silently():
         if result.n_modes == 2:
             assert_modes_match(result, truth)
         else:
-            assert "modes_test" not in result.quality
+            assert result.quality.modes_test is None
     assert result.n_modes == 2  # at 7e-3 the second mode is found
 
 
@@ -142,7 +142,7 @@ def test_a_strong_background_is_never_a_second_mode(seed):
     table, truth = two_modes(0.0, 0.0, seed=seed, background=3.0 + 4.0j)
     result = fit_response_table(table)
     assert result.n_modes == 1
-    assert "modes_test" not in result.quality
+    assert result.quality.modes_test is None
     assert abs(result.value("f_hz") - F0) < Z_LIMIT * result.std("f_hz")
 
 
@@ -180,7 +180,7 @@ def test_a_bent_peak_is_not_two_modes():
     # Bent by a tenth of a linewidth (below the jump at about 0.77), 300x the noise at the peak.
     result = fit_response_table(duffing_table(0.1))
     assert result.n_modes == 1
-    assert "correlated-residual" in result.quality["flags"] or result.quality["flags"]
+    assert "correlated-residual" in result.quality.flags or result.quality.flags
 
 
 def test_modes_given_fits_that_many_and_notes_one_left(tmp_path):
@@ -198,7 +198,9 @@ def test_modes_given_fits_that_many_and_notes_one_left(tmp_path):
     assert "modes" not in one.to_json()
     assert "f_hz_2" in two.table() and "bandwidth_hz_2" in two.table()
     # The model sums the modes: at the data it is the data less the residual.
-    np.testing.assert_allclose(two.model(table.freq_hz) + two.residual, table.response, atol=1e-12)
+    np.testing.assert_allclose(
+        two.response(table.freq_hz) + two.residual, table.response, atol=1e-12
+    )
 
 
 @pytest.mark.slow

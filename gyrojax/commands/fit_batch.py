@@ -57,41 +57,30 @@ def expand_inputs(patterns) -> list[str]:
 
 
 def summary_row(path, result, wall_s: float) -> dict:
-    """The summary row of a fit that succeeded (sweep or table)."""
-    doc = result.to_json()
-    params = doc.get("parameters", {})
-    row = {"file": str(path), "status": "ok", "model": doc.get("model", ""), "error": ""}
-    aliases = {"loop_delay_s": ("loop_delay_s", "delay_slope_s")}
-    for name in SUMMARY_QUANTITIES:
-        entry = None
-        for key in aliases.get(name, (name,)):
-            if key in params:
-                entry = params[key]
-                break
-        row[name] = "" if entry is None else repr(float(entry["value"]))
-        row[f"{name}_std"] = "" if entry is None else repr(float(entry["std"]))
-    row.update(quality_columns(doc))
+    """The summary row of a fit that succeeded: read from its `fitting.AbstractResult`
+    (`summary_name` says which of its quantities fills each column)."""
+    row = {"file": str(path), "status": "ok", "model": result.model, "error": ""}
+    for quantity in SUMMARY_QUANTITIES:
+        name = result.summary_name(quantity)
+        row[quantity] = "" if name is None else repr(result.value(name))
+        row[f"{quantity}_std"] = "" if name is None else repr(result.std(name))
+    row.update(quality_columns(result))
     row["wall_s"] = f"{wall_s:.3f}"
     return row
 
 
-def quality_columns(doc: dict) -> dict:
-    """`chi2_dof`, `quality_flags`, `std_inflation`, `notes` of a summary row, from a
-    `gyrojax-fit/1` object: `chi2_dof` from `quality["chi2_dof"]` (sweeps) or
-    `quality["noise"]["chi2_dof"]` (tables); the notes joined with ` | `."""
-    quality = doc.get("quality") or {}
-    chi2 = quality.get("chi2_dof")
-    if chi2 is None and isinstance(quality.get("noise"), dict):
-        chi2 = quality["noise"].get("chi2_dof")
-    flags = quality.get("flags") or []
-    if not flags and quality.get("widened"):
-        flags = ["widened"]
-    k = quality.get("std_inflation")
+def quality_columns(result) -> dict:
+    """`chi2_dof`, `quality_flags`, `std_inflation`, `notes` of a summary row, from the
+    result's `fitting.AbstractQuality` (empty without one) and its notes (joined with
+    ` | `)."""
+    q = result.quality
+    chi2 = None if q is None else q.chi2_dof
+    k = None if q is None else q.std_inflation
     return {
         "chi2_dof": "" if chi2 is None or not math.isfinite(chi2) else repr(float(chi2)),
-        "quality_flags": " ".join(str(x) for x in flags),
+        "quality_flags": "" if q is None else " ".join(q.flags),
         "std_inflation": "" if k is None or not math.isfinite(k) else f"{float(k):.4g}",
-        "notes": " | ".join(str(n).replace("\n", " ") for n in doc.get("notes", [])),
+        "notes": " | ".join(str(n).replace("\n", " ") for n in result.notes),
     }
 
 
