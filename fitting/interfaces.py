@@ -31,11 +31,9 @@ class AbstractQuality(abc.ABC):
     def widening_reason(self) -> str:
         """Why the std are widened, in a few words (for the result's table)."""
 
-    @property
-    @abc.abstractmethod
-    def flags(self) -> tuple[str, ...]:
-        """Short names of what widened the std (empty when not widened)."""
-
+    flags: tuple[str, ...]
+    """Short names of what widened the std (empty when not widened): a field or property
+    of every quality."""
     std_inflation: float
     """The factor the std were widened by (1 when not widened): a field of every quality."""
     chi2_dof: float | None

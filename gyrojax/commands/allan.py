@@ -128,10 +128,10 @@ def read_rate(args):
     from gyrojax.errors import RecordingError
     from gyrojax.io import read_csv_columns
 
-    from .fit import is_telemetry
+    from .kinds import TELEMETRY, detect_kind
 
     path = args.rate_csv
-    if is_telemetry(path):
+    if path is not None and detect_kind(path) is TELEMETRY:
         from gyrojax.telemetry import read_telemetry
 
         rec = read_telemetry(path)

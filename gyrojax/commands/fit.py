@@ -251,61 +251,15 @@ def with_clock(args, result):
     return with_clock_uncertainty(result, args.clock_ppm)
 
 
-def is_table(args, path) -> bool:
-    """Whether `path` is a frequency-response table rather than a sweep recording.
+def fit_file(args, path):
+    """Detect, read and fit one input by its kind (`gyrojax.commands.kinds`):
+    `(kind, recording, result)`."""
+    from .kinds import kind_for
 
-    `--columns` on a recording whose sidecar says it is a sweep or telemetry is refused,
-    never a silent change of model; `--table` reads it as a table on purpose.
-    """
-    from .inputs import input_kind
-    from .options import UsageError
-
-    if args.table:
-        return True
-    kind = input_kind(path)
-    if kind != "table" and args.columns is not None:
-        raise UsageError(
-            f"{path}: --columns applies to frequency-response tables, and this is a "
-            f"{kind} recording (its sidecar says so); drop --columns to fit it as a {kind}, "
-            f"or add --table to read its columns as a table"
-        )
-    return kind == "table"
-
-
-def fit_table_file(args, path):
-    """Read and fit one frequency-response table: `(table, result)`."""
-    from fitting.table_fit import fit_response_table
-    from gyrojax.table_io import read_response_table
-
-    from .options import UsageError
-
-    if args.noise_lsb is not None:
-        raise UsageError("--noise-lsb applies to sweep recordings")
-    if args.model != "time-domain":
-        raise UsageError("--model applies to sweep recordings (a table has one model)")
-    table = read_response_table(
-        path, columns=args.columns, phase_unit=args.phase_unit, s_param=args.s_param
-    )
-    result = fit_response_table(
-        table,
-        fit_background=args.background,
-        robust=args.robust,
-        conjugate=args.conjugate,
-        modes=args.modes,
-    )
-    return table, with_clock(args, result)
-
-
-def run_table(args, path, t0: float) -> int:
-    """`gyrojax fit TABLE.csv`: the steady-state fit of a settled frequency response."""
-    table, result = fit_table_file(args, path)
-    f = table.freq_hz
-    print(f"{table.path}: frequency-response table, {len(f)} points, {f.min():g}–{f.max():g} Hz")
-    print(f"model: response-table; {result.wall_s:.2f} s")
-    print(result.table())
-    from fitting.table_plots import plot_response_fit
-
-    return finish(args, result, lambda out: plot_response_fit(table, result, out), t0)
+    kind = kind_for(args, path)
+    kind.check_options(args)
+    recording = kind.read(args, path)
+    return kind, recording, with_clock(args, kind.fit(args, recording))
 
 
 def finish(args, result, plot, t0: float) -> int:
@@ -324,115 +278,6 @@ def finish(args, result, plot, t0: float) -> int:
     return 0
 
 
-def is_telemetry(path) -> bool:
-    """Whether `path` is a closed-loop `gyrojax-telemetry/1` recording (by its sidecar)."""
-    if path is None:
-        return False
-    from .inputs import input_kind
-
-    return input_kind(path) == "telemetry"
-
-
-def check_telemetry_options(args) -> None:
-    """Sweep- and table-only options given for a telemetry recording are a usage error."""
-    from .options import UsageError
-
-    for flag, given in (
-        ("--model", args.model != "time-domain"),
-        ("--offsets", args.offsets),
-        ("--robust", args.robust),
-        ("--noise-lsb", args.noise_lsb is not None),
-        ("--table", args.table),
-        ("--columns", args.columns is not None),
-        ("--phase-unit", args.phase_unit is not None),
-        ("--no-background", not args.background),
-        ("--s-param", args.s_param is not None),
-        ("--conjugate", args.conjugate is not None),
-        ("--modes", args.modes is not None),
-    ):
-        if given:
-            raise UsageError(f"{flag} does not apply to closed-loop telemetry recordings")
-
-
-def fit_telemetry_file(args, path):
-    """Read and fit one closed-loop telemetry recording: `(recording, result)`."""
-    from fitting.closed_loop_fit import fit_closed_loop
-    from gyrojax.telemetry import read_telemetry
-
-    from .options import show_progress
-
-    check_telemetry_options(args)
-    recording = read_telemetry(path)
-    result = fit_closed_loop(
-        recording,
-        max_steps=args.max_steps,
-        noise_runs=args.noise_runs,
-        progress=show_progress(args),
-    )
-    return recording, with_clock(args, result)
-
-
-def run_telemetry(args, path, t0: float) -> int:
-    """`gyrojax fit TELEMETRY.csv`: identify the drive mode through the closed loop."""
-    from fitting.closed_loop_plots import plot_closed_loop_fit
-    from fitting.closed_loop_start import settled_levels
-
-    recording, result = fit_telemetry_file(args, path)
-    cfg = recording.config
-    scenario = recording.sidecar.get("simulation", {}).get("scenario")
-    levels = settled_levels(recording)
-    phases = [lv.control_phase_deg for lv in levels]
-    print(
-        f"{recording.path}: closed-loop telemetry"
-        + (f" (scenario {scenario})" if scenario else "")
-        + f", {cfg.n_rows} rows at {cfg.output_rate_hz:g} Hz, fs {cfg.sample_rate_hz:g} Hz; "
-        f"{len(levels)} settled levels, lock phase phi_s - phi_0 {min(phases):+.3g} .. "
-        f"{max(phases):+.3g} deg"
-    )
-    print(
-        f"model: closed-loop (the loop simulator, differentiated); converged in "
-        f"{result.iterations} evaluations, {result.wall_s:.1f} s"
-    )
-    print(result.table(recording.sidecar.get("truth")))
-    print(result.quality.summary())
-    return finish(args, result, lambda out: plot_closed_loop_fit(recording, result, out), t0)
-
-
-def check_sweep_options(args) -> None:
-    """Table-only options given for a sweep recording are a usage error."""
-    from .options import UsageError
-
-    for flag, given in (
-        ("--columns", args.columns is not None),
-        ("--phase-unit", args.phase_unit is not None),
-        ("--no-background", not args.background),
-        ("--s-param", args.s_param is not None),
-        ("--conjugate", args.conjugate is not None),
-        ("--modes", args.modes is not None),
-    ):
-        if given:
-            raise UsageError(f"{flag} applies to frequency-response tables (see --table)")
-
-
-def fit_sweep_file(args, path):
-    """Read and fit one sweep recording: `(recording, result)`."""
-    import fitting
-
-    from .inputs import load_sweep
-
-    check_sweep_options(args)
-    recording = load_sweep(path)
-    result = fitting.fit_sweep(
-        recording,
-        model=args.model,
-        fit_offsets=args.offsets,
-        max_steps=args.max_steps,
-        robust=args.robust,
-        noise_lsb=args.noise_lsb,
-    )
-    return recording, with_clock(args, result)
-
-
 def run(args) -> int:
     from .options import UsageError
 
@@ -445,34 +290,7 @@ def run(args) -> int:
             )
         from .fit_batch import run_batch
 
-        def fit_one(path):
-            if is_telemetry(path):
-                return fit_telemetry_file(args, path)[1]
-            fit = fit_table_file if is_table(args, path) else fit_sweep_file
-            return fit(args, path)[1]
-
-        return run_batch(args, fit_one)
-    path = paths[0] if paths else None
-    if is_telemetry(path):
-        return run_telemetry(args, path, t0)
-    if is_table(args, path):
-        return run_table(args, path, t0)
-    recording, result = fit_sweep_file(args, path)
-    cfg = recording.config
-    st = cfg.stimulus
-    print(
-        f"{recording.name}: {st.kind} {st.start_hz:g}–{st.stop_hz:g} Hz, {len(recording.d_i)} "
-        f"rows, fs {cfg.sample_rate_hz:g} Hz, decimation {cfg.decimation}, "
-        f"LPF {cfg.lpf_order}×{cfg.lpf_cutoff_hz:g} Hz"
-    )
-    print(f"model: {result.model}; converged in {result.iterations} steps, {result.wall_s:.1f} s")
-    print(result.table(recording.truth))
-    line = f"residual rms {result.residual_rms:.4g} LSB"
-    if result.noise_lsb is not None:
-        line += f"; ADC noise inferred from the whitened residual {result.noise_lsb:.4g} LSB"
-    print(line)
-    if result.quality is not None:
-        print(result.quality.summary())
-    from fitting.plots import plot_fit
-
-    return finish(args, result, lambda out: plot_fit(recording, result, out), t0)
+        return run_batch(args, lambda path: fit_file(args, path)[2])
+    kind, recording, result = fit_file(args, paths[0] if paths else None)
+    kind.report(recording, result)
+    return finish(args, result, lambda out: kind.plot(recording, result, out), t0)

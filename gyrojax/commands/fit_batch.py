@@ -33,7 +33,8 @@ SUMMARY_COLUMNS = (
 )
 """Columns of `--summary`, in order. For a lab table, `loop_delay_s` is its delay slope
 (when it is identified) and `phase_delay_deg` is empty: a table's phase reference is the
-instrument's, not the controller's."""
+instrument's, not the controller's. `chi2_dof` is the quality's: against the stated ADC
+noise (sweeps), the noise reference (tables), the settled-level test (closed loop)."""
 
 
 class BatchIncomplete(Exception):

@@ -1,10 +1,10 @@
 """Reading the recordings a command is given (or the bundled ones when none is).
 
-`input_kind` says what a path is (a sweep or telemetry recording by its sidecar's
-`format`, or a lab table), after refusing a missing file, a folder, and the outputs of
-earlier runs (`gyrojax-fit/1` and the other result formats, a `--summary` CSV), which
-are never inputs or sidecars. `load_sweep` and `load_telemetry` read one; a command that
-needs a sweep and is given a table says so (docs/design.md, "Lab tables").
+`input_kind` names what a path is (`gyrojax.commands.kinds.detect_kind`: a sweep or
+telemetry recording by its sidecar's `format`, or a lab table; the outputs of earlier
+runs, `OUTPUT_FORMATS` and a `--summary` CSV, are never inputs or sidecars).
+`load_sweep` and `load_telemetry` read one; a command that needs a sweep and is given a
+table says so (docs/design.md, "Lab tables").
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ OUTPUT_FORMATS = (
     "gyrojax-design/1",
 )
 """`format` keys of files gyrojax writes as results: never a recording's sidecar."""
-RECORDING_FORMATS = ("gyrojax-sweep/1", "gyrojax-telemetry/1")
 
 
 def recording_path(arg, default_name: str):
@@ -59,49 +58,12 @@ def is_summary_csv(path) -> bool:
 
 
 def input_kind(path) -> str:
-    """`"sweep"`, `"telemetry"` or `"table"` for a command-line input.
+    """`"sweep"`, `"telemetry"` or `"table"` for a command-line input: the name of
+    `gyrojax.commands.kinds.detect_kind(path)` (which raises `RecordingError` for a
+    missing file, a folder or an earlier run's output)."""
+    from .kinds import detect_kind
 
-    A recording is a sweep or telemetry when its sidecar (`STEM.json`) says so by its
-    `format`; a CSV without such a sidecar (none, or an earlier run's result beside it)
-    is a table unless its header is a sweep's (`time_s, d_i, d_q`: the sweep reader then
-    says the sidecar is missing). Raises `RecordingError` for a missing file, a folder or
-    an earlier run's output.
-    """
-    from gyrojax.errors import RecordingError
-    from gyrojax.table_io import looks_like_response_table
-    from gyrojax.validation import sidecar_path
-
-    if path is None:
-        return "sweep"
-    p = Path(path)
-    if p.is_dir():
-        raise RecordingError(
-            f"{p}: is a folder; give the recording files (a glob such as '{p}/*.csv' with "
-            f"--summary fits them all)"
-        )
-    if not p.exists():
-        raise RecordingError(f"{p}: does not exist")
-    if p.suffix.lower() == ".json":
-        fmt = json_format(p)
-        if fmt in OUTPUT_FORMATS:
-            raise RecordingError(f"{p}: is a {fmt} result of an earlier run, not a recording")
-        if fmt == "gyrojax-telemetry/1":
-            return "telemetry"
-        if fmt is not None:
-            return "sweep"
-    if is_summary_csv(p):
-        raise RecordingError(f"{p}: is a gyrojax fit --summary output, not a recording")
-    side = sidecar_path(p)
-    fmt = json_format(side) if side != p and side.exists() else None
-    if fmt == "gyrojax-telemetry/1":
-        return "telemetry"
-    if fmt is not None and fmt not in OUTPUT_FORMATS:
-        return "sweep"
-    if side.exists() and fmt is None and not looks_like_response_table(p):
-        return "sweep"  # a sidecar without a format: the sweep reader says what is wrong
-    if looks_like_response_table(p) or not _has_sweep_header(p):
-        return "table"
-    return "sweep"
+    return detect_kind(path).name
 
 
 def has_recording_sidecar(path) -> bool:
@@ -114,7 +76,8 @@ def has_recording_sidecar(path) -> bool:
     return side.exists() and json_format(side) not in OUTPUT_FORMATS
 
 
-def _has_sweep_header(path) -> bool:
+def has_sweep_header(path) -> bool:
+    """Whether the first line of `path` names the sweep columns `d_i` and `d_q`."""
     try:
         with open(path, encoding="utf-8-sig", errors="replace") as fh:
             first = fh.readline()

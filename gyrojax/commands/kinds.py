@@ -1,0 +1,337 @@
+"""The kinds of recording `gyrojax fit` takes, each declared once: detect, read, fit, print.
+
+`RecordingKind` is one kind; `KINDS` holds the sweep, closed-loop telemetry and lab-table
+kinds, `detect_kind(path)` says which one a path is and `kind_for(args, path)` adds the
+fit command's `--table`/`--columns`. A new kind of recording is one entry in `KINDS`
+(docs/design.md §6, "Extension points").
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from .options import UsageError
+
+__all__ = ["KINDS", "SWEEP", "TABLE", "TELEMETRY", "RecordingKind", "detect_kind", "kind_for"]
+
+
+@dataclass(frozen=True)
+class RecordingKind:
+    """One kind of recording the CLI reads and fits.
+
+    **Arguments:**
+
+    - `name`: what messages call it (`"sweep"`, `"telemetry"`, `"table"`).
+    - `sidecar_format`: the `format` of the `STEM.json` sidecar that marks it, or None for
+      a kind without sidecar.
+    - `detect`: `(path, has_sidecar) -> bool` for a kind recognised by its content (a
+      path without a recording sidecar; `has_sidecar`: one without a `format` is beside
+      it), or None.
+    - `read_as_table`: whether `--table` may read its CSV as a lab table instead (and
+      `--columns` is refused without it); a kind that cannot refuses both itself.
+    - `check_options`: `args -> None`, raising `UsageError` for options of other kinds.
+    - `read`: `(args, path) -> recording` (`path` None: the bundled default, sweeps only).
+    - `fit`: `(args, recording) -> result`, an `fitting.AbstractResult`.
+    - `report`: `(recording, result) -> None`: prints what was read and fitted.
+    - `plot`: `(recording, result, out) -> None`: the `--plot` PNG.
+    """
+
+    name: str
+    sidecar_format: str | None
+    detect: Callable | None
+    read_as_table: bool
+    check_options: Callable
+    read: Callable
+    fit: Callable
+    report: Callable
+    plot: Callable
+
+
+# --- sweeps -------------------------------------------------------------------------
+
+
+def _sweep_options(args) -> None:
+    for flag, given in (
+        ("--columns", args.columns is not None),
+        ("--phase-unit", args.phase_unit is not None),
+        ("--no-background", not args.background),
+        ("--s-param", args.s_param is not None),
+        ("--conjugate", args.conjugate is not None),
+        ("--modes", args.modes is not None),
+    ):
+        if given:
+            raise UsageError(f"{flag} applies to frequency-response tables (see --table)")
+
+
+def _read_sweep(args, path):
+    from gyrojax.datasets import DEFAULT_SWEEP
+    from gyrojax.io import read_sweep
+
+    from .inputs import recording_path
+
+    return read_sweep(recording_path(path, DEFAULT_SWEEP))
+
+
+def _fit_sweep(args, recording):
+    import fitting
+
+    return fitting.fit_sweep(
+        recording,
+        model=args.model,
+        fit_offsets=args.offsets,
+        max_steps=args.max_steps,
+        robust=args.robust,
+        noise_lsb=args.noise_lsb,
+    )
+
+
+def _report_sweep(recording, result) -> None:
+    cfg = recording.config
+    st = cfg.stimulus
+    print(
+        f"{recording.name}: {st.kind} {st.start_hz:g}–{st.stop_hz:g} Hz, {len(recording.d_i)} "
+        f"rows, fs {cfg.sample_rate_hz:g} Hz, decimation {cfg.decimation}, "
+        f"LPF {cfg.lpf_order}×{cfg.lpf_cutoff_hz:g} Hz"
+    )
+    print(f"model: {result.model}; converged in {result.iterations} steps, {result.wall_s:.1f} s")
+    print(result.table(recording.truth))
+    line = f"residual rms {result.residual_rms:.4g} LSB"
+    if result.noise_lsb is not None:
+        line += f"; ADC noise inferred from the whitened residual {result.noise_lsb:.4g} LSB"
+    print(line)
+    if result.quality is not None:
+        print(result.quality.summary())
+
+
+def _plot_sweep(recording, result, out) -> None:
+    from fitting.plots import plot_fit
+
+    plot_fit(recording, result, out)
+
+
+# --- closed-loop telemetry ------------------------------------------------------------
+
+
+def _telemetry_options(args) -> None:
+    for flag, given in (
+        ("--model", args.model != "time-domain"),
+        ("--offsets", args.offsets),
+        ("--robust", args.robust),
+        ("--noise-lsb", args.noise_lsb is not None),
+        ("--table", args.table),
+        ("--columns", args.columns is not None),
+        ("--phase-unit", args.phase_unit is not None),
+        ("--no-background", not args.background),
+        ("--s-param", args.s_param is not None),
+        ("--conjugate", args.conjugate is not None),
+        ("--modes", args.modes is not None),
+    ):
+        if given:
+            raise UsageError(f"{flag} does not apply to closed-loop telemetry recordings")
+
+
+def _read_telemetry(args, path):
+    from gyrojax.telemetry import read_telemetry
+
+    return read_telemetry(path)
+
+
+def _fit_telemetry(args, recording):
+    from fitting.closed_loop_fit import fit_closed_loop
+
+    from .options import show_progress
+
+    return fit_closed_loop(
+        recording,
+        max_steps=args.max_steps,
+        noise_runs=args.noise_runs,
+        progress=show_progress(args),
+    )
+
+
+def _report_telemetry(recording, result) -> None:
+    from fitting.closed_loop_start import settled_levels
+
+    cfg = recording.config
+    scenario = recording.sidecar.get("simulation", {}).get("scenario")
+    levels = settled_levels(recording)
+    phases = [lv.control_phase_deg for lv in levels]
+    print(
+        f"{recording.path}: closed-loop telemetry"
+        + (f" (scenario {scenario})" if scenario else "")
+        + f", {cfg.n_rows} rows at {cfg.output_rate_hz:g} Hz, fs {cfg.sample_rate_hz:g} Hz; "
+        f"{len(levels)} settled levels, lock phase phi_s - phi_0 {min(phases):+.3g} .. "
+        f"{max(phases):+.3g} deg"
+    )
+    print(
+        f"model: closed-loop (the loop simulator, differentiated); converged in "
+        f"{result.iterations} evaluations, {result.wall_s:.1f} s"
+    )
+    print(result.table(recording.sidecar.get("truth")))
+    print(result.quality.summary())
+
+
+def _plot_telemetry(recording, result, out) -> None:
+    from fitting.closed_loop_plots import plot_closed_loop_fit
+
+    plot_closed_loop_fit(recording, result, out)
+
+
+# --- lab frequency-response tables ----------------------------------------------------
+
+
+def _detect_table(path: Path, has_sidecar: bool) -> bool:
+    from gyrojax.table_io import looks_like_response_table
+
+    from .inputs import has_sweep_header
+
+    # A sidecar without a format is a sweep's unless the file reads as a table (the
+    # sweep reader then says what the sidecar lacks).
+    return looks_like_response_table(path) or (not has_sidecar and not has_sweep_header(path))
+
+
+def _table_options(args) -> None:
+    if args.noise_lsb is not None:
+        raise UsageError("--noise-lsb applies to sweep recordings")
+    if args.model != "time-domain":
+        raise UsageError("--model applies to sweep recordings (a table has one model)")
+
+
+def _read_table(args, path):
+    from gyrojax.table_io import read_response_table
+
+    return read_response_table(
+        path, columns=args.columns, phase_unit=args.phase_unit, s_param=args.s_param
+    )
+
+
+def _fit_table(args, table):
+    from fitting.table_fit import fit_response_table
+
+    return fit_response_table(
+        table,
+        fit_background=args.background,
+        robust=args.robust,
+        conjugate=args.conjugate,
+        modes=args.modes,
+    )
+
+
+def _report_table(table, result) -> None:
+    f = table.freq_hz
+    print(f"{table.path}: frequency-response table, {len(f)} points, {f.min():g}–{f.max():g} Hz")
+    print(f"model: {result.model}; {result.wall_s:.2f} s")
+    print(result.table())
+
+
+def _plot_table(table, result, out) -> None:
+    from fitting.table_plots import plot_response_fit
+
+    plot_response_fit(table, result, out)
+
+
+SWEEP = RecordingKind(
+    "sweep",
+    "gyrojax-sweep/1",
+    None,
+    True,
+    _sweep_options,
+    _read_sweep,
+    _fit_sweep,
+    _report_sweep,
+    _plot_sweep,
+)
+TELEMETRY = RecordingKind(
+    "telemetry",
+    "gyrojax-telemetry/1",
+    None,
+    False,
+    _telemetry_options,
+    _read_telemetry,
+    _fit_telemetry,
+    _report_telemetry,
+    _plot_telemetry,
+)
+TABLE = RecordingKind(
+    "table",
+    None,
+    _detect_table,
+    True,
+    _table_options,
+    _read_table,
+    _fit_table,
+    _report_table,
+    _plot_table,
+)
+KINDS = (SWEEP, TELEMETRY, TABLE)
+"""Every kind, sweeps first: a sidecar of an unknown format, or a file no kind's `detect`
+claims, is read as a sweep, whose reader says what is wrong with it."""
+
+
+def detect_kind(path) -> RecordingKind:
+    """The kind of a command-line input (None: the bundled sweep).
+
+    By the `format` of the path (a `.json` sidecar given) or of its sidecar `STEM.json`;
+    without a recording sidecar, the first kind whose `detect` claims the file; else a
+    sweep. Raises `RecordingError` for a missing file, a folder and an earlier run's
+    output (a result JSON, a `--summary` CSV), which are never inputs or sidecars.
+    """
+    from gyrojax.errors import RecordingError
+    from gyrojax.validation import sidecar_path
+
+    from .inputs import OUTPUT_FORMATS, is_summary_csv, json_format
+
+    if path is None:
+        return SWEEP
+    p = Path(path)
+    if p.is_dir():
+        raise RecordingError(
+            f"{p}: is a folder; give the recording files (a glob such as '{p}/*.csv' with "
+            f"--summary fits them all)"
+        )
+    if not p.exists():
+        raise RecordingError(f"{p}: does not exist")
+    if p.suffix.lower() == ".json":
+        fmt = json_format(p)
+        if fmt in OUTPUT_FORMATS:
+            raise RecordingError(f"{p}: is a {fmt} result of an earlier run, not a recording")
+        if fmt is not None:
+            return _by_format(fmt)
+    if is_summary_csv(p):
+        raise RecordingError(f"{p}: is a gyrojax fit --summary output, not a recording")
+    side = sidecar_path(p)
+    fmt = json_format(side) if side != p and side.exists() else None
+    if fmt is not None and fmt not in OUTPUT_FORMATS:
+        return _by_format(fmt)
+    has_sidecar = side.exists() and fmt is None
+    for kind in KINDS:
+        if kind.detect is not None and kind.detect(p, has_sidecar):
+            return kind
+    return SWEEP
+
+
+def _by_format(fmt: str) -> RecordingKind:
+    for kind in KINDS:
+        if kind.sidecar_format == fmt:
+            return kind
+    return SWEEP
+
+
+def kind_for(args, path) -> RecordingKind:
+    """`detect_kind(path)` for `gyrojax fit`: `--table` reads a sweep's CSV as a table;
+    `--columns` on a recording whose sidecar says it is another kind is refused, never a
+    silent change of model."""
+    kind = detect_kind(path)
+    if not kind.read_as_table:
+        return kind  # its check_options refuses --table and --columns
+    if args.table:
+        return TABLE
+    if kind is not TABLE and args.columns is not None:
+        raise UsageError(
+            f"{path}: --columns applies to frequency-response tables, and this is a "
+            f"{kind.name} recording (its sidecar says so); drop --columns to fit it as a "
+            f"{kind.name}, or add --table to read its columns as a table"
+        )
+    return kind
