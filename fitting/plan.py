@@ -14,6 +14,7 @@ class; `PlanResult` holds the answer. docs/design.md §17.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -24,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gyrojax.params import DriveMode
-from gyrojax.stimulus import Chirp, Multisine, Stepped
+from gyrojax.stimulus import STIMULUS_KINDS
 from gyrojax.sweep import SweepConfig
 
 from .least_squares import MAX_RELATIVE_STD_Q, TimeDomainFitter
@@ -310,36 +311,24 @@ def family_candidates(family: str, spec: dict, base: SweepConfig, centre_hz: flo
     chirp: `half_span_hz`, `duration_s`; stepped: `half_span_hz`, `step_hz`, `dwell_s`;
     multisine: `half_span_hz`, `n_tones`, `duration_s` (lists); `amplitude` (one value).
     """
+    if family not in STIMULUS_KINDS:
+        raise ValueError(f"unknown design family {family!r} ({', '.join(STIMULUS_KINDS)})")
+    cls = STIMULUS_KINDS[family]
     amp = float(spec.get("amplitude", base.stimulus.amplitude))
+    # The grid's keys: the stimulus's own constructor fields, in their order.
+    keys = [f.name for f in dataclasses.fields(cls) if f.name not in _COMMON_FIELDS]
     out = []
-
-    def cfg(st):
-        return dataclasses.replace(base, stimulus=st)
-
     for h in spec["half_span_hz"]:
-        lo, hi = centre_hz - h, centre_hz + h
-        if family == "chirp":
-            for t in spec["duration_s"]:
-                out.append(
-                    Candidate(
-                        family,
-                        {"half_span_hz": h, "duration_s": t},
-                        cfg(Chirp(lo, hi, float(t), amp)),
-                    )
-                )
-        elif family == "stepped":
-            for step in spec["step_hz"]:
-                for dwell in spec["dwell_s"]:
-                    p = {"half_span_hz": h, "step_hz": step, "dwell_s": dwell}
-                    out.append(Candidate(family, p, cfg(Stepped(lo, hi, step, dwell, amp))))
-        elif family == "multisine":
-            for n in spec["n_tones"]:
-                for t in spec["duration_s"]:
-                    p = {"half_span_hz": h, "n_tones": int(n), "duration_s": t}
-                    out.append(Candidate(family, p, cfg(Multisine(lo, hi, int(n), float(t), amp))))
-        else:
-            raise ValueError(f"unknown design family {family!r} (chirp, stepped, multisine)")
+        for values in itertools.product(*(spec[k] for k in keys)):
+            given = dict(zip(keys, values, strict=True))
+            own = {k: int(v) if k in cls.integer_keys else float(v) for k, v in given.items()}
+            p = {"half_span_hz": h, **given, **{k: own[k] for k in cls.integer_keys}}
+            st = cls(start_hz=centre_hz - h, stop_hz=centre_hz + h, amplitude=amp, **own)
+            out.append(Candidate(family, p, dataclasses.replace(base, stimulus=st)))
     return out
+
+
+_COMMON_FIELDS = ("start_hz", "stop_hz", "amplitude")
 
 
 def peak_reading_lsb(config: SweepConfig, device: DriveMode) -> float:
