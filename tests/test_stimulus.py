@@ -137,6 +137,7 @@ def test_the_cli_kind_table_matches_the_registry():
     from gyrojax.commands import simulate
 
     assert simulate.STIMULUS_KIND_NAMES == tuple(STIMULUS_KINDS)
+    assert set(simulate.DEFAULT_SPAN_HZ) == set(STIMULUS_KINDS)
     keys = {k for cls in STIMULUS_KINDS.values() for k in cls.sidecar_keys}
     assert set(simulate.KIND_ONLY) == keys
     for name, kinds in simulate.KIND_ONLY.items():
