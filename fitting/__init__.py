@@ -2,12 +2,12 @@
 
 Public API (the rest is private to its module; docs/design.md §6, §10, §11):
 - fits: `fit_sweep`, `fit_steady_state` (the Lorentzian baseline), `fit_many` (one
-  `vmap`ped solve), `estimate_start`, `fit_envelope`, `plot_fit`, `FitResult`
+  `vmap`ped solve), `estimate_start`, `fit_envelope`, `plot_fit`, `FitResult`,
+  `AbstractResult`, `AbstractQuality` (what every fit returns)
 - derivatives of a fit in its data and design: `sweep_sensitivity`, `SweepSensitivity`
 - models: `TimeDomainFitter`, `TimeDomainModel`, `RowNoiseWhitener`, `solve_time_domain`,
-  `recording_rows`
-- parameter space: `ParameterSpace`, `Parameter`, `Derived`, `ParameterReference`,
-  `Prior`, `PriorContext`
+  `recording_rows`; parameter space: `ParameterSpace`, `Parameter`, `Derived`,
+  `ParameterReference`, `Prior`, `PriorContext`
 - errors: `FitError`, `ResonanceNotInSweep`, `RecordingTooShort`, `FitNotConverged`,
   `NotIdentified` (alias `ParameterNotIdentified`), `ChainNotConverged`, `SurrogateMismatch`
 - posterior: `sweep_posterior`, `PosteriorResult`, `plot_corner`
@@ -32,6 +32,8 @@ from .errors import ParameterNotIdentified as ParameterNotIdentified
 from .errors import RecordingTooShort as RecordingTooShort
 from .errors import ResonanceNotInSweep as ResonanceNotInSweep
 from .errors import SurrogateMismatch as SurrogateMismatch
+from .interfaces import AbstractQuality as AbstractQuality
+from .interfaces import AbstractResult as AbstractResult
 from .least_squares import TimeDomainFitter as TimeDomainFitter
 from .least_squares import fit_sweep as fit_sweep
 from .least_squares import solve_time_domain as solve_time_domain

@@ -5,8 +5,8 @@ Importing the package turns on float64 in JAX; the names below load on first use
 (docs/design.md §6, §10). The public API:
 
 - parameters: `DriveMode`, `Resonator`, `phase_delay_deg`, `loop_delay_from_phase`
-- sweeps: `Chirp`, `Stepped`, `SweepConfig`, `SweepModel`, `simulate_sweep_reference`,
-  `synthesize_sweep`, `adc_noise`, `paper_chirp_config`
+- sweeps: `AbstractStimulus`, `Chirp`, `Stepped`, `Multisine`, `SweepConfig`, `SweepModel`,
+  `simulate_sweep_reference`, `synthesize_sweep`, `adc_noise`, `paper_chirp_config`
 - closed loop: `LoopConfig`, `LoopParams`, `run_closed_loop`, `simulate_closed_loop`,
   `iter_closed_loop_chunks`, `with_drive_mode`, `design_controller`, `build_scenario`
 - recordings: `read_sweep`, `write_sweep`, `SweepRecording`, `read_telemetry`,
@@ -51,7 +51,9 @@ _LAZY = {
     "loop_delay_from_phase": (".params", "loop_delay_from_phase"),
     "phase_delay_deg": (".params", "phase_delay_deg"),
     "build_scenario": (".scenario", "build_scenario"),
+    "AbstractStimulus": (".stimulus", "AbstractStimulus"),
     "Chirp": (".stimulus", "Chirp"),
+    "Multisine": (".stimulus", "Multisine"),
     "Stepped": (".stimulus", "Stepped"),
     "SweepConfig": (".sweep", "SweepConfig"),
     "SweepModel": (".sweep", "SweepModel"),
@@ -101,7 +103,9 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from .params import loop_delay_from_phase as loop_delay_from_phase
     from .params import phase_delay_deg as phase_delay_deg
     from .scenario import build_scenario as build_scenario
+    from .stimulus import AbstractStimulus as AbstractStimulus
     from .stimulus import Chirp as Chirp
+    from .stimulus import Multisine as Multisine
     from .stimulus import Stepped as Stepped
     from .sweep import SweepConfig as SweepConfig
     from .sweep import SweepModel as SweepModel
