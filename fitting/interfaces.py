@@ -1,6 +1,6 @@
 r"""What every fit returns: one abstract result and one abstract quality.
 
-`AbstractResult` (`model`, names, values, covariance, `quality`, `notes`, `wall_s`;
+`AbstractResult` (`model`, names, values, covariance, `fixed`, `quality`, `notes`, `wall_s`;
 `value`, `std`, `index`, `correlation`, `summary_name`; `to_json`, `table`) and
 `AbstractQuality` (`widened`, `widening_reason`, `flags`, `std_inflation`, `chi2_dof`,
 `summary`, `notes`, `to_json`) are what the sweep, table and closed-loop fits share and
@@ -69,6 +69,9 @@ class AbstractResult(abc.ABC):
     quality: AbstractQuality | None
     notes: tuple[str, ...]
     wall_s: float
+    fixed: dict
+    """Quantities held at a value rather than fitted (`value` gives it, `std` 0): a field
+    or property of every result, empty where nothing is held."""
 
     @abc.abstractmethod
     def summary_name(self, quantity: str) -> str | None:
@@ -90,9 +93,13 @@ class AbstractResult(abc.ABC):
             raise KeyError(f"fit result has no parameter {name!r} (has {self.names})") from None
 
     def value(self, name: str) -> float:
+        if name not in self.names and name in self.fixed:
+            return float(self.fixed[name])
         return float(self.values[self.index(name)])
 
     def std(self, name: str) -> float:
+        if name not in self.names and name in self.fixed:
+            return 0.0
         i = self.index(name)
         return float(math.sqrt(max(self.covariance[i, i], 0.0)))
 

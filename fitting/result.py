@@ -106,6 +106,11 @@ class FitResult(AbstractResult):
         """The reported quantities, in the order of `values` (`space.reported_names`)."""
         return self.space.reported_names
 
+    @property
+    def fixed(self) -> dict:
+        """Nothing is held in a sweep or closed-loop fit."""
+        return {}
+
     def summary_name(self, quantity: str) -> str | None:
         return quantity if quantity in self.names else None
 

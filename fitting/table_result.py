@@ -138,16 +138,6 @@ class ResponseFit(AbstractResult):
         sfx = "" if k == 1 else f"_{k}"
         return {q: q + sfx for q in MODE_QUANTITIES}
 
-    def value(self, name: str) -> float:
-        if name not in self.names and name in self.fixed:
-            return float(self.fixed[name])
-        return super().value(name)
-
-    def std(self, name: str) -> float:
-        if name not in self.names and name in self.fixed:
-            return 0.0
-        return super().std(name)
-
     def std_unwidened(self, name: str) -> float:
         if self.covariance_unwidened is None or name not in self.names:
             return self.std(name)
