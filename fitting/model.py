@@ -1,10 +1,10 @@
 r"""What a fit compares: the two sweep models, and the recorded rows in their layout.
 
-`TimeDomainModel` is the exact chain of `gyrojax.sweep.SweepModel` written for a fit: the
-same recurrences in the same order, with the drive mode's discretisation in closed form
-(`discretize_drive`) and the demodulator's block kernels as matrix products; it agrees
-with `SweepModel` to round-off. `steady_state_response` is the Lorentzian with delay and
-ZOH a user would otherwise fit (no transient, no LPF dynamics). Both give `(rows, 2)` =
+`TimeDomainModel` wraps the `gyrojax.sweep.SweepModel` of the configuration (one
+precomputed chain for the simulator and the fit) with the drive mode's discretisation in
+closed form (`discretize_drive`); it agrees with `SweepModel` to round-off.
+`steady_state_response` is the Lorentzian with delay and ZOH a user would otherwise fit
+(no transient, no LPF dynamics). Both give `(rows, 2)` =
 $[D_I, D_Q]$, the layout of `recording_rows`.
 
 Public names: `TimeDomainModel`, `discretize_drive`, `steady_state_response`,
@@ -16,16 +16,14 @@ docs/design.md §11 ("The time-domain fit") gives the closed form and why.
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from gyrojax.dsp import block_filter
 from gyrojax.io import SweepRecording
 from gyrojax.params import DriveMode
 from gyrojax.plant import DiscretePlant, split_delay
-from gyrojax.sweep import SweepConfig, SweepModel, check_memory, delayed_codes
+from gyrojax.sweep import SweepConfig, SweepModel
 
 __all__ = ["TimeDomainModel", "discretize_drive", "recording_rows", "steady_state_response"]
 
@@ -85,131 +83,49 @@ def discretize_drive(device: DriveMode, sample_rate_hz: float) -> tuple[Discrete
 class TimeDomainModel(eqx.Module):
     r"""The exact sweep chain, noise-free, as `(rows, 2)` = $[D_I, D_Q]$ per row.
 
-    The chain of `SweepModel` with its drive code advanced by one sample and evaluated at
-    $\tau + T_s$: identical arithmetic up to round-off (module docstring), but delays
-    down to $-T_s$ are representable (`SweepModel` clips the whole-sample delay at 0),
-    so a loop without delay sits in the interior of the parameter space. Outside
-    $(-T_s, \tau_\max)$ (`max_loop_delay_s`, at least `gyrojax.sweep.MAX_LOOP_DELAY_S`)
-    the output is NaN, which the least-squares solver rejects as a failed step.
+    Wraps the `SweepModel` of the configuration (its precomputed drive code, references
+    and LPF kernels, and its chain: `SweepModel.block_displacement`,
+    `SweepModel.demodulate_rows`), with the drive mode discretised in closed form
+    (`discretize_drive`) and the drive code read one sample ahead at $	au + T_s$: the
+    same arithmetic up to round-off, but delays down to $-T_s$ are representable
+    (`SweepModel` clips the whole-sample delay at 0), so a loop without delay sits in
+    the interior of the parameter space. Outside $(-T_s, 	au_\max)$
+    (`max_loop_delay_s`, at least `gyrojax.sweep.MAX_LOOP_DELAY_S`) the output is NaN,
+    which the least-squares solver rejects as a failed step.
 
     **Arguments:**
 
     - `config`: the sweep description.
-    - `sweep_model`: a prebuilt `SweepModel(config)` whose references and filter
-      kernels to share (optional).
+    - `sweep_model`: a prebuilt `SweepModel(config)` to wrap (optional).
     """
 
-    config: SweepConfig = eqx.field(static=True)
-    drive_code: Float[Array, " n"]  # u_{k+1} for k = -nbuf .. rows*dec - 1
-    ref_sin: Float[Array, "dec rows"]
-    ref_cos: Float[Array, "dec rows"]
-    filt_A_L: Float[Array, "q q"]
-    filt_c_last: Float[Array, " q"]
-    filt_k: Float[Array, " dec"]
-    filt_M: Float[Array, "dec q"]
+    sweep: SweepModel
     sample_period_s: float = eqx.field(static=True)
     max_loop_delay_s: float = eqx.field(static=True)
 
     def __init__(self, config: SweepConfig, sweep_model: SweepModel | None = None):
-        dec, rows = config.decimation, config.n_rows
-        nbuf = config.delay_line_length
-        n = rows * dec
-        self.config = config
         if sweep_model is None:
-            check_memory(config)
-            # One DDS phase for the drive code (u_k = a sin 2π θ_k, 0 before the sweep)
-            # and the references, as `SweepConfig.drive_code` and `SweepModel` compute it.
-            phase = config.stimulus.phase_cycles(np.arange(n + 1), config.sample_rate_hz)
-            u = config.drive_code(np.arange(n + 1))
-            # drive_code[nbuf + k] = u_{k+1}, k = -nbuf .. n - 1.
-            self.drive_code = jnp.asarray(np.concatenate([np.zeros(nbuf - 1), u]))
-            arg = 2.0 * np.pi * phase[:n] + np.deg2rad(config.demod_phase_deg)
-            self.ref_sin = jnp.asarray(np.sin(arg).reshape(rows, dec).T)
-            self.ref_cos = jnp.asarray(np.cos(arg).reshape(rows, dec).T)
-            bf = block_filter(config.lowpass.sos(), dec)
-            self.filt_A_L = jnp.asarray(bf.A_L)
-            self.filt_c_last = jnp.asarray(bf.c_last)
-            self.filt_k = jnp.asarray(bf.k)
-            self.filt_M = jnp.asarray(bf.M)
-        else:
-            last = config.drive_code(np.array([n]))
-            self.drive_code = jnp.asarray(
-                np.concatenate([np.asarray(sweep_model.drive_code)[1:], last])
-            )
-            self.ref_sin = sweep_model.ref_sin
-            self.ref_cos = sweep_model.ref_cos
-            self.filt_A_L = sweep_model.filt_A_L
-            self.filt_c_last = sweep_model.filt_c_last
-            self.filt_k = sweep_model.filt_k
-            self.filt_M = sweep_model.filt_M
+            sweep_model = SweepModel(config)
+        elif sweep_model.config != config:
+            raise ValueError("sweep_model was built for another sweep configuration")
+        self.sweep = sweep_model
         self.sample_period_s = config.sample_period_s
         # SweepModel clips the whole-sample delay at delay_line_length - 2.
-        self.max_loop_delay_s = (nbuf - 2) * config.sample_period_s
+        self.max_loop_delay_s = (config.delay_line_length - 2) * config.sample_period_s
+
+    @property
+    def config(self) -> SweepConfig:
+        return self.sweep.config
 
     def displacement(self, device: DriveMode) -> Float[Array, "dec rows"]:
-        """Drive displacement $x(kT_s)$ of the advanced drive code, `[j, n]` for $k = nD + j$.
-
-        `SweepModel.displacement` with the closed-form plant; its 2×2 products written
-        out elementwise (XLA:CPU runs the tiny batched dots of a forward-mode Jacobian
-        ~8× slower than the fused elementwise arithmetic, in the same order).
-        """
-        cfg = self.config
-        dec, rows = cfg.decimation, cfg.n_rows
-        plant, d = discretize_drive(device, cfg.sample_rate_hz)
-        u0, u1 = delayed_codes(self.drive_code, d, cfg)
-        Ad = plant.Ad
-        g0 = plant.gamma0[:, 0]
-        g1 = plant.gamma1[:, 0]
-
-        # Response of every block from zero state, all blocks at once.
-        def within(p, xs):
-            a, b = xs
-            x0 = Ad[0, 0] * p[0] + Ad[0, 1] * p[1] + g0[0] * a + g1[0] * b
-            x1 = Ad[1, 0] * p[0] + Ad[1, 1] * p[1] + g0[1] * a + g1[1] * b
-            return (x0, x1), p[0]
-
-        zeros = jnp.zeros(rows, self.drive_code.dtype)
-        (e0, e1), x_part = jax.lax.scan(within, (zeros, zeros), (u0, u1))
-
-        # Block-start states s_n, then the free response A_d^j s_n inside each block.
-        Ad_L = jnp.linalg.matrix_power(Ad, dec)
-
-        def across(s, p):
-            s0 = Ad_L[0, 0] * s[0] + Ad_L[0, 1] * s[1] + p[0]
-            s1 = Ad_L[1, 0] * s[0] + Ad_L[1, 1] * s[1] + p[1]
-            return (s0, s1), s
-
-        zero = jnp.zeros((), self.drive_code.dtype)
-        _, (s0, s1) = jax.lax.scan(across, (zero, zero), (e0, e1))
-
-        def powers(P, _):
-            return _mul2(P, Ad), P[0]
-
-        _, first_rows = jax.lax.scan(powers, jnp.eye(2), None, length=dec)
-        return x_part + (first_rows[:, 0:1] * s0[None, :] + first_rows[:, 1:2] * s1[None, :])
+        """Drive displacement $x(kT_s)$ of the drive code one sample ahead, `[j, n]` for
+        $k = nD + j$ (`SweepModel.block_displacement` with the closed-form plant)."""
+        plant, d = discretize_drive(device, self.config.sample_rate_hz)
+        return self.sweep.block_displacement(plant, d, advance=1)
 
     def demodulate(self, x_m: Float[Array, "dec rows *c"]) -> Float[Array, "rows 2 *c"]:
-        """LPF'd mixer outputs $[D_I, D_Q]$ at the rows from ADC readings `x_m`.
-
-        Linear in `x_m`: every trailing index of `x_m` is an independent reading (a
-        Jacobian column), demodulated by the same matrix products.
-        """
-        dec, rows = x_m.shape[:2]
-        tail = x_m.shape[2:]
-        x = x_m.reshape(dec, rows, -1)
-        v = jnp.stack([x * self.ref_sin[..., None], x * self.ref_cos[..., None]], axis=2)
-        v = v.reshape(dec, -1)  # (dec, rows · 2 · c)
-        direct = (self.filt_k @ v).reshape(rows, -1)
-        drive = (self.filt_M.T @ v).reshape(-1, rows, direct.shape[1])  # (q, rows, 2c)
-
-        def across(q, xs):
-            g, dk = xs
-            y = self.filt_c_last @ q + dk
-            return self.filt_A_L @ q + g, y
-
-        q0 = jnp.zeros((self.filt_A_L.shape[0], direct.shape[1]), x.dtype)
-        _, y = jax.lax.scan(across, q0, (jnp.moveaxis(drive, 1, 0), direct))
-        return y.reshape(rows, 2, *tail)
+        """`SweepModel.demodulate_rows`: $[D_I, D_Q]$ at the rows, linear in `x_m`."""
+        return self.sweep.demodulate_rows(x_m)
 
     def unit_displacement(self, device: DriveMode):
         r"""`(x, valid)`: the displacement at $\tau + T_s$ (gain not applied) and whether
@@ -226,20 +142,6 @@ class TimeDomainModel(eqx.Module):
         if offsets is not None:
             d = d + offsets
         return jnp.where(valid, d, jnp.nan)
-
-
-def _mul2(P, A):
-    """2×2 matrix product written out (same order as a dot of length 2)."""
-    return jnp.stack(
-        [
-            jnp.stack(
-                [P[0, 0] * A[0, 0] + P[0, 1] * A[1, 0], P[0, 0] * A[0, 1] + P[0, 1] * A[1, 1]]
-            ),
-            jnp.stack(
-                [P[1, 0] * A[0, 0] + P[1, 1] * A[1, 0], P[1, 0] * A[0, 1] + P[1, 1] * A[1, 1]]
-            ),
-        ]
-    )
 
 
 def steady_state_response(

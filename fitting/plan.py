@@ -25,10 +25,9 @@ import numpy as np
 
 from gyrojax.params import DriveMode
 from gyrojax.stimulus import Chirp, Multisine, Stepped
-from gyrojax.sweep import SweepConfig
+from gyrojax.sweep import SweepConfig, SweepModel
 
 from .least_squares import MAX_RELATIVE_STD_Q, TimeDomainFitter
-from .model import TimeDomainModel
 from .parameters import ParameterSpace
 
 __all__ = [
@@ -125,9 +124,9 @@ class JacobianBank:
         base = self._fitters[key]
         if base.config == config:
             return base
-        fresh = TimeDomainModel(config)  # numpy arrays only; its config is not traced
+        fresh = SweepModel(config)  # numpy arrays only; its config is not traced
         model = eqx.tree_at(
-            lambda m: (m.drive_code, m.ref_sin, m.ref_cos),
+            lambda m: (m.sweep.drive_code, m.sweep.ref_sin, m.sweep.ref_cos),
             base.model,
             (fresh.drive_code, fresh.ref_sin, fresh.ref_cos),
         )

@@ -79,7 +79,7 @@ def _design_jvp(problem: TimeDomainProblem, tangent: TimeDomainProblem):
 
 def _design_tangents(problem: TimeDomainProblem) -> dict:
     """Tangents of the problem's arrays along each design value (zero elsewhere)."""
-    m = problem.model
+    m = problem.model.sweep
     amplitude = problem.model.config.stimulus.amplitude
     zero = jax.tree_util.tree_map(
         lambda x: jnp.zeros_like(x) if eqx.is_inexact_array(x) else x, problem
@@ -87,10 +87,14 @@ def _design_tangents(problem: TimeDomainProblem) -> dict:
     deg = jnp.pi / 180.0
     return {
         # The drive code is a sin θ: ∂/∂a is the code over a.
-        "amplitude": eqx.tree_at(lambda p: p.model.drive_code, zero, m.drive_code / amplitude),
+        "amplitude": eqx.tree_at(
+            lambda p: p.model.sweep.drive_code, zero, m.drive_code / amplitude
+        ),
         # The references are sin/cos(θ + φ0): ∂/∂φ0 (deg) rotates them by 90°.
         "demod_phase_deg": eqx.tree_at(
-            lambda p: (p.model.ref_sin, p.model.ref_cos), zero, (m.ref_cos * deg, -m.ref_sin * deg)
+            lambda p: (p.model.sweep.ref_sin, p.model.sweep.ref_cos),
+            zero,
+            (m.ref_cos * deg, -m.ref_sin * deg),
         ),
     }
 

@@ -23,7 +23,7 @@ from . import _x64  # noqa: F401
 from .dsp import LowPass, block_filter, nco_step, references, sos_init, sos_step
 from .errors import ConfigError
 from .params import DriveMode
-from .plant import discretize_drive_mode
+from .plant import DiscretePlant, discretize_drive_mode
 from .stimulus import Chirp, Multisine, Stepped, Stimulus
 from .validation import (
     check_adc_bits,
@@ -277,26 +277,43 @@ def _reference(device, config, adc_noise_lsb):
 # --- the block-parallel evaluation ------------------------------------------------
 
 
-def delayed_codes(drive_code, d, config):
-    """The delay line's taps $d$ and $d+1$ of `drive_code` (the model's codes, offset by
-    `delay_line_length`), `[j, n]` for sample $k = nD + j$; $d$ clipped to the line."""
+def delayed_codes(drive_code, d, config, advance: int = 0):
+    """The delay line's taps $d$ and $d+1$ of `drive_code` (`SweepModel.drive_code`, offset
+    by `delay_line_length`), `[j, n]` for sample $k = nD + j$, read `advance` samples ahead
+    (0 or 1); $d$ clipped to the line."""
     dec, rows, nbuf = config.decimation, config.n_rows, config.delay_line_length
     d = jnp.clip(d, 0, nbuf - 2)
-    u0 = jax.lax.dynamic_slice(drive_code, (nbuf - d,), (rows * dec,))
-    u1 = jax.lax.dynamic_slice(drive_code, (nbuf - d - 1,), (rows * dec,))
+    u0 = jax.lax.dynamic_slice(drive_code, (nbuf - d + advance,), (rows * dec,))
+    u1 = jax.lax.dynamic_slice(drive_code, (nbuf - d - 1 + advance,), (rows * dec,))
     return u0.reshape(rows, dec).T, u1.reshape(rows, dec).T
+
+
+def _mul2(P, A):
+    """2×2 matrix product written out (same order as a dot of length 2)."""
+    return jnp.stack(
+        [
+            jnp.stack(
+                [P[0, 0] * A[0, 0] + P[0, 1] * A[1, 0], P[0, 0] * A[0, 1] + P[0, 1] * A[1, 1]]
+            ),
+            jnp.stack(
+                [P[1, 0] * A[0, 0] + P[1, 1] * A[1, 0], P[1, 0] * A[0, 1] + P[1, 1] * A[1, 1]]
+            ),
+        ]
+    )
 
 
 class SweepModel(eqx.Module):
     """Fast, exact, forward-differentiable evaluation of one sweep configuration.
 
-    Build once per recording (`SweepModel(config)` precomputes the drive code and the
-    mixer references, which depend only on the configuration); call with a
-    `DriveMode` to get the noise-free `(d_i, d_q)`.
+    Build once per recording (`SweepModel(config)` precomputes the drive code, the
+    mixer references and the LPF's block kernels, which depend only on the
+    configuration); call with a `DriveMode` to get the noise-free `(d_i, d_q)`. The
+    fit's `fitting.model.TimeDomainModel` wraps one and evaluates the same chain
+    (`block_displacement`, `demodulate_rows`) with its own discretisation.
     """
 
     config: SweepConfig = eqx.field(static=True)
-    drive_code: Float[Array, " n"]  # u_k for k = -nbuf .. rows*dec - 1
+    drive_code: Float[Array, " n"]  # u_k for k = -nbuf .. rows*dec (one past the last sample)
     ref_sin: Float[Array, "dec rows"]
     ref_cos: Float[Array, "dec rows"]
     filt_A_L: Float[Array, "q q"]
@@ -309,7 +326,8 @@ class SweepModel(eqx.Module):
         self.config = config
         dec, rows = config.decimation, config.n_rows
         nbuf = config.delay_line_length
-        k = np.arange(-nbuf, rows * dec, dtype=np.int64)
+        # One past the last sample: a chain read one sample ahead (`delayed_codes`) needs it.
+        k = np.arange(-nbuf, rows * dec + 1, dtype=np.int64)
         self.drive_code = jnp.asarray(config.drive_code(k))
         phase = config.stimulus.phase_cycles(np.arange(rows * dec), config.sample_rate_hz)
         arg = 2.0 * np.pi * phase + np.deg2rad(config.demod_phase_deg)
@@ -323,10 +341,21 @@ class SweepModel(eqx.Module):
 
     def displacement(self, device: DriveMode) -> Float[Array, "dec rows"]:
         """Drive displacement $x(kT_s)$, sample $k = nD + j$ at `[j, n]`."""
+        plant, d = discretize_drive_mode(device, self.config.sample_rate_hz)
+        return self.block_displacement(plant, d)
+
+    def block_displacement(
+        self, plant: DiscretePlant, d, advance: int = 0
+    ) -> Float[Array, "dec rows"]:
+        """$x(kT_s)$ of the discretised drive mode `plant` with whole-sample delay `d`, the
+        drive code read `advance` samples ahead (`delayed_codes`); `[j, n]` for $k = nD + j$.
+
+        The 2×2 products are written out elementwise (XLA:CPU runs the tiny batched dots of
+        a forward-mode Jacobian ~8× slower than the fused elementwise arithmetic).
+        """
         cfg = self.config
         dec, rows = cfg.decimation, cfg.n_rows
-        plant, d = discretize_drive_mode(device, cfg.sample_rate_hz)
-        u0, u1 = delayed_codes(self.drive_code, d, cfg)
+        u0, u1 = delayed_codes(self.drive_code, d, cfg, advance)
         Ad = plant.Ad
         g0 = plant.gamma0[:, 0]
         g1 = plant.gamma1[:, 0]
@@ -334,39 +363,57 @@ class SweepModel(eqx.Module):
         # Response of every block from zero state, all blocks at once.
         def within(p, xs):
             a, b = xs
-            x_j = p[0]
-            p = Ad @ p + g0[:, None] * a + g1[:, None] * b
-            return p, x_j
+            x0 = Ad[0, 0] * p[0] + Ad[0, 1] * p[1] + g0[0] * a + g1[0] * b
+            x1 = Ad[1, 0] * p[0] + Ad[1, 1] * p[1] + g0[1] * a + g1[1] * b
+            return (x0, x1), p[0]
 
-        p_end, x_part = jax.lax.scan(within, jnp.zeros((2, rows)), (u0, u1))
+        zeros = jnp.zeros(rows, self.drive_code.dtype)
+        (e0, e1), x_part = jax.lax.scan(within, (zeros, zeros), (u0, u1))
 
         # Block-start states s_n, then the free response A_d^j s_n inside each block.
         Ad_L = jnp.linalg.matrix_power(Ad, dec)
 
         def across(s, p):
-            return Ad_L @ s + p, s
+            s0 = Ad_L[0, 0] * s[0] + Ad_L[0, 1] * s[1] + p[0]
+            s1 = Ad_L[1, 0] * s[0] + Ad_L[1, 1] * s[1] + p[1]
+            return (s0, s1), s
 
-        _, s_start = jax.lax.scan(across, jnp.zeros(2), p_end.T)
+        zero = jnp.zeros((), self.drive_code.dtype)
+        _, (s0, s1) = jax.lax.scan(across, (zero, zero), (e0, e1))
 
         def powers(P, _):
-            return P @ Ad, P[0]
+            return _mul2(P, Ad), P[0]
 
         _, first_rows = jax.lax.scan(powers, jnp.eye(2), None, length=dec)
-        return x_part + first_rows @ s_start.T
+        return x_part + (first_rows[:, 0:1] * s0[None, :] + first_rows[:, 1:2] * s1[None, :])
 
-    def demodulate(self, x_m: Float[Array, "dec rows"]):
-        """LPF'd mixer outputs at the recorded rows, from the ADC reading `x_m`."""
-        v = jnp.stack([x_m * self.ref_sin, x_m * self.ref_cos], axis=-1)  # (dec, rows, 2)
-        direct = jnp.einsum("j,jnc->nc", self.filt_k, v)
-        drive = jnp.einsum("jq,jnc->nqc", self.filt_M, v)
+    def demodulate_rows(self, x_m: Float[Array, "dec rows *c"]) -> Float[Array, "rows 2 *c"]:
+        """LPF'd mixer outputs $[D_I, D_Q]$ at the rows from ADC readings `x_m`.
+
+        Linear in `x_m`: every trailing index of `x_m` is an independent reading (a
+        Jacobian column), demodulated by the same matrix products (plain `(q, D) @ (D, n)`
+        products: an `einsum` lowers on XLA:CPU to a dot with a much slower layout).
+        """
+        dec, rows = x_m.shape[:2]
+        tail = x_m.shape[2:]
+        x = x_m.reshape(dec, rows, -1)
+        v = jnp.stack([x * self.ref_sin[..., None], x * self.ref_cos[..., None]], axis=2)
+        v = v.reshape(dec, -1)  # (dec, rows · 2 · c)
+        direct = (self.filt_k @ v).reshape(rows, -1)
+        drive = (self.filt_M.T @ v).reshape(-1, rows, direct.shape[1])  # (q, rows, 2c)
 
         def across(q, xs):
             g, dk = xs
             y = self.filt_c_last @ q + dk
             return self.filt_A_L @ q + g, y
 
-        q0 = jnp.zeros((self.filt_A_L.shape[0], 2))
-        _, y = jax.lax.scan(across, q0, (drive, direct))
+        q0 = jnp.zeros((self.filt_A_L.shape[0], direct.shape[1]), x.dtype)
+        _, y = jax.lax.scan(across, q0, (jnp.moveaxis(drive, 1, 0), direct))
+        return y.reshape(rows, 2, *tail)
+
+    def demodulate(self, x_m: Float[Array, "dec rows"]):
+        """`(d_i, d_q)`: `demodulate_rows` of one reading `x_m`."""
+        y = self.demodulate_rows(x_m)
         return y[:, 0], y[:, 1]
 
     def __call__(self, device: DriveMode):
