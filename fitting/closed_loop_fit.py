@@ -26,6 +26,7 @@ from gyrojax.params import DriveMode
 
 from .closed_loop_model import ClosedLoopModel, noise_realisations
 from .closed_loop_start import SettledLevel, at_a_loop_limit, first_lock_row, pf_start
+from .covariance import robust_sigma
 from .parameters import RESONATOR, ParameterReference
 from .result import FitResult
 from .solver import ResidualProblem, solve_stepwise
@@ -59,10 +60,10 @@ relative std of $\sqrt{2/K}$ = 25 % in variance, 12.5 % in std."""
 
 
 def channel_noise(data: np.ndarray, lag: int = NOISE_LAG_ROWS) -> np.ndarray:
-    """Noise scale per channel: 1.4826·MAD of the lag-`lag` difference, over √2."""
+    """Noise scale per channel: the robust σ (`fitting.covariance.robust_sigma`) of the
+    lag-`lag` difference, over √2."""
     d = data[:, lag:] - data[:, :-lag]
-    mad = np.median(np.abs(d - np.median(d, axis=1, keepdims=True)), axis=1)
-    sigma = 1.4826 * mad / math.sqrt(2.0)
+    sigma = robust_sigma(d, axis=1) / math.sqrt(2.0)
     # A channel that does not move at all (e.g. phi_0 held) gets the scale of its values.
     floor = 1e-12 * np.maximum(np.max(np.abs(data), axis=1), 1.0)
     return np.maximum(sigma, floor)

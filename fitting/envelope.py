@@ -25,7 +25,6 @@ import scipy.fft
 import scipy.signal
 from jaxtyping import Array, Complex, Float
 
-from gyrojax.dsp import block_filter
 from gyrojax.io import SweepRecording
 from gyrojax.params import DriveMode, loop_delay_from_phase
 from gyrojax.stimulus import Multisine
@@ -65,7 +64,7 @@ class EnvelopeModel:
         self.amplitude = st.amplitude
         self.sample_period_s = 1.0 / fs
         self.demod_rot = np.exp(-1j * math.radians(config.demod_phase_deg))
-        bf = block_filter(config.lowpass.sos(), dec)
+        bf = config.lpf_blocks
         # LPF response to an input held over each block: an LTI system at the row rate.
         h = row_impulse_response(bf.A_L, bf.M.sum(axis=0), bf.c_last, bf.k.sum(), rows)
         self.lpf_fft_len = scipy.fft.next_fast_len(rows + h.size - 1)

@@ -487,7 +487,7 @@ def check_recording_values(recording: SweepRecording) -> None:
         bound = IDEAL_ADC_LIMIT_LSB
         reach = f"{bound:.6g} LSB (2^53), the most an ideal ADC's count can be exactly"
     else:
-        gain = lpf_peak_gain(cfg.lowpass.sos())
+        gain = lpf_peak_gain(cfg.lpf_sos)
         bound = 2.0 ** (bits - 1) * gain * (1.0 + 1e-9)
         reach = (
             f"{bound:.6g} LSB, the {bits}-bit ADC's full scale {2 ** (bits - 1)} LSB times the "

@@ -25,6 +25,7 @@ from gyrojax.io import SweepRecording
 from gyrojax.params import DriveMode, loop_delay_from_phase
 
 from .errors import RecordingTooShort, ResonanceNotInSweep
+from .parameters import wrap_degrees
 
 __all__ = ["multisine_start", "tone_responses"]
 
@@ -62,7 +63,7 @@ def tone_responses(recording: SweepRecording, pole=None, settle_s: float = 0.0):
         cols.append(np.exp((pole - 2j * np.pi * st.centre_hz) * t[keep]))
     basis = np.stack(cols, axis=1)
     coef = np.linalg.lstsq(basis, z[keep], rcond=None)[0][: tones.size]
-    _, lpf = scipy.signal.sosfreqz(cfg.lowpass.sos(), worN=offsets, fs=fs)
+    _, lpf = scipy.signal.sosfreqz(cfg.lpf_sos, worN=offsets, fs=fs)
     known = (
         0.5
         * st.tone_amplitude
@@ -135,9 +136,7 @@ def multisine_start(recording: SweepRecording):
         )
     fs = cfg.sample_rate_hz
     # arg C = -omega0 (tau + Ts/2); the branch phi_e in (-360, 0] as in `estimate_start`.
-    phi_e = math.degrees(math.atan2(c.imag, c.real)) % 360.0 - 360.0
-    if phi_e <= -360.0 + 1e-12:
-        phi_e += 360.0
+    phi_e = wrap_degrees(math.degrees(math.atan2(c.imag, c.real)), 0.0)
     tau = loop_delay_from_phase(phi_e, f0, fs)
     mag = np.hypot(recording.d_i, recording.d_q)
     i_pk = int(np.argmax(mag))

@@ -22,7 +22,6 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from gyrojax.dsp import block_filter
 from gyrojax.sweep import SweepConfig
 
 __all__ = ["FIT_FLOOR", "RowNoiseWhitener", "row_noise_covariance", "whiten_rows"]
@@ -51,7 +50,7 @@ def _stationary_covariance(A, Q):
 
 def _state_space(config: SweepConfig):
     """Block filter of `config` in a balanced basis, and its noise covariances per unit σ²."""
-    bf = block_filter(config.lowpass.sos(), config.decimation)
+    bf = config.lpf_blocks
     A, c, k, M = bf.A_L, bf.c_last, bf.k, bf.M
     # The transposed-direct-form registers are badly scaled (entries ~1e2 that cancel);
     # express the state in the basis that makes its stationary covariance the identity.
@@ -314,7 +313,7 @@ def row_noise_covariance(config: SweepConfig, rows: int, floor: float = 0.0) -> 
     $\mathrm{Cov}(y_m, y_n)$ with the noise of every block written out, $O(\text{rows}^2)$,
     plus `floor`² on the diagonal (the white row noise of `RowNoiseWhitener.from_config`).
     """
-    bf = block_filter(config.lowpass.sos(), config.decimation)
+    bf = config.lpf_blocks
     A, c, k, M = bf.A_L, bf.c_last, bf.k, bf.M
     # y_n = sum_{m<n} c A^{n-1-m} M^T v_m + k^T v_m (m = n): coefficient vectors per block.
     coeffs = np.zeros((rows, rows, k.size))

@@ -27,6 +27,7 @@ from gyrojax.params import DriveMode
 from gyrojax.stimulus import Chirp, Multisine, Stepped
 from gyrojax.sweep import SweepConfig, SweepModel
 
+from .covariance import normal_inverse
 from .least_squares import MAX_RELATIVE_STD_Q, TimeDomainFitter
 from .parameters import ParameterSpace
 
@@ -168,18 +169,8 @@ class JacobianBank:
 
 def _prediction(jac, problem, config: SweepConfig, noise_lsb: float) -> Prediction:
     sigma = effective_noise_lsb(noise_lsb, config.adc_bits)
-    J = np.asarray(jac, np.float64)
-    if not np.all(np.isfinite(J)):
-        p = J.shape[1]
-        cov = np.full((p, p), np.nan)
-    else:
-        _, R = np.linalg.qr(J)
-        d = np.abs(np.diag(R))
-        if d.min() <= 1e-13 * d.max():
-            cov = np.full((J.shape[1],) * 2, np.inf)
-        else:
-            Rinv = np.linalg.solve(R, np.eye(R.shape[0]))
-            cov = sigma**2 * Rinv @ Rinv.T
+    inv = normal_inverse(jac)  # NaN where not finite, infinite where rank-deficient
+    cov = sigma**2 * inv if np.all(np.isfinite(inv)) else inv
     space: ParameterSpace = problem.space
     values, rep = space.reported_covariance(problem.theta0, cov, problem.ref, config.sample_rate_hz)
     names = tuple(space.reported_names)

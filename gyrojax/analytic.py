@@ -475,7 +475,7 @@ def sweep_steady_state(f_drive_hz, device: DriveMode, config, sample_index=None)
     fs = config.sample_rate_hz
     amp = config.stimulus.amplitude
     phi0 = np.deg2rad(config.demod_phase_deg)
-    sos = config.lowpass.sos()
+    sos = config.lpf_sos
     f = float(f_drive_hz)
     _, L = scipy.signal.sosfreqz(sos, worN=np.array([0.0, 2.0 * f]), fs=fs)
     h = sampled_drive_response(f, device, fs)

@@ -9,6 +9,7 @@ reorganisation: docs/design.md §3 and §5.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 from dataclasses import dataclass
@@ -20,7 +21,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import _x64  # noqa: F401
-from .dsp import LowPass, block_filter, nco_step, references, sos_init, sos_step
+from .dsp import BlockFilter, LowPass, block_filter, nco_step, references, sos_init, sos_step
 from .errors import ConfigError
 from .params import DriveMode
 from .plant import DiscretePlant, discretize_drive_mode
@@ -97,6 +98,21 @@ class SweepConfig:
     @property
     def lowpass(self) -> LowPass:
         return LowPass(self.lpf_order, self.lpf_cutoff_hz, self.sample_rate_hz)
+
+    @functools.cached_property
+    def lpf_sos(self) -> np.ndarray:
+        """The LPF's second-order sections (`LowPass.sos`), designed once per configuration:
+        the simulator, the fit and its checks share them (not to be modified in place)."""
+        return self.lowpass.sos()
+
+    @functools.cached_property
+    def lpf_blocks(self) -> BlockFilter:
+        """`gyrojax.dsp.block_filter` of `lpf_sos` over one row (`decimation` samples),
+        built once per configuration and read-only."""
+        bf = block_filter(self.lpf_sos, self.decimation)
+        for a in bf:
+            a.flags.writeable = False
+        return bf
 
     @property
     def sample_period_s(self) -> float:
@@ -224,7 +240,7 @@ def _reference(device, config, adc_noise_lsb):
     ts = 1.0 / fs
     dec = config.decimation
     rows = config.n_rows
-    sos = jnp.asarray(config.lowpass.sos())
+    sos = jnp.asarray(config.lpf_sos)
     freq = _freq_fn(config)
     amp = config.stimulus.amplitude
     phi0 = np.deg2rad(config.demod_phase_deg)
@@ -333,7 +349,7 @@ class SweepModel(eqx.Module):
         arg = 2.0 * np.pi * phase + np.deg2rad(config.demod_phase_deg)
         self.ref_sin = jnp.asarray(np.sin(arg).reshape(rows, dec).T)
         self.ref_cos = jnp.asarray(np.cos(arg).reshape(rows, dec).T)
-        bf = block_filter(config.lowpass.sos(), dec)
+        bf = config.lpf_blocks
         self.filt_A_L = jnp.asarray(bf.A_L)
         self.filt_c_last = jnp.asarray(bf.c_last)
         self.filt_k = jnp.asarray(bf.k)
