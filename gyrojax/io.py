@@ -353,17 +353,18 @@ def _check_rows(path: Path, cols, config: SweepConfig):
         )
 
 
-def read_sweep(path) -> SweepRecording:
+def read_sweep(path, sidecar: dict | None = None) -> SweepRecording:
     """Read and validate a `gyrojax-sweep/1` recording.
 
     **Arguments:**
 
     - `path`: `STEM`, `STEM.csv` or `STEM.json`; both files must exist.
+    - `sidecar`: its sidecar already parsed (`gyrojax.validation.read_sidecar`), or None.
 
     **Returns:** a `SweepRecording`. Raises `RecordingError` on any nonconformity.
     """
     path = csv_path_of(path)
-    meta, side = read_sidecar(path)
+    meta, side = read_sidecar(path, sidecar)
     config = config_from_sidecar(meta, side)
     cols = read_csv_columns(path, SWEEP_COLUMNS)
     _check_rows(path, cols, config)

@@ -438,10 +438,11 @@ class TelemetryWriter:
         self._csv = self._csv_tmp = None
 
 
-def read_telemetry(path) -> TelemetryRecording:
-    """Read and validate a `gyrojax-telemetry/1` recording (`STEM`, `.csv` or `.json`)."""
+def read_telemetry(path, sidecar: dict | None = None) -> TelemetryRecording:
+    """Read and validate a `gyrojax-telemetry/1` recording (`STEM`, `.csv` or `.json`);
+    `sidecar`: its sidecar already parsed (`gyrojax.validation.read_sidecar`), or None."""
     csv_file = csv_path_of(path)
-    meta, side = read_sidecar(csv_file)
+    meta, side = read_sidecar(csv_file, sidecar)
     config, params = config_from_telemetry_sidecar(meta, side)
     cols = read_csv_columns(csv_file, REQUIRED_COLUMNS)
     n = len(cols["time_s"])

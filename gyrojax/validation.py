@@ -271,13 +271,18 @@ def sidecar_path(path) -> Path:
     return stem_files(path)[1]
 
 
-def read_sidecar(path) -> tuple[dict, Path]:
+def read_sidecar(path, parsed: dict | None = None) -> tuple[dict, Path]:
     """Load the JSON sidecar of a recording given as `STEM`, `STEM.csv` or `STEM.json`.
+
+    `parsed`: the sidecar already parsed from that file (by the command that recognised
+    the recording, `gyrojax.commands.inputs.recording_kind`): used as it is, not re-read.
 
     **Returns:** `(sidecar, sidecar_file)`; the dict is not validated beyond being a JSON
     object. Raises `RecordingError` if the file is missing or is not a JSON object.
     """
     csv_file, side = stem_files(path)
+    if parsed is not None:
+        return parsed, side
     if not side.exists():
         raise RecordingError(
             f"{side}: missing sidecar for {csv_file} (expected STEM.json beside it)"

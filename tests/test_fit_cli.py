@@ -171,3 +171,34 @@ def test_fit_batch_refuses_json_for_many(tmp_path, capsys):
     assert main(["fit", str(rec), str(rec), "--json", str(tmp_path / "x.json")]) == 2
     assert "--summary" in capsys.readouterr().err
     assert not (tmp_path / "x.json").exists()
+
+
+def test_one_fit_designs_the_lpf_once_and_parses_the_sidecar_once(tmp_path, monkeypatch):
+    """`gyrojax fit REC.csv`: the LPF's design (`LowPass.sos`) and its block kernels
+    (`block_filter`) are made once for the simulator's chain, the whitener, the envelope
+    start and the checks; the sidecar is parsed once to recognise and to read it."""
+    import gyrojax.dsp
+    import gyrojax.sweep
+
+    path = _write(tmp_path, Chirp(3434.88, 3438.88, 2.0), "once")
+    calls = {"design": 0, "blocks": 0, "sidecar": 0}
+    design, blocks, loads = gyrojax.dsp.LowPass.sos, gyrojax.sweep.block_filter, json.loads
+
+    def counting_design(self):
+        calls["design"] += 1
+        return design(self)
+
+    def counting_blocks(*a, **kw):
+        calls["blocks"] += 1
+        return blocks(*a, **kw)
+
+    def counting_loads(text, *a, **kw):
+        if isinstance(text, str) and '"gyrojax-sweep/1"' in text:
+            calls["sidecar"] += 1
+        return loads(text, *a, **kw)
+
+    monkeypatch.setattr(gyrojax.dsp.LowPass, "sos", counting_design)
+    monkeypatch.setattr(gyrojax.sweep, "block_filter", counting_blocks)
+    monkeypatch.setattr(json, "loads", counting_loads)
+    assert main(["fit", str(path)]) == 0
+    assert calls == {"design": 1, "blocks": 1, "sidecar": 1}

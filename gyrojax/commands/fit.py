@@ -251,18 +251,19 @@ def with_clock(args, result):
     return with_clock_uncertainty(result, args.clock_ppm)
 
 
-def is_table(args, path) -> bool:
+def is_table(args, path, known=None) -> bool:
     """Whether `path` is a frequency-response table rather than a sweep recording.
 
     `--columns` on a recording whose sidecar says it is a sweep or telemetry is refused,
-    never a silent change of model; `--table` reads it as a table on purpose.
+    never a silent change of model; `--table` reads it as a table on purpose. `known`:
+    its `gyrojax.commands.inputs.recording_kind`, when the caller has it.
     """
-    from .inputs import input_kind
+    from .inputs import recording_kind
     from .options import UsageError
 
     if args.table:
         return True
-    kind = input_kind(path)
+    kind = (recording_kind(path) if known is None else known)[0]
     if kind != "table" and args.columns is not None:
         raise UsageError(
             f"{path}: --columns applies to frequency-response tables, and this is a "
@@ -272,8 +273,9 @@ def is_table(args, path) -> bool:
     return kind == "table"
 
 
-def fit_table_file(args, path):
-    """Read and fit one frequency-response table: `(table, result)`."""
+def fit_table_file(args, path, known=None):
+    """Read and fit one frequency-response table: `(table, result)` (`known` unused: a
+    table has no sidecar)."""
     from fitting.table_fit import fit_response_table
     from gyrojax.table_io import read_response_table
 
@@ -324,13 +326,14 @@ def finish(args, result, plot, t0: float) -> int:
     return 0
 
 
-def is_telemetry(path) -> bool:
-    """Whether `path` is a closed-loop `gyrojax-telemetry/1` recording (by its sidecar)."""
+def is_telemetry(path, known=None) -> bool:
+    """Whether `path` is a closed-loop `gyrojax-telemetry/1` recording (by its sidecar;
+    `known`: its `recording_kind`, when the caller has it)."""
     if path is None:
         return False
-    from .inputs import input_kind
+    from .inputs import recording_kind
 
-    return input_kind(path) == "telemetry"
+    return (recording_kind(path) if known is None else known)[0] == "telemetry"
 
 
 def check_telemetry_options(args) -> None:
@@ -354,15 +357,16 @@ def check_telemetry_options(args) -> None:
             raise UsageError(f"{flag} does not apply to closed-loop telemetry recordings")
 
 
-def fit_telemetry_file(args, path):
-    """Read and fit one closed-loop telemetry recording: `(recording, result)`."""
+def fit_telemetry_file(args, path, known=None):
+    """Read and fit one closed-loop telemetry recording: `(recording, result)` (`known`:
+    its `recording_kind`, whose parsed sidecar is used)."""
     from fitting.closed_loop_fit import fit_closed_loop
     from gyrojax.telemetry import read_telemetry
 
     from .options import show_progress
 
     check_telemetry_options(args)
-    recording = read_telemetry(path)
+    recording = read_telemetry(path, None if known is None else known[1])
     result = fit_closed_loop(
         recording,
         max_steps=args.max_steps,
@@ -372,12 +376,12 @@ def fit_telemetry_file(args, path):
     return recording, with_clock(args, result)
 
 
-def run_telemetry(args, path, t0: float) -> int:
+def run_telemetry(args, path, t0: float, known=None) -> int:
     """`gyrojax fit TELEMETRY.csv`: identify the drive mode through the closed loop."""
     from fitting.closed_loop_plots import plot_closed_loop_fit
     from fitting.closed_loop_start import settled_levels
 
-    recording, result = fit_telemetry_file(args, path)
+    recording, result = fit_telemetry_file(args, path, known)
     cfg = recording.config
     scenario = recording.sidecar.get("simulation", {}).get("scenario")
     levels = settled_levels(recording)
@@ -414,14 +418,15 @@ def check_sweep_options(args) -> None:
             raise UsageError(f"{flag} applies to frequency-response tables (see --table)")
 
 
-def fit_sweep_file(args, path):
-    """Read and fit one sweep recording: `(recording, result)`."""
+def fit_sweep_file(args, path, known=None):
+    """Read and fit one sweep recording: `(recording, result)` (`known`: its
+    `recording_kind`, whose parsed sidecar is used)."""
     import fitting
 
     from .inputs import load_sweep
 
     check_sweep_options(args)
-    recording = load_sweep(path)
+    recording = load_sweep(path, known=known)
     result = fitting.fit_sweep(
         recording,
         model=args.model,
@@ -434,6 +439,7 @@ def fit_sweep_file(args, path):
 
 
 def run(args) -> int:
+    from .inputs import recording_kind
     from .options import UsageError
 
     t0 = time.perf_counter()
@@ -446,18 +452,20 @@ def run(args) -> int:
         from .fit_batch import run_batch
 
         def fit_one(path):
-            if is_telemetry(path):
-                return fit_telemetry_file(args, path)[1]
-            fit = fit_table_file if is_table(args, path) else fit_sweep_file
-            return fit(args, path)[1]
+            known = recording_kind(path)  # the sidecar parsed once per recording
+            if is_telemetry(path, known):
+                return fit_telemetry_file(args, path, known)[1]
+            fit = fit_table_file if is_table(args, path, known) else fit_sweep_file
+            return fit(args, path, known)[1]
 
         return run_batch(args, fit_one)
     path = paths[0] if paths else None
-    if is_telemetry(path):
-        return run_telemetry(args, path, t0)
-    if is_table(args, path):
+    known = recording_kind(path)  # the sidecar parsed once
+    if is_telemetry(path, known):
+        return run_telemetry(args, path, t0, known)
+    if is_table(args, path, known):
         return run_table(args, path, t0)
-    recording, result = fit_sweep_file(args, path)
+    recording, result = fit_sweep_file(args, path, known)
     cfg = recording.config
     st = cfg.stimulus
     print(

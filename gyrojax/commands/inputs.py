@@ -38,12 +38,7 @@ def recording_path(arg, default_name: str):
 
 def json_format(path) -> str | None:
     """The `format` key of a JSON file, or None (absent, unreadable, not an object)."""
-    try:
-        meta = json.loads(Path(path).read_text(encoding="utf-8-sig"))
-    except (OSError, ValueError):
-        return None
-    fmt = meta.get("format") if isinstance(meta, dict) else None
-    return fmt if isinstance(fmt, str) else None
+    return sidecar_object(path)[0]
 
 
 def is_summary_csv(path) -> bool:
@@ -58,8 +53,31 @@ def is_summary_csv(path) -> bool:
     return first.split(",")[:3] == list(SUMMARY_COLUMNS[:3])
 
 
+def sidecar_object(path) -> tuple[str | None, dict | None]:
+    """`(format, sidecar)` of a JSON file parsed once: `json_format`'s answer, and the object
+    as `gyrojax.validation.read_sidecar` would read it (strict UTF-8, a JSON object; else
+    None, and the reader says what is wrong)."""
+    try:
+        raw = Path(path).read_bytes()
+        meta = json.loads(raw.decode("utf-8-sig"))
+    except (OSError, ValueError):
+        return None, None
+    if not isinstance(meta, dict):
+        return None, None
+    fmt = meta.get("format")
+    strict = not raw.startswith(b"\xef\xbb\xbf")
+    return (fmt if isinstance(fmt, str) else None), (meta if strict else None)
+
+
 def input_kind(path) -> str:
-    """`"sweep"`, `"telemetry"` or `"table"` for a command-line input.
+    """`"sweep"`, `"telemetry"` or `"table"` for a command-line input (`recording_kind`)."""
+    return recording_kind(path)[0]
+
+
+def recording_kind(path) -> tuple[str, dict | None]:
+    """`(kind, sidecar)`: `"sweep"`, `"telemetry"` or `"table"` for a command-line input,
+    and the recording's sidecar as parsed to tell (for its reader's `sidecar=`: one parse
+    per recording), or None.
 
     A recording is a sweep or telemetry when its sidecar (`STEM.json`) says so by its
     `format`; a CSV without such a sidecar (none, or an earlier run's result beside it)
@@ -72,7 +90,7 @@ def input_kind(path) -> str:
     from gyrojax.validation import sidecar_path
 
     if path is None:
-        return "sweep"
+        return "sweep", None
     p = Path(path)
     if p.is_dir():
         raise RecordingError(
@@ -82,26 +100,26 @@ def input_kind(path) -> str:
     if not p.exists():
         raise RecordingError(f"{p}: does not exist")
     if p.suffix.lower() == ".json":
-        fmt = json_format(p)
+        fmt, meta = sidecar_object(p)
         if fmt in OUTPUT_FORMATS:
             raise RecordingError(f"{p}: is a {fmt} result of an earlier run, not a recording")
         if fmt == "gyrojax-telemetry/1":
-            return "telemetry"
+            return "telemetry", meta
         if fmt is not None:
-            return "sweep"
+            return "sweep", meta
     if is_summary_csv(p):
         raise RecordingError(f"{p}: is a gyrojax fit --summary output, not a recording")
     side = sidecar_path(p)
-    fmt = json_format(side) if side != p and side.exists() else None
+    fmt, meta = sidecar_object(side) if side != p and side.exists() else (None, None)
     if fmt == "gyrojax-telemetry/1":
-        return "telemetry"
+        return "telemetry", meta
     if fmt is not None and fmt not in OUTPUT_FORMATS:
-        return "sweep"
+        return "sweep", meta
     if side.exists() and fmt is None and not looks_like_response_table(p):
-        return "sweep"  # a sidecar without a format: the sweep reader says what is wrong
+        return "sweep", None  # a sidecar without a format: the sweep reader says what is wrong
     if looks_like_response_table(p) or not _has_sweep_header(p):
-        return "table"
-    return "sweep"
+        return "table", None
+    return "sweep", None
 
 
 def has_recording_sidecar(path) -> bool:
@@ -124,18 +142,19 @@ def _has_sweep_header(path) -> bool:
     return {"d_i", "d_q"} <= names
 
 
-def load_sweep(arg, default_name: str | None = None, command: str = "this command"):
+def load_sweep(arg, default_name: str | None = None, command: str = "this command", known=None):
     """Read and validate a sweep recording (`gyrojax.errors.RecordingError` if malformed).
 
     A lab table or a telemetry recording given instead is a `UsageError` saying what the
-    command needs.
+    command needs. `known`: `recording_kind(arg)` if the caller has it (not asked again).
     """
     from gyrojax.datasets import DEFAULT_SWEEP
     from gyrojax.io import read_sweep
 
     path = recording_path(arg, default_name or DEFAULT_SWEEP)
+    sidecar = None
     if arg is not None:
-        kind = input_kind(path)
+        kind, sidecar = recording_kind(path) if known is None else known
         if kind == "table":
             raise UsageError(
                 f"{path}: is a frequency-response table (no gyrojax-sweep/1 sidecar); "
@@ -147,7 +166,7 @@ def load_sweep(arg, default_name: str | None = None, command: str = "this comman
                 f"{path}: is closed-loop telemetry (gyrojax-telemetry/1); {command} needs a "
                 f"sweep recording (gyrojax-sweep/1); fit telemetry with gyrojax fit {path}"
             )
-    return read_sweep(path)
+    return read_sweep(path, sidecar)
 
 
 def load_telemetry(arg, default_name: str = "online_paper.csv", command: str = "this command"):
