@@ -3,9 +3,10 @@ r"""Identify $f$, $Q$, loop delay and gain from a sweep by fitting the exact sig
 The residual is the whitened difference of `TimeDomainModel` and the data
 (`RowNoiseWhitener`), so its sum of squares is the exact Gaussian negative
 log-likelihood up to $\sigma$ and $\hat\sigma^2(J^\top J)^{-1}$ is the honest covariance.
-`fit_sweep(..., model="time-domain")`: `estimate_start`, `fit_envelope`, the solver on the
-whitened residual, the delay-branch refit, goodness of fit (`fitting.quality`; spikes
-profiled out with `robust=True`), and the checks (`MAX_RELATIVE_STD_Q`, $f$ in the sweep).
+`fit_sweep(..., model="time-domain")`, the one-recording case of `fitting.batch.fit_many`:
+`estimate_start`, `fit_envelope`, the solver on the whitened residual, the delay-branch
+refit, goodness of fit (`fitting.quality`; spikes profiled out with `robust=True`), and
+the checks (`MAX_RELATIVE_STD_Q`, $f$ in the sweep).
 
 Public names: `TimeDomainFitter`, `fit_sweep`, `solve_time_domain`, `fit_whitener`,
 `check_result`, `check_recording_values`, `MAX_RELATIVE_STD_Q`, `SOLVER_UNIT`.
@@ -18,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 
 import equinox as eqx
 import jax
@@ -33,9 +33,8 @@ from gyrojax.params import DriveMode
 from gyrojax.sweep import SweepConfig, SweepModel
 
 from .covariance import covariance_from_jacobian
-from .envelope import fit_envelope
 from .errors import FitNotConverged, NotIdentified, ResonanceNotInSweep
-from .model import TimeDomainModel, recording_rows
+from .model import TimeDomainModel
 from .noise import FIT_FLOOR, RowNoiseWhitener, whiten_rows
 from .parameters import ParameterReference, ParameterSpace
 from .quality import (
@@ -49,7 +48,7 @@ from .quality import (
 )
 from .result import FitResult
 from .solver import ResidualProblem, SolveOutput, solve
-from .steady_state import estimate_start, fit_steady_state, steady_state_jacobian
+from .steady_state import steady_state_jacobian
 
 __all__ = [
     "IDEAL_ADC_LIMIT_LSB",
@@ -577,68 +576,16 @@ def fit_sweep(
     **Raises:** `RecordingError` (values no ADC reading can have), `ResonanceNotInSweep`,
     `RecordingTooShort`, `FitNotConverged`, `NotIdentified` (all `FitError`).
     """
-    if model not in MODELS:
-        raise ValueError(f"model must be one of {MODELS}, got {model!r}")
-    t0 = time.perf_counter()
-    check_recording_values(recording)
-    start_from = _despiked(recording) if robust else recording
-    start = estimate_start(start_from)
-    if model == "steady-state":
-        steady = fit_steady_state(recording, fit_offsets=fit_offsets, start=start)
-        return check_result(steady, recording) if check else steady
-    cfg = recording.config
-    if fitter is None:
-        fitter = TimeDomainFitter(cfg)
-    elif fitter.config != cfg:
-        raise ValueError(f"{recording.name}: fitter was built for another sweep configuration")
-    coarse = fit_envelope(start_from, start).device
-    data = recording_rows(recording)
-    problem = fitter.problem(data, coarse, recording.freq_hz, fit_offsets)
-    spikes = ((), np.zeros((data.size, 0)), False)
-    if robust:  # gross spikes would drag the first solve: profile those seen at the start
-        spikes = _find_spikes(problem, problem.theta0)
-        problem = _with_spikes(problem, spikes[1])
-    out = jax.device_get(solve_time_domain(problem, max_steps))
-    shift = delay_branch_shift(problem.device(out.theta)[0], cfg.sample_period_s)
-    notes = ()
-    if bool(out.successful) and shift != 0:
-        device, offsets = problem.device(out.theta)
-        f = float(device.f_hz)
-        moved = DriveMode(f, device.Q, float(device.loop_delay_s) + shift / f, device.gain)
-        alt_problem = fitter.problem(
-            data, moved, recording.freq_hz, fit_offsets, offsets if fit_offsets else None
-        )
-        alt_problem = _with_spikes(alt_problem, spikes[1])
-        alt = jax.device_get(solve_time_domain(alt_problem, max_steps))
-        loss = float(np.sum(np.asarray(out.residual) ** 2))
-        alt_loss = float(np.sum(np.asarray(alt.residual) ** 2))
-        if bool(alt.successful) and alt_loss <= loss:
-            out, problem = alt, alt_problem
-            notes = (f"delay moved by {shift:+d}/f onto the branch [-Ts/2, 1/f - Ts/2)",)
-    if robust:
-        # Re-seek the spikes in the unprojected residual at the solution and refit until
-        # the set no longer changes (a start's misfit can hide spikes or mimic one).
-        for _ in range(ROBUST_PASSES):
-            theta = out.theta if np.all(np.isfinite(out.theta)) else problem.theta0
-            found = _find_spikes(problem, theta)
-            same = {o[:2] for o in found[0]} == {o[:2] for o in spikes[0]}
-            if same and np.all(np.isfinite(out.theta)):
-                break
-            spikes = found
-            device, offsets = problem.device(theta)
-            base = fitter.problem(
-                data, device, recording.freq_hz, fit_offsets, offsets if fit_offsets else None
-            )
-            problem = _with_spikes(base, spikes[1])
-            out = jax.device_get(solve_time_domain(problem, max_steps))
-    result = problem.fit_result(
-        out,
-        stated_noise_lsb=stated_noise_lsb(recording, noise_lsb),
-        outliers=(spikes[0], spikes[2]) if robust else None,
+    from .batch import fit_many  # the pipeline; fit_sweep is its one-recording case
+
+    (result,) = fit_many(
+        [recording],
+        model=model,
+        fitter=fitter,
+        fit_offsets=fit_offsets,
+        max_steps=max_steps,
+        check=check,
         robust=robust,
-        start=coarse,
-        input=recording.name,
-        wall_s=time.perf_counter() - t0,
-        notes=notes,
+        noise_lsb=noise_lsb,
     )
-    return check_result(result, recording) if check else result
+    return result

@@ -161,6 +161,8 @@ def test_fit_batch_summary(tmp_path, capsys):
         assert r["status"] == "ok" and r["model"] == "time-domain"
         assert abs(float(r["f_hz"]) - 3436.88) <= 4 * float(r["f_hz_std"])
         assert r["phase_delay_deg"] != ""
+        # The two sweeps of one configuration went through one vmapped `fit_many`.
+        assert "batched solve of 2 recordings" in r["notes"]
     assert by_file["good.csv"]["f_hz"] == by_file["copy.csv"]["f_hz"]  # same data, same fit
     t = by_file["table.csv"]
     assert t["model"] == "response-table" and t["phase_delay_deg"] == ""

@@ -438,6 +438,67 @@ def fit_sweep_file(args, path, known=None):
     return recording, with_clock(args, result)
 
 
+SUMMARY_BATCH_STEPS = 2**23
+"""Most controller steps (recordings × steps each) of one batched solve of `--summary`:
+the chain's forward-mode solve holds a few `gyrojax.sweep.BYTES_PER_STEP` per step."""
+
+
+def fit_paths(args, paths):
+    """`(path, result or GyrojaxError, wall_s)` for each of `paths`, in order.
+
+    Sweeps of one configuration go through `fitting.fit_many` together, each solve stage
+    one `vmap`ped solve over up to `SUMMARY_BATCH_STEPS` controller steps; tables,
+    telemetry and sweeps of other configurations are fitted group by group (looped). A
+    typed failure (`gyrojax.errors`) is its recording's outcome; the others still run.
+    """
+    import fitting
+    from gyrojax.errors import GyrojaxError
+
+    from .inputs import load_sweep, recording_kind
+
+    done: dict = {}
+    groups: list = []  # [config, [(index, recording, read_s)]]
+    for i, path in enumerate(paths):
+        t0 = time.perf_counter()
+        try:
+            known = recording_kind(path)  # the sidecar parsed once per recording
+            if is_telemetry(path, known):
+                result = fit_telemetry_file(args, path, known)[1]
+            elif is_table(args, path, known):
+                result = fit_table_file(args, path)[1]
+            else:
+                check_sweep_options(args)
+                rec = load_sweep(path, known=known)
+                group = next((g for g in groups if g[0] == rec.config), None)
+                if group is None:
+                    groups.append(group := [rec.config, []])
+                group[1].append((i, rec, time.perf_counter() - t0))
+                continue
+        except GyrojaxError as e:
+            result = e
+        done[i] = (result, time.perf_counter() - t0)
+    for config, members in groups:
+        size = max(1, SUMMARY_BATCH_STEPS // config.n_steps)
+        for lo in range(0, len(members), size):
+            chunk = members[lo : lo + size]
+            t0 = time.perf_counter()
+            results = fitting.fit_many(
+                [rec for _, rec, _ in chunk],
+                model=args.model,
+                fit_offsets=args.offsets,
+                max_steps=args.max_steps,
+                robust=args.robust,
+                noise_lsb=args.noise_lsb,
+                return_errors=True,
+            )
+            each = (time.perf_counter() - t0) / len(chunk)
+            for (i, _, read_s), res in zip(chunk, results, strict=True):
+                ok = not isinstance(res, GyrojaxError)
+                done[i] = (with_clock(args, res) if ok else res, read_s + each)
+    for i, path in enumerate(paths):
+        yield (path, *done[i])
+
+
 def run(args) -> int:
     from .inputs import recording_kind
     from .options import UsageError
@@ -451,14 +512,7 @@ def run(args) -> int:
             )
         from .fit_batch import run_batch
 
-        def fit_one(path):
-            known = recording_kind(path)  # the sidecar parsed once per recording
-            if is_telemetry(path, known):
-                return fit_telemetry_file(args, path, known)[1]
-            fit = fit_table_file if is_table(args, path, known) else fit_sweep_file
-            return fit(args, path, known)[1]
-
-        return run_batch(args, fit_one)
+        return run_batch(args, lambda share: fit_paths(args, share))
     path = paths[0] if paths else None
     known = recording_kind(path)  # the sidecar parsed once
     if is_telemetry(path, known):

@@ -1,9 +1,9 @@
 """`gyrojax fit REC... --summary OUT.csv`: many recordings in one process, one row each.
 
 A production test fits a folder of recordings (sweeps and lab tables, mixed). One
-process pays the imports and the compilation once: recordings of the same
-configuration (shapes) reuse the compiled chain, and JAX's persistent cache keeps it
-for the next process. A recording that fails gets its row with the failure's name and
+process pays the imports and the compilation once: sweeps of the same configuration go
+through `fitting.fit_many` together (`gyrojax.commands.fit.fit_paths`), and JAX's
+persistent cache keeps the compiled chain for the next process. A recording that fails gets its row with the failure's name and
 message; the others still run; the exit code says that some failed.
 """
 
@@ -135,8 +135,10 @@ def format_summary(rows) -> str:
     return buf.getvalue()
 
 
-def run_batch(args, fit_one) -> int:
-    """Fit every input with `fit_one(path) -> result`; write `--summary`; exit code.
+def run_batch(args, fit_all) -> int:
+    """Fit every input with `fit_all(paths)`, which yields `(path, result or GyrojaxError,
+    wall_s)` per path in order (`gyrojax.commands.fit.fit_paths`: one batched pipeline per
+    configuration); write `--summary`; exit code.
 
     Typed failures (`gyrojax.errors`) become rows; anything else is a bug and stops the
     batch with its traceback.
@@ -156,17 +158,17 @@ def run_batch(args, fit_one) -> int:
     rows = []
     failed = 0
     t_all = time.perf_counter()
-    bar = tqdm(share.paths, unit="recording", desc="fit", disable=not show_progress(args))
-    for path in bar:
-        t0 = time.perf_counter()
-        try:
-            result = fit_one(path)
-        except GyrojaxError as e:
-            rows.append(failure_row(path, e, time.perf_counter() - t0))
+    bar = tqdm(
+        total=len(share.paths), unit="recording", desc="fit", disable=not show_progress(args)
+    )
+    for path, result, wall_s in fit_all(share.paths):
+        bar.update()
+        if isinstance(result, GyrojaxError):
+            rows.append(failure_row(path, result, wall_s))
             failed += 1
-            print(f"{path}: {type(e).__name__}: {e}")
+            print(f"{path}: {type(result).__name__}: {result}")
             continue
-        row = summary_row(path, result, time.perf_counter() - t0)
+        row = summary_row(path, result, wall_s)
         row["status"] = "ok" if not row["quality_flags"] else "ok-widened"
         rows.append(row)
         phi = row["phase_delay_deg"]
@@ -175,6 +177,7 @@ def run_batch(args, fit_one) -> int:
             + (f", phi_e {float(phi):.5f} deg" if phi else "")
             + f" ({row['wall_s']} s)"
         )
+    bar.close()
     rows = share.combine(rows)
     failed = sum(row["status"] not in OK_STATUSES for row in rows)
     paths = [row["file"] for row in rows]
