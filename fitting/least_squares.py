@@ -10,9 +10,7 @@ the checks (`MAX_RELATIVE_STD_Q`, $f$ in the sweep).
 
 Public names: `TimeDomainFitter`, `fit_sweep`, `solve_time_domain`, `fit_whitener`,
 `check_result`, `check_recording_values`, `MAX_RELATIVE_STD_Q`, `SOLVER_UNIT`.
-
-docs/design.md §11 ("The time-domain fit", "Goodness of fit") explains each stage;
-§12 the refusals.
+docs/design.md §11 ("The time-domain fit", "Goodness of fit"); §12 the refusals.
 """
 
 from __future__ import annotations
