@@ -3,8 +3,9 @@
 A production test fits a folder of recordings (sweeps and lab tables, mixed). One
 process pays the imports and the compilation once: sweeps of the same configuration go
 through `fitting.fit_many` together (`gyrojax.commands.fit.fit_paths`), and JAX's
-persistent cache keeps the compiled chain for the next process. A recording that fails gets its row with the failure's name and
-message; the others still run; the exit code says that some failed.
+persistent cache keeps the compiled chain for the next process. A recording that fails
+gets its row with the failure's name and message; the others still run; the exit code
+says that some failed.
 """
 
 from __future__ import annotations
