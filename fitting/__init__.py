@@ -1,8 +1,8 @@
 """Identification of a sweep recording: $f$, $Q$, loop delay and gain with honest errors.
 
 Public API (the rest is private to its module; docs/design.md §6, §10, §11):
-- fits: `fit_sweep`, `fit_steady_state` (the Lorentzian baseline), `fit_many` (one
-  `vmap`ped solve), `estimate_start`, `fit_envelope`, `plot_fit`, `FitResult`
+- fits: `fit_sweep`, `fit_steady_state` (the Lorentzian baseline), `fit_many` (the
+  batched pipeline of `fit_sweep`), `estimate_start`, `fit_envelope`, `plot_fit`, `FitResult`
 - derivatives of a fit in its data and design: `sweep_sensitivity`, `SweepSensitivity`
 - models: `TimeDomainFitter`, `TimeDomainModel`, `RowNoiseWhitener`, `solve_time_domain`,
   `recording_rows`
