@@ -253,13 +253,71 @@ def with_clock(args, result):
 
 def fit_file(args, path):
     """Detect, read and fit one input by its kind (`gyrojax.commands.kinds`):
-    `(kind, recording, result)`."""
+    `(kind, recording, result)`. The sidecar is parsed once (by `kind_for`)."""
     from .kinds import kind_for
 
-    kind = kind_for(args, path)
+    kind, sidecar = kind_for(args, path)
     kind.check_options(args)
-    recording = kind.read(args, path)
+    recording = kind.read(args, path, sidecar)
     return kind, recording, with_clock(args, kind.fit(args, recording))
+
+
+SUMMARY_BATCH_STEPS = 2**23
+"""Most controller steps (recordings × steps each) of one batched solve of `--summary`:
+the chain's forward-mode solve holds a few `gyrojax.sweep.BYTES_PER_STEP` per step."""
+
+
+def fit_paths(args, paths):
+    """`(path, result or GyrojaxError, wall_s)` for each of `paths`, in order.
+
+    Sweeps of one configuration go through `fitting.fit_many` together, each solve stage
+    one `vmap`ped solve over up to `SUMMARY_BATCH_STEPS` controller steps; the other kinds
+    (and sweeps of other configurations) are fitted one kind's way each, group by group. A
+    typed failure (`gyrojax.errors`) is its recording's outcome; the others still run.
+    """
+    import fitting
+    from gyrojax.errors import GyrojaxError
+
+    from .kinds import SWEEP, kind_for
+
+    done: dict = {}
+    groups: list = []  # [config, [(index, recording, read_s)]]
+    for i, path in enumerate(paths):
+        t0 = time.perf_counter()
+        try:
+            kind, sidecar = kind_for(args, path)  # the sidecar parsed once per recording
+            kind.check_options(args)
+            recording = kind.read(args, path, sidecar)
+            if kind is SWEEP:
+                group = next((g for g in groups if g[0] == recording.config), None)
+                if group is None:
+                    groups.append(group := [recording.config, []])
+                group[1].append((i, recording, time.perf_counter() - t0))
+                continue
+            result = with_clock(args, kind.fit(args, recording))
+        except GyrojaxError as e:
+            result = e
+        done[i] = (result, time.perf_counter() - t0)
+    for config, members in groups:
+        size = max(1, SUMMARY_BATCH_STEPS // config.n_steps)
+        for lo in range(0, len(members), size):
+            chunk = members[lo : lo + size]
+            t0 = time.perf_counter()
+            results = fitting.fit_many(
+                [rec for _, rec, _ in chunk],
+                model=args.model,
+                fit_offsets=args.offsets,
+                max_steps=args.max_steps,
+                robust=args.robust,
+                noise_lsb=args.noise_lsb,
+                return_errors=True,
+            )
+            each = (time.perf_counter() - t0) / len(chunk)
+            for (i, _, read_s), res in zip(chunk, results, strict=True):
+                ok = not isinstance(res, GyrojaxError)
+                done[i] = (with_clock(args, res) if ok else res, read_s + each)
+    for i, path in enumerate(paths):
+        yield (path, *done[i])
 
 
 def finish(args, result, plot, t0: float) -> int:
@@ -290,7 +348,7 @@ def run(args) -> int:
             )
         from .fit_batch import run_batch
 
-        return run_batch(args, lambda path: fit_file(args, path)[2])
+        return run_batch(args, lambda share: fit_paths(args, share))
     kind, recording, result = fit_file(args, paths[0] if paths else None)
     kind.report(recording, result)
     return finish(args, result, lambda out: kind.plot(recording, result, out), t0)

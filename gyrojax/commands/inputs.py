@@ -37,12 +37,7 @@ def recording_path(arg, default_name: str):
 
 def json_format(path) -> str | None:
     """The `format` key of a JSON file, or None (absent, unreadable, not an object)."""
-    try:
-        meta = json.loads(Path(path).read_text(encoding="utf-8-sig"))
-    except (OSError, ValueError):
-        return None
-    fmt = meta.get("format") if isinstance(meta, dict) else None
-    return fmt if isinstance(fmt, str) else None
+    return sidecar_object(path)[0]
 
 
 def is_summary_csv(path) -> bool:
@@ -55,6 +50,21 @@ def is_summary_csv(path) -> bool:
     except (OSError, UnicodeDecodeError):
         return False
     return first.split(",")[:3] == list(SUMMARY_COLUMNS[:3])
+
+
+def sidecar_object(path) -> tuple[str | None, dict | None]:
+    """`(format, sidecar)` of a JSON file parsed once: `json_format`'s answer, and the object
+    as `gyrojax.validation.read_sidecar` would read it (a JSON object; else None, and the
+    reader says what is wrong)."""
+    try:
+        raw = Path(path).read_bytes()
+        meta = json.loads(raw.decode("utf-8-sig"))
+    except (OSError, ValueError):
+        return None, None
+    if not isinstance(meta, dict):
+        return None, None
+    fmt = meta.get("format")
+    return (fmt if isinstance(fmt, str) else None), meta
 
 
 def input_kind(path) -> str:
@@ -87,18 +97,23 @@ def has_sweep_header(path) -> bool:
     return {"d_i", "d_q"} <= names
 
 
-def load_sweep(arg, default_name: str | None = None, command: str = "this command"):
+def load_sweep(arg, default_name: str | None = None, command: str = "this command", known=None):
     """Read and validate a sweep recording (`gyrojax.errors.RecordingError` if malformed).
 
     A lab table or a telemetry recording given instead is a `UsageError` saying what the
-    command needs.
+    command needs. `known`: `gyrojax.commands.kinds.detect(arg)` if the caller has it (the
+    sidecar is then not parsed again).
     """
     from gyrojax.datasets import DEFAULT_SWEEP
     from gyrojax.io import read_sweep
 
+    from .kinds import detect
+
     path = recording_path(arg, default_name or DEFAULT_SWEEP)
+    sidecar = None
     if arg is not None:
-        kind = input_kind(path)
+        found, sidecar = detect(path) if known is None else known
+        kind = found.name
         if kind == "table":
             raise UsageError(
                 f"{path}: is a frequency-response table (no gyrojax-sweep/1 sidecar); "
@@ -110,7 +125,7 @@ def load_sweep(arg, default_name: str | None = None, command: str = "this comman
                 f"{path}: is closed-loop telemetry (gyrojax-telemetry/1); {command} needs a "
                 f"sweep recording (gyrojax-sweep/1); fit telemetry with gyrojax fit {path}"
             )
-    return read_sweep(path)
+    return read_sweep(path, sidecar)
 
 
 def load_telemetry(arg, default_name: str = "online_paper.csv", command: str = "this command"):

@@ -1,9 +1,9 @@
 """The kinds of recording `gyrojax fit` takes, each declared once: detect, read, fit, print.
 
 `RecordingKind` is one kind; `KINDS` holds the sweep, closed-loop telemetry and lab-table
-kinds, `detect_kind(path)` says which one a path is and `kind_for(args, path)` adds the
-fit command's `--table`/`--columns`. A new kind of recording is one entry in `KINDS`
-(docs/design.md §6, "Extension points").
+kinds, `detect(path)` says which one a path is (with its sidecar, parsed once) and
+`kind_for(args, path)` adds the fit command's `--table`/`--columns`. A new kind of
+recording is one entry in `KINDS` (docs/design.md §6, "Extension points").
 """
 
 from __future__ import annotations
@@ -14,7 +14,16 @@ from pathlib import Path
 
 from .options import UsageError
 
-__all__ = ["KINDS", "SWEEP", "TABLE", "TELEMETRY", "RecordingKind", "detect_kind", "kind_for"]
+__all__ = [
+    "KINDS",
+    "SWEEP",
+    "TABLE",
+    "TELEMETRY",
+    "RecordingKind",
+    "detect",
+    "detect_kind",
+    "kind_for",
+]
 
 
 @dataclass(frozen=True)
@@ -32,7 +41,8 @@ class RecordingKind:
     - `read_as_table`: whether `--table` may read its CSV as a lab table instead (and
       `--columns` is refused without it); a kind that cannot refuses both itself.
     - `check_options`: `args -> None`, raising `UsageError` for options of other kinds.
-    - `read`: `(args, path) -> recording` (`path` None: the bundled default, sweeps only).
+    - `read`: `(args, path, sidecar=None) -> recording` (`path` None: the bundled default,
+      sweeps only; `sidecar`: the parsed `STEM.json` from `detect`, not read again).
     - `fit`: `(args, recording) -> result`, an `fitting.AbstractResult`.
     - `report`: `(recording, result) -> None`: prints what was read and fitted.
     - `plot`: `(recording, result, out) -> None`: the `--plot` PNG.
@@ -65,13 +75,13 @@ def _sweep_options(args) -> None:
             raise UsageError(f"{flag} applies to frequency-response tables (see --table)")
 
 
-def _read_sweep(args, path):
+def _read_sweep(args, path, sidecar=None):
     from gyrojax.datasets import DEFAULT_SWEEP
     from gyrojax.io import read_sweep
 
     from .inputs import recording_path
 
-    return read_sweep(recording_path(path, DEFAULT_SWEEP))
+    return read_sweep(recording_path(path, DEFAULT_SWEEP), sidecar)
 
 
 def _fit_sweep(args, recording):
@@ -132,10 +142,10 @@ def _telemetry_options(args) -> None:
             raise UsageError(f"{flag} does not apply to closed-loop telemetry recordings")
 
 
-def _read_telemetry(args, path):
+def _read_telemetry(args, path, sidecar=None):
     from gyrojax.telemetry import read_telemetry
 
-    return read_telemetry(path)
+    return read_telemetry(path, sidecar)
 
 
 def _fit_telemetry(args, recording):
@@ -199,7 +209,7 @@ def _table_options(args) -> None:
         raise UsageError("--model applies to sweep recordings (a table has one model)")
 
 
-def _read_table(args, path):
+def _read_table(args, path, sidecar=None):  # a table has no sidecar
     from gyrojax.table_io import read_response_table
 
     return read_response_table(
@@ -271,7 +281,14 @@ claims, is read as a sweep, whose reader says what is wrong with it."""
 
 
 def detect_kind(path) -> RecordingKind:
-    """The kind of a command-line input (None: the bundled sweep).
+    """The kind of a command-line input (None: the bundled sweep): `detect(path)[0]`."""
+    return detect(path)[0]
+
+
+def detect(path) -> tuple[RecordingKind, dict | None]:
+    """`(kind, sidecar)` of a command-line input (None: the bundled sweep); `sidecar` is its
+    `STEM.json` as parsed to tell (None for a kind without one, or one that did not parse:
+    its reader then says what is wrong).
 
     By the `format` of the path (a `.json` sidecar given) or of its sidecar `STEM.json`;
     without a recording sidecar, the first kind whose `detect` claims the file; else a
@@ -281,10 +298,10 @@ def detect_kind(path) -> RecordingKind:
     from gyrojax.errors import RecordingError
     from gyrojax.validation import sidecar_path
 
-    from .inputs import OUTPUT_FORMATS, is_summary_csv, json_format
+    from .inputs import OUTPUT_FORMATS, is_summary_csv, sidecar_object
 
     if path is None:
-        return SWEEP
+        return SWEEP, None
     p = Path(path)
     if p.is_dir():
         raise RecordingError(
@@ -294,22 +311,22 @@ def detect_kind(path) -> RecordingKind:
     if not p.exists():
         raise RecordingError(f"{p}: does not exist")
     if p.suffix.lower() == ".json":
-        fmt = json_format(p)
+        fmt, meta = sidecar_object(p)
         if fmt in OUTPUT_FORMATS:
             raise RecordingError(f"{p}: is a {fmt} result of an earlier run, not a recording")
         if fmt is not None:
-            return _by_format(fmt)
+            return _by_format(fmt), meta
     if is_summary_csv(p):
         raise RecordingError(f"{p}: is a gyrojax fit --summary output, not a recording")
     side = sidecar_path(p)
-    fmt = json_format(side) if side != p and side.exists() else None
+    fmt, meta = sidecar_object(side) if side != p and side.exists() else (None, None)
     if fmt is not None and fmt not in OUTPUT_FORMATS:
-        return _by_format(fmt)
+        return _by_format(fmt), meta
     has_sidecar = side.exists() and fmt is None
     for kind in KINDS:
         if kind.detect is not None and kind.detect(p, has_sidecar):
-            return kind
-    return SWEEP
+            return kind, None
+    return SWEEP, None  # a sidecar without a format: the sweep reader says what is wrong
 
 
 def _by_format(fmt: str) -> RecordingKind:
@@ -319,19 +336,19 @@ def _by_format(fmt: str) -> RecordingKind:
     return SWEEP
 
 
-def kind_for(args, path) -> RecordingKind:
-    """`detect_kind(path)` for `gyrojax fit`: `--table` reads a sweep's CSV as a table;
+def kind_for(args, path) -> tuple[RecordingKind, dict | None]:
+    """`detect(path)` for `gyrojax fit`: `--table` reads a sweep's CSV as a table;
     `--columns` on a recording whose sidecar says it is another kind is refused, never a
     silent change of model."""
-    kind = detect_kind(path)
+    kind, sidecar = detect(path)
     if not kind.read_as_table:
-        return kind  # its check_options refuses --table and --columns
+        return kind, sidecar  # its check_options refuses --table and --columns
     if args.table:
-        return TABLE
+        return TABLE, None
     if kind is not TABLE and args.columns is not None:
         raise UsageError(
             f"{path}: --columns applies to frequency-response tables, and this is a "
             f"{kind.name} recording (its sidecar says so); drop --columns to fit it as a "
             f"{kind.name}, or add --table to read its columns as a table"
         )
-    return kind
+    return kind, sidecar
