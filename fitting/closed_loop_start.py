@@ -166,7 +166,9 @@ def setpoint_column(recording) -> np.ndarray:
     return np.asarray(environment_phase_setpoint_deg(recording.params.environment, row_start))
 
 
-def locked_state(fx_hz, Q, tau_s, gain, level: SettledLevel, *, fs, trim_deg, amplitude_ref):
+def locked_state(
+    fx_hz, Q, tau_s, gain, level: SettledLevel | _Levels, *, fs, trim_deg, amplitude_ref
+):
     """Locked frequency and drive level of the P-F relations at a settled level.
 
     Array-generic: `level` needs only `control_phase_deg`, a number or an array of them

@@ -770,7 +770,7 @@ class _TableProblem(ResidualProblem):
     i_tau: int | None = eqx.field(static=True)
     i_phi: int = eqx.field(static=True)
     i_b: int | None = eqx.field(static=True)
-    extra: Float[Array, "m 4"]  # f, Q, gain, phase (deg) of each further mode's start
+    extra: Float[Array, "modes 4"]  # f, Q, gain, phase (deg) of each further mode's start
     i_extra: int = eqx.field(static=True)
 
     @classmethod

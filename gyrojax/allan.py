@@ -51,7 +51,7 @@ def octave_taus(n_samples: int, sample_period_s: float, per_octave: int = 4) -> 
     return m.astype(np.int64) * sample_period_s
 
 
-def greenhall_edf(alpha: int, m: int, n_samples: int) -> float:
+def greenhall_edf(alpha: int | np.integer, m: int | np.integer, n_samples: int) -> float:
     """Greenhall's equivalent degrees of freedom of the overlapping ADEV at factor `m` of a
     rate record of `n_samples` (`n_samples` + 1 phase points), noise type `alpha`.
 

@@ -135,7 +135,7 @@ class SweepRecording:
 # --- sidecar ---------------------------------------------------------------------
 
 
-def config_from_sidecar(meta: dict, file: Path) -> SweepConfig:
+def config_from_sidecar(meta: dict, file: str | Path) -> SweepConfig:
     """Validate a `gyrojax-sweep/1` sidecar and build its `SweepConfig`.
 
     **Arguments:**
@@ -192,7 +192,7 @@ def config_from_sidecar(meta: dict, file: Path) -> SweepConfig:
         )
 
 
-def truth_from_sidecar(meta: dict, file: Path) -> dict:
+def truth_from_sidecar(meta: dict, file: str | Path) -> dict:
     """Validate the sidecar's `truth` block (docs/design.md §5) and return it as floats.
 
     `f_hz`, `Q`, `loop_delay_s`, `gain` and `noise_lsb` are required; `phase_delay_deg`
@@ -247,7 +247,7 @@ def sidecar_from_config(
 # --- CSV ------------------------------------------------------------------------
 
 
-def read_csv_columns(path: Path, columns) -> dict[str, np.ndarray]:
+def read_csv_columns(path: str | Path, columns) -> dict[str, np.ndarray]:
     """Read a numeric CSV with a header row, requiring `columns`; extra columns are kept.
 
     Blank lines are allowed only at the end of the file, so that data row $i$ (from 0)
@@ -310,7 +310,7 @@ def read_csv_columns(path: Path, columns) -> dict[str, np.ndarray]:
     return {h: np.asarray(v, dtype=np.float64) for h, v in cols.items()}
 
 
-def _check_rows(path: Path, cols, config: SweepConfig):
+def _check_rows(path: str | Path, cols, config: SweepConfig):
     n = len(cols["time_s"])
     if n != config.n_rows:
         raise RecordingError(

@@ -68,6 +68,11 @@ class SweepConfig:
     decimation: int = 200
     adc_bits: int | None = None
 
+    # jaxtyping's check of `__init__` (on in the test suite) would refuse a wrongly typed
+    # argument before `__post_init__` raises the `ConfigError` that names the field and its
+    # domain; `__post_init__` checks every field's type and range itself.
+    __no_type_check__ = True
+
     def __post_init__(self):
         if not isinstance(self.stimulus, AbstractStimulus):
             raise ConfigError(

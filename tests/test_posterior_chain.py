@@ -9,6 +9,7 @@ The recording is the small synthetic sweep of `tests/test_posterior.py` (1 kHz, 
 import dataclasses
 import json
 import math
+from unittest import mock
 
 import emcee
 import h5py
@@ -22,7 +23,15 @@ import gyrojax as gj
 from fitting.least_squares import TimeDomainFitter, fit_sweep
 from fitting.parameters import ParameterSpace
 from fitting.posterior import PosteriorResult, sweep_posterior
-from fitting.sampling import format_at_spread, format_spread, open_backend, run_ensemble
+from fitting.result import FitResult
+from fitting.sampling import (
+    ChainDiagnostics,
+    format_at_spread,
+    format_spread,
+    open_backend,
+    run_ensemble,
+)
+from fitting.surrogate import SurrogateCheck
 from gyrojax.cli import main
 from gyrojax.errors import RecordingError
 from gyrojax.io import read_sweep, write_sweep
@@ -238,7 +247,11 @@ def test_table_states_units_and_one_sigma():
     }
     summary["Q"] = {"mean": 3436.88, "std": 1.3e-8, "q05": 3436.88 - 2.1e-8, "q50": 3436.88}
     summary["Q"]["q95"] = 3436.88 + 2.1e-8
-    post = PosteriorResult(space, None, summary, None, None, None, "x.csv", 0.0)
+    # The table reads the names, the summary and the truth only: the samples are none and the
+    # chain's diagnostics, surrogate check and fit are stand-ins of their declared types.
+    samples = np.empty((0, len(space.reported_names)))
+    stand_ins = [mock.Mock(spec=t) for t in (ChainDiagnostics, SurrogateCheck, FitResult)]
+    post = PosteriorResult(space, samples, summary, *stand_ins, "x.csv", 0.0)
     lines = post.table().splitlines()
     head = lines[0].split()
     assert head[:2] == ["parameter", "unit"] and "(1σ)" in lines[0] and "±" in lines[0]
