@@ -255,7 +255,7 @@ def bias_instability(
     adev: AllanDeviation,
     *,
     rate_unit: str = "deg/s",
-    min_edf: float = 50.0,
+    min_edf: float | int = 50.0,
     flat_tol: float = 0.25,
 ) -> BiasInstability:
     """Bias instability: the minimum of the Allan curve over 0.664 (IEEE 952).
@@ -412,7 +412,7 @@ def _pair_moments(mi, mj, ni, nj, tau0, terms):
     return moments
 
 
-def _sum_weights(m: int, n: int) -> list[tuple[int, int, float]]:
+def _sum_weights(m: int | np.integer, n: int | np.integer) -> list[tuple[int, int, float]]:
     """Σ_{k<n} of the second differences at factor m as Σ_p u_p θ_p: blocks (start, stop, u)."""
     edges = sorted({0, m, 2 * m, n, n + m, n + 2 * m})
     out = []
