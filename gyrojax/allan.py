@@ -414,6 +414,7 @@ def _pair_moments(mi, mj, ni, nj, tau0, terms):
 
 def _sum_weights(m: int | np.integer, n: int | np.integer) -> list[tuple[int, int, float]]:
     """Σ_{k<n} of the second differences at factor m as Σ_p u_p θ_p: blocks (start, stop, u)."""
+    m, n = int(m), int(n)
     edges = sorted({0, m, 2 * m, n, n + m, n + 2 * m})
     out = []
     for a, b in zip(edges[:-1], edges[1:], strict=True):
