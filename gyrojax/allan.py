@@ -51,7 +51,7 @@ def octave_taus(n_samples: int, sample_period_s: float, per_octave: int = 4) -> 
     return m.astype(np.int64) * sample_period_s
 
 
-def greenhall_edf(alpha: int, m: int, n_samples: int) -> float:
+def greenhall_edf(alpha: int | np.integer, m: int | np.integer, n_samples: int) -> float:
     """Greenhall's equivalent degrees of freedom of the overlapping ADEV at factor `m` of a
     rate record of `n_samples` (`n_samples` + 1 phase points), noise type `alpha`.
 
@@ -255,7 +255,7 @@ def bias_instability(
     adev: AllanDeviation,
     *,
     rate_unit: str = "deg/s",
-    min_edf: float = 50.0,
+    min_edf: float | int = 50.0,
     flat_tol: float = 0.25,
 ) -> BiasInstability:
     """Bias instability: the minimum of the Allan curve over 0.664 (IEEE 952).
@@ -412,8 +412,9 @@ def _pair_moments(mi, mj, ni, nj, tau0, terms):
     return moments
 
 
-def _sum_weights(m: int, n: int) -> list[tuple[int, int, float]]:
+def _sum_weights(m: int | np.integer, n: int | np.integer) -> list[tuple[int, int, float]]:
     """Σ_{k<n} of the second differences at factor m as Σ_p u_p θ_p: blocks (start, stop, u)."""
+    m, n = int(m), int(n)
     edges = sorted({0, m, 2 * m, n, n + m, n + 2 * m})
     out = []
     for a, b in zip(edges[:-1], edges[1:], strict=True):
