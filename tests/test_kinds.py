@@ -140,7 +140,7 @@ def _lines_kind():
         detect=lambda path, has_sidecar: path.suffix == ".lines",
         read_as_table=False,
         check_options=lambda args: None,
-        read=lambda args, path: [float(v) for v in Path(path).read_text().split()],
+        read=lambda args, path, sidecar=None: [float(v) for v in Path(path).read_text().split()],
         fit=fit,
         report=lambda values, result: print(result.table()),
         plot=lambda values, result, out: None,
