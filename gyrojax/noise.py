@@ -8,14 +8,23 @@ r"""Noise sources of the closed loop: densities and their per-sample equivalents
 - Loop-delay drift: a first-order Gauss–Markov process updated every $\Delta t$,
   $\delta_{n+1} = \rho\,\delta_n + \sqrt{1-\rho^2}\,\sigma\,w_n$, $\rho = e^{-\Delta t/T_c}$,
   stationary rms $\sigma$, correlation time $T_c$.
+- Rate noise (IEEE Std 952): flicker $B^2/(2\pi f)$ as a sum of such processes with
+  log-spaced corners, a random walk $K^2/(2\pi f)^2$, both two-sided; a warm-up trend.
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax.numpy as jnp
+from jaxtyping import Array
 
 from . import _x64  # noqa: F401
 
+DPH_PER_DPS = 3600.0
+"""°/h per °/s."""
+DPH_RTH_PER_DPS_RTS = 3600.0 * 60.0
+"""°/h/√h per °/s/√s (rate random walk)."""
 BOLTZMANN_J_PER_K = 1.380649e-23
 ZERO_CELSIUS_K = 273.15
 
@@ -48,3 +57,84 @@ def gauss_markov_coefficients(rms, correlation_time_s, step_s):
     r"""$(\rho, \sqrt{1-\rho^2}\,\sigma)$ of a Gauss–Markov process sampled every `step_s`."""
     rho = jnp.exp(-step_s / correlation_time_s)
     return rho, jnp.sqrt(1.0 - rho**2) * rms
+
+
+# --- rate noise of the IEEE Std 952 form -------------------------------------------
+
+
+def flicker_corners_hz(low_hz, high_hz, sections: int):
+    """The `sections` corner frequencies, log-spaced from `low_hz` to `high_hz` (Hz)."""
+    u = jnp.linspace(0.0, 1.0, sections)
+    return low_hz * (high_hz / low_hz) ** u
+
+
+def flicker_section_variance(bias_instability, low_hz, high_hz, sections: int):
+    r"""Variance of each section, $B^2\Delta/\pi$, $\Delta = \ln(f_h/f_l)/(n-1)$.
+
+    Lorentzians of equal variance $\sigma^2$, corners $\Delta$ apart in $\ln f$, sum to
+    $\sum_i 2\sigma^2T_i/(1+(2\pi fT_i)^2) \to \pi\sigma^2/(\Delta\,2\pi f)$ between the
+    corners (the sum over $\ln T_i$ of $\int_0^\infty du/(1+u^2) = \pi/2$), so
+    $\sigma^2 = B^2\Delta/\pi$ gives $B^2/(2\pi f)$. Units: those of $B^2$.
+    """
+    spacing = jnp.log(high_hz / low_hz) / (sections - 1)
+    return bias_instability**2 * spacing / jnp.pi
+
+
+def flicker_psd(f_hz, bias_instability, low_hz, high_hz, sections: int):
+    r"""Two-sided PSD of the sum of sections at `f_hz`, in the units of $B^2$/Hz.
+
+    The closed form of the continuous-time sum, $\sum_i 2\sigma^2T_i/(1+(2\pi fT_i)^2)$
+    with $T_i = 1/(2\pi f_i)$; it follows $B^2/(2\pi f)$ between the corners.
+    """
+    fc = flicker_corners_hz(low_hz, high_hz, sections)
+    var = flicker_section_variance(bias_instability, low_hz, high_hz, sections)
+    T = 1.0 / (2.0 * jnp.pi * fc)
+    f = jnp.asarray(f_hz)[..., None]
+    return jnp.sum(2.0 * var * T / (1.0 + (2.0 * jnp.pi * f * T) ** 2), axis=-1)
+
+
+class RateNoiseCoefficients(NamedTuple):
+    r"""One update of the rate-noise state $x_{n+1} = \rho\,x_n + \kappa\,w_n$ (°/s).
+
+    Entries: the flicker sections, lowest corner first, then the random walk
+    ($\rho = 1$, $\kappa = K\sqrt{\Delta t}$). `kick0` replaces `kick` at the first
+    update: the sections start from their stationary law ($\sigma$), the walk from 0.
+    """
+
+    rho: Array
+    kick: Array
+    kick0: Array
+
+
+def rate_noise_coefficients(noise, sections: int, step_s) -> RateNoiseCoefficients:
+    r"""`RateNoiseCoefficients` of `noise` (a `gyrojax.loop.NoiseParams`) every `step_s`.
+
+    The sections are sampled exactly (`gauss_markov_coefficients`: the sampled sequence
+    has the continuous process's autocovariance at every lag), the walk as its
+    increments' variance $K^2\Delta t$. A level of 0 gives kicks of exactly 0.
+    """
+    b = noise.bias_instability_dph / DPH_PER_DPS
+    k = noise.rate_random_walk_dph_rth / DPH_RTH_PER_DPS_RTS
+    lo, hi = noise.flicker_corner_low_hz, noise.flicker_corner_high_hz
+    fc = flicker_corners_hz(lo, hi, sections)
+    rms = jnp.sqrt(flicker_section_variance(b, lo, hi, sections))
+    rho, kick = gauss_markov_coefficients(rms, 1.0 / (2.0 * jnp.pi * fc), step_s)
+    one, walk = jnp.ones(1), k * jnp.sqrt(step_s) * jnp.ones(1)
+    return RateNoiseCoefficients(
+        rho=jnp.concatenate([rho, one]),
+        kick=jnp.concatenate([kick, walk]),
+        kick0=jnp.concatenate([rms * jnp.ones(sections), jnp.zeros(1)]),
+    )
+
+
+def rate_noise_update(state, coefficients: RateNoiseCoefficients, z, first):
+    """The next rate-noise state from standard normals `z`; `first`: the run's first update."""
+    kick = jnp.where(first, coefficients.kick0, coefficients.kick)
+    return coefficients.rho * state + kick * z
+
+
+def warmup_offset_c(noise, t_s):
+    r"""The warm-up's offset $A(1 - e^{-t/\tau_w})$ (K) at `t_s`; a step for $\tau_w = 0$."""
+    tau = noise.warmup_time_s
+    safe = jnp.where(tau > 0, tau, 1.0)
+    return noise.warmup_c * jnp.where(tau > 0, -jnp.expm1(-t_s / safe), 1.0)

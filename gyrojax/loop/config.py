@@ -57,6 +57,13 @@ class LoopConfig:
       the generator before 2026-12-15, `jax.random.normal(fold_in(key_rows, n))` in
       float64 per row $n$, 3-4x slower (`gyrojax.loop.run.row_normals`). Both make
       row $n$'s noise a function of the key and $n$ only, so chunking changes nothing.
+    - `rate_noise`: with `noise`, simulate the bias instability and rate random walk of
+      `NoiseParams` (a carried state of `flicker_sections` + 1 Gauss–Markov sections,
+      updated once per output row from a stream of its own). False (default) leaves
+      their levels unused and the run as it was before they existed, bit for bit.
+    - `flicker_sections`: the sections of the bias-instability generator (≥ 2, a
+      structural count: it sets the carry's shape); 2 per decade of corner range keep
+      the PSD within 5 % of 1/f a decade inside the corners (docs/design.md §4).
     """
 
     sample_rate_hz: float = 200_000.0
@@ -75,6 +82,8 @@ class LoopConfig:
     rate_interpolation: str = "hold"
     max_loop_delay_s: float = 20e-6
     noise_generator: str = "splitmix"
+    rate_noise: bool = False
+    flicker_sections: int = 9
 
     def __post_init__(self):
         # One rule per fact, shared with the sidecar readers (`gyrojax.validation`).
@@ -87,6 +96,7 @@ class LoopConfig:
                 f"got {self.control_decimation}"
             )
         check_integer(self.plant_update_rows, "plant_update_rows", minimum=1)
+        check_integer(self.flicker_sections, "flicker_sections", minimum=2)
         check_positive(self.duration_s, "duration_s")
         if self.rate_interpolation not in ("hold", "linear"):
             raise ConfigError(

@@ -145,17 +145,41 @@ class Thermal(eqx.Module):
 
 
 class NoiseParams(eqx.Module):
-    r"""Noise levels (used only when `LoopConfig.noise`).
+    r"""Noise levels and trends (used only when `LoopConfig.noise`; docs/design.md §4).
+
+    The IEEE Std 952 terms of the rate output, each from a physical source. Angle random
+    walk is white force and pick-off noise, as built; bias instability and rate random
+    walk enter as a sense-mode force on the FTR's in-phase carrier, the force of an
+    equivalent input rate $\Omega_n$ (the rate output reads $\Omega + \Omega_n$); the
+    warm-up is a temperature trend through `Thermal`. Levels default to 0 (off).
 
     **Arguments:**
 
     - `thermomechanical`: multiplier of the thermomechanical force noise
       $S_f = 4k_BT\,\omega/(Qm)$ on each mode (1 = physical, 0 = off).
     - `pickoff_x_m_rthz`, `pickoff_y_m_rthz`: white pick-off noise referred to
-      displacement, m/√Hz (one-sided).
-    - `delay_drift_s`: stationary rms of a Gauss–Markov drift of $\tau$ (s); needs
+      displacement, m/√Hz (one-sided): the front end's and converters' white noise.
+    - `delay_drift_s`: stationary rms of a Gauss–Markov drift of $	au$ (s); needs
       `time_varying_plant`.
     - `delay_drift_time_s`: its correlation time.
+    - `bias_instability_dph`: $B$ (°/h), flicker (1/f) noise of the rate: two-sided PSD
+      $B^2/(2\pi f)$ between the corners, Allan floor $0.664B$. Its sources are the 1/f
+      noise of the pick-off amplifiers, mixers and DAC references and the slow charge
+      fluctuations on the electrodes. A sum of `LoopConfig.flicker_sections` first-order
+      Gauss–Markov processes of equal variance $B^2\Delta/\pi$ (rate in °/s), corners
+      log-spaced $\Delta$ apart in $\ln f$; needs `LoopConfig.rate_noise`.
+    - `flicker_corner_low_hz`, `flicker_corner_high_hz`: the lowest and highest corner.
+      Below the lowest the PSD is flat (finite variance), above the highest it falls as
+      $f^{-2}$; one section inside either end it follows $1/f$ within 5 % at two
+      sections per decade.
+    - `rate_random_walk_dph_rth`: $K$ (°/h/√h), a random walk of the rate: two-sided
+      PSD $K^2/(2\pi f)^2$, Allan variance $K^2	au/3$; the integrated drift of the
+      bias (stress relaxation, the electronics' slow offsets). Starts at 0; needs
+      `LoopConfig.rate_noise`.
+    - `warmup_c`, `warmup_time_s`: a warm-up transient: the device's temperature is
+      $T(t) + A(1 - e^{-t/	au_w})$ (K; s, 0 = a step at switch-on), the die and the
+      electronics heating themselves after switch-on; it acts through the `Thermal`
+      coefficients, so it needs `time_varying_plant`.
     """
 
     thermomechanical: Float[Array, ""] = eqx.field(converter=_f64)
@@ -163,6 +187,12 @@ class NoiseParams(eqx.Module):
     pickoff_y_m_rthz: Float[Array, ""] = eqx.field(converter=_f64)
     delay_drift_s: Float[Array, ""] = eqx.field(converter=_f64)
     delay_drift_time_s: Float[Array, ""] = eqx.field(converter=_f64)
+    bias_instability_dph: Float[Array, ""] = eqx.field(converter=_f64, default=0.0)
+    flicker_corner_low_hz: Float[Array, ""] = eqx.field(converter=_f64, default=1e-4)
+    flicker_corner_high_hz: Float[Array, ""] = eqx.field(converter=_f64, default=1.0)
+    rate_random_walk_dph_rth: Float[Array, ""] = eqx.field(converter=_f64, default=0.0)
+    warmup_c: Float[Array, ""] = eqx.field(converter=_f64, default=0.0)
+    warmup_time_s: Float[Array, ""] = eqx.field(converter=_f64, default=0.0)
 
 
 class LoopParams(eqx.Module):

@@ -18,6 +18,7 @@ import numpy as np
 from jaxtyping import Array
 
 from .. import _x64  # noqa: F401
+from ..noise import warmup_offset_c
 from ..params import Resonator
 from ..plant import discretize_rate_expansion, resonator_matrices, split_delay
 from .config import LoopConfig
@@ -46,6 +47,14 @@ def environment_phase_setpoint_deg(env: Environment, t):
 def environment_temperature_c(env: Environment, t):
     """Temperature $T(t)$ in °C, piecewise linear."""
     return jnp.interp(t, env.temperature_times_s, env.temperature_c)
+
+
+def device_temperature_c(params: LoopParams, config: LoopConfig, t):
+    """The device's temperature: $T(t)$ plus, with `noise`, the warm-up (`NoiseParams`)."""
+    temperature = environment_temperature_c(params.environment, t)
+    if config.noise:
+        temperature = temperature + warmup_offset_c(params.noise, t)
+    return temperature
 
 
 # --- the discrete plant at the current temperature ---------------------------------

@@ -22,8 +22,11 @@ from jaxtyping import Array
 
 from .. import _x64  # noqa: F401
 from ..noise import (
+    RateNoiseCoefficients,
     gauss_markov_coefficients,
     pickoff_sigma,
+    rate_noise_coefficients,
+    rate_noise_update,
     thermomechanical_force_psd,
     white_sigma,
 )
@@ -36,11 +39,11 @@ from .plant import (
     DelayedPlant,
     block_kernels_at_rate,
     delayed_plant,
+    device_temperature_c,
     effective_loop_delay_s,
     effective_resonator,
     environment_phase_setpoint_deg,
     environment_rate_dps,
-    environment_temperature_c,
 )
 from .step import (
     BlockInputs,
@@ -49,6 +52,7 @@ from .step import (
     block_carriers,
     control_block,
     initial_state,
+    rate_noise_on,
     step_constants,
 )
 
@@ -66,6 +70,8 @@ class RunConstants(NamedTuple):
     - `drift_rho`, `drift_kick`: Gauss–Markov coefficients of the delay drift per group,
       `key_rows`, `key_drift`: the noise keys (all `None` without `noise`); with the
       "splitmix" generator `key_rows` is the run's 64-bit seed (`row_normals`).
+    - `rate_noise`, `key_rate`: the rate noise's per-row update and its own stream
+      (`rate_noise_normals`), with `LoopConfig.rate_noise` only (else `None`).
     """
 
     params: LoopParams
@@ -78,13 +84,20 @@ class RunConstants(NamedTuple):
     drift_kick: Array | None
     key_rows: Array | None
     key_drift: Array | None
+    rate_noise: RateNoiseCoefficients | None = None
+    key_rate: Array | None = None
+
+
+RATE_NOISE_STREAM = 0x52415445
+"""`fold_in(key, RATE_NOISE_STREAM)` keys the rate noise: a stream apart from the loop's
+draws, which stay as they were (`key_rows`, `key_drift` = `split(key)`)."""
 
 
 def run_constants(params: LoopParams, config: LoopConfig, key) -> RunConstants:
     """The `RunConstants` of one run (`key`: the noise key of `run_closed_loop`)."""
     ts = config.sample_period_s
     step = step_constants(params, config)
-    temperature0 = environment_temperature_c(params.environment, 0.0)
+    temperature0 = device_temperature_c(params, config, 0.0)
     res0 = tau0 = plant0 = None
     if not config.time_varying_plant:
         res0 = effective_resonator(params, temperature0)
@@ -99,8 +112,26 @@ def run_constants(params: LoopParams, config: LoopConfig, key) -> RunConstants:
         key_rows, key_drift = jax.random.split(key)
         if config.noise_generator == "splitmix":
             key_rows = jax.random.bits(key_rows, (), jnp.uint64)
+    rate_noise = key_rate = None
+    if rate_noise_on(config):
+        row_s = config.decimation * ts
+        rate_noise = rate_noise_coefficients(params.noise, config.flicker_sections, row_s)
+        key_rate = jax.random.fold_in(key, RATE_NOISE_STREAM)
+        if config.noise_generator == "splitmix":
+            key_rate = jax.random.bits(key_rate, (), jnp.uint64)
     return RunConstants(
-        params, step, temperature0, res0, tau0, plant0, drift_rho, drift_kick, key_rows, key_drift
+        params,
+        step,
+        temperature0,
+        res0,
+        tau0,
+        plant0,
+        drift_rho,
+        drift_kick,
+        key_rows,
+        key_drift,
+        rate_noise,
+        key_rate,
     )
 
 
@@ -190,6 +221,31 @@ def row_normals(config: LoopConfig, key_rows, n) -> Array:
     return normals_from_bits(bits).reshape(dec, 4).astype(jnp.float64)
 
 
+def rate_noise_normals(config: LoopConfig, key_rate, n) -> Array:
+    r"""Row `n`'s standard normals of the rate noise, shape (`flicker_sections` + 1,).
+
+    The generator of `row_normals` on a stream of its own: "splitmix" words
+    $(S+1)n + i$ of the seed `key_rate`, "threefry" `normal(fold_in(key_rate, n))`.
+    """
+    count = config.flicker_sections + 1
+    if config.noise_generator == "threefry":
+        return jax.random.normal(jax.random.fold_in(key_rate, n), (count,))
+    counter = jnp.asarray(n).astype(jnp.uint64) * np.uint64(count)
+    z = splitmix64(key_rate, counter + np.arange(count, dtype=np.uint64))
+    return normals_from_bits((z >> np.uint64(32)).astype(jnp.uint32)).astype(jnp.float64)
+
+
+def rate_noise_row(rc: RunConstants, config: LoopConfig, state, n):
+    r"""Row `n`'s rate-noise state (updated at the row start) and its offset in sense code.
+
+    The offset is $\Omega_n$ = the sum of the sections (°/s) times `rate_scale_factor`,
+    held for the row (`BlockInputs.rate_offset`).
+    """
+    z = rate_noise_normals(config, rc.key_rate, n)
+    state = rate_noise_update(state, rc.rate_noise, z, n == 0)
+    return state, rc.params.controller.rate_scale_factor * jnp.sum(state)
+
+
 def step_noise(rc: RunConstants, config: LoopConfig, res: Resonator, temperature, key) -> Array:
     """One row's noise for `control_block`, shape (decimation/M, M, 4).
 
@@ -247,9 +303,13 @@ def row_step(
         noise = step_noise(rc, config, res, temperature, key_steps)
     else:
         noise = None
+    rate_offset = None
+    if rate_noise_on(config):
+        rate_state, rate_offset = rate_noise_row(rc, config, st.rate_noise, n)
+        st = st._replace(rate_noise=rate_state)
 
     def blk(s, nk):
-        inputs = BlockInputs(kern, ref_amp, comp_gate, setpoint, nk)
+        inputs = BlockInputs(kern, ref_amp, comp_gate, setpoint, nk, rate_offset)
         return control_block(s, inputs, rc.step, config, batched)
 
     def scan_body(s, nk):
@@ -305,7 +365,7 @@ def group_step(
     else:
         keys = jnp.zeros((rows_per_group,))
     if config.time_varying_plant:
-        temperature = environment_temperature_c(env, t0)
+        temperature = device_temperature_c(params, config, t0)
         drift = st.drift
         if config.noise:
             kick = jax.random.normal(jax.random.fold_in(rc.key_drift, g))

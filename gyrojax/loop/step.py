@@ -70,6 +70,8 @@ class LoopState(NamedTuple):
       $[\\theta+\\varphi_0, \\theta+c, \\theta_r+\\varphi_0, \\theta_r+c]$ (`DRIVE_DEMOD`
       ... `REF_DAC`), shape (2, 4, M).
     - `drift`: Gauss–Markov delay drift (s).
+    - `rate_noise`: the rate-noise sections (flicker, then the random walk; °/s) with
+      `LoopConfig.rate_noise`, else `None` (no leaf: the carry is as without them).
     """
 
     plant: Array
@@ -80,6 +82,7 @@ class LoopState(NamedTuple):
     reg: Array
     carrier: Array
     drift: Array
+    rate_noise: Array | None = None
 
     @property
     def drive_freq_hz(self) -> Array:
@@ -140,7 +143,13 @@ def initial_state(params: LoopParams, config: LoopConfig) -> LoopState:
         reg=reg,
         carrier=jnp.zeros((2, 4, config.control_decimation)),
         drift=jnp.zeros(()),
+        rate_noise=jnp.zeros(config.flicker_sections + 1) if rate_noise_on(config) else None,
     )
+
+
+def rate_noise_on(config: LoopConfig) -> bool:
+    """Whether the run carries the rate-noise state (`LoopConfig.rate_noise` with `noise`)."""
+    return config.noise and config.rate_noise
 
 
 # --- per-run constants ---------------------------------------------------------------
@@ -294,6 +303,8 @@ class BlockInputs(NamedTuple):
     - `setpoint`: $[\\cos\\varphi_s, \\sin\\varphi_s]$ of the PLL's phase setpoint.
     - `noise`: (M, 4) forces per unit mass on (x, y) then pick-off LSB on (x, y), or
       `None` without noise.
+    - `rate_offset`: the rate noise as sense DAC code on the FTR's in-phase carrier
+      ($\\Omega_n$ times `rate_scale_factor`), or `None` without `LoopConfig.rate_noise`.
     """
 
     kernels: BlockKernels
@@ -301,6 +312,7 @@ class BlockInputs(NamedTuple):
     comp_gate: Array
     setpoint: Array
     noise: Array | None
+    rate_offset: Array | None = None
 
 
 def control_block(
@@ -326,10 +338,14 @@ def control_block(
     """
     M = config.control_decimation
     filt = consts.filters
-    kern, ref_amp, comp_gate, setpoint, nk = inputs
+    kern, ref_amp, comp_gate, setpoint, nk, rate_offset = inputs
     f, a_d, v_rate, v_quad = st.drive_freq_hz, st.drive_amplitude, st.rate_out, st.quad_out
     S, C = st.carrier[SIN], st.carrier[COS]  # (4, M), computed by the previous block
     code_x = a_d * S[DRIVE_DAC] + ref_amp * S[REF_DAC]
+    if rate_offset is not None:
+        # The force of an equivalent input rate: where the FTR's rate feedback acts, with
+        # the opposite sign, so the loop nulls it by V_Ω += rate_offset.
+        v_rate = v_rate - rate_offset
     code_y = -(v_rate * S[DRIVE_DAC] + v_quad * C[DRIVE_DAC])
     force = jnp.stack([code_x, code_y], axis=1) * consts.dac_gain  # (M, 2)
     if nk is not None:
@@ -365,7 +381,7 @@ def control_block(
     integ, reg, dds, carrier = block_update(
         dem, st.integ, st.dds, f, comp_gate, setpoint, consts, config
     )
-    return LoopState(s_next, F[M:], dds, lpf, integ, reg, carrier, st.drift)
+    return LoopState(s_next, F[M:], dds, lpf, integ, reg, carrier, st.drift, st.rate_noise)
 
 
 def block_update(dem, integ, dds, f, comp_gate, setpoint, consts: StepConstants, config):

@@ -27,10 +27,10 @@ from .plant import (
     BlockKernels,
     block_kernels_at_rate,
     delayed_plant,
+    device_temperature_c,
     effective_loop_delay_s,
     effective_resonator,
     environment_rate_dps,
-    environment_temperature_c,
 )
 from .step import (
     AGC,
@@ -57,6 +57,7 @@ from .step import (
     block_carriers,
     block_update,
     initial_state,
+    rate_noise_on,
     small_angle_cos_sin,
     step_constants,
 )
@@ -116,18 +117,23 @@ def kernel_operands(K) -> tuple[Array, Array]:
 # --- one control block on lanes ------------------------------------------------------
 
 
-def control_block_lanes(st: LoopState, K, ref_amp, comp_gate, setpoint, nk, consts, filt, config):
+def control_block_lanes(
+    st: LoopState, K, ref_amp, comp_gate, setpoint, nk, consts, filt, config, rate_offset=None
+):
     """`step.control_block` on lanes (every argument but `filt`, `config` has lane axis 0).
 
     `K`: `kernel_operands` of the `combined_kernels` lanes; `consts`: `(c0, dc)`, the
     `StepConstants` without filters of lane 0 and the tangents' (split once per run);
-    `nk`: noise lanes (Λ, M, 4) or `None`. The same arithmetic as `control_block`, the
+    `nk`: noise lanes (Λ, M, 4) or `None`; `rate_offset`: lanes (Λ,) of
+    `BlockInputs.rate_offset` or `None`. The same arithmetic as `control_block`, the
     linear parts written once for all lanes; the controller update by `jax.jvp`.
     """
     M = config.control_decimation
     S, C = st.carrier[:, SIN], st.carrier[:, COS]  # (Λ, 4, M)
     a_d = st.reg[:, REG_DRIVE, None]
     v_rate, v_quad = st.reg[:, REG_RATE, None], st.reg[:, REG_QUAD, None]
+    if rate_offset is not None:
+        v_rate = v_rate - rate_offset[:, None]
     code_x = _mul(a_d, S[:, DRIVE_DAC]) + _mul(ref_amp[:, None], S[:, REF_DAC])
     code_y = -(_mul(v_rate, S[:, DRIVE_DAC]) + _mul(v_quad, C[:, DRIVE_DAC]))
     c0, dc = consts
@@ -319,7 +325,7 @@ def closed_loop_lanes(params: LoopParams, config: LoopConfig, key, tangents: Loo
     consts = (_first(consts), _rest(consts))
 
     def device(p):
-        temperature0 = environment_temperature_c(p.environment, 0.0)
+        temperature0 = device_temperature_c(p, config, 0.0)
         res0 = effective_resonator(p, temperature0)
         tau0 = effective_loop_delay_s(p, config, temperature0, 0.0)
         return temperature0, res0, tau0, delayed_plant(res0, tau0, config)
@@ -332,7 +338,8 @@ def closed_loop_lanes(params: LoopParams, config: LoopConfig, key, tangents: Loo
     def omega_at(p, t0):
         return environment_rate_dps(p.environment, config, t0) * DEG
 
-    st0 = lanes_of(lambda p: initial_state(p, config), params, tangents)
+    # The rate noise does not depend on the loop's state: all rows' offsets up front.
+    st0 = lanes_of(lambda p: initial_state(p, config)._replace(rate_noise=None), params, tangents)
 
     def start(st, p):
         return st._replace(
@@ -365,11 +372,17 @@ def closed_loop_lanes(params: LoopParams, config: LoopConfig, key, tangents: Loo
     rate_dps, omega, ref_amp, comp_gate, setpoint_deg, setpoint = lanes_of(
         row_program, params, tangents
     )
-    xs = jax.tree.map(lambda a: jnp.moveaxis(a, 1, 0), (omega, ref_amp, comp_gate, setpoint))
+    if rate_noise_on(config):
+        rate_offset = lanes_of(lambda p: _rate_offsets(rc, config, p, rows), params, tangents)
+    else:
+        rate_offset = None
+    xs = jax.tree.map(
+        lambda a: jnp.moveaxis(a, 1, 0), (omega, ref_amp, comp_gate, setpoint, rate_offset)
+    )
 
     def row(carry, x):
         st, K, omega_prev = carry
-        n, (omega, ref_amp, comp_gate, setpoint) = x
+        n, (omega, ref_amp, comp_gate, setpoint, rate_offset) = x
         K = jax.lax.cond(
             jnp.any(omega != omega_prev),
             lambda: kernel_operands(lane_apply(kernels, plant0, omega)),
@@ -386,7 +399,9 @@ def closed_loop_lanes(params: LoopParams, config: LoopConfig, key, tangents: Loo
             noise = None
 
         def body(s, nk):
-            s = control_block_lanes(s, K, ref_amp, comp_gate, setpoint, nk, consts, filt, config)
+            s = control_block_lanes(
+                s, K, ref_amp, comp_gate, setpoint, nk, consts, filt, config, rate_offset
+            )
             return s, None
 
         st, _ = jax.lax.scan(body, st, noise, length=dec // M)
@@ -405,6 +420,22 @@ def closed_loop_lanes(params: LoopParams, config: LoopConfig, key, tangents: Loo
     st_template = jax.tree.map(lambda a: None, _first(st0))
     tel = lane_apply(telemetry, P, reg, setpoint_deg, rate_dps, tau0, temperature0)
     return _first(tel), _rest(tel)
+
+
+def _rate_offsets(rc, config: LoopConfig, p: LoopParams, rows):
+    """Every row's `BlockInputs.rate_offset` of `p` (`run.rate_noise_row` in a scan)."""
+    from ..noise import rate_noise_coefficients
+    from . import run as R
+
+    row_s = config.decimation * config.sample_period_s
+    coeffs = rate_noise_coefficients(p.noise, config.flicker_sections, row_s)
+    rcp = rc._replace(params=p, rate_noise=coeffs)
+
+    def one(state, n):
+        return R.rate_noise_row(rcp, config, state, n)
+
+    _, offsets = jax.lax.scan(one, jnp.zeros(config.flicker_sections + 1), rows)
+    return offsets
 
 
 def _adc_gain(p: LoopParams):
