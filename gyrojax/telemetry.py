@@ -16,6 +16,7 @@ docs/design.md §5 ("Telemetry") lists every key of the sidecar.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import tempfile
 from dataclasses import dataclass, field
@@ -97,6 +98,8 @@ _LOOP_CONFIG_KEYS = {
     "rate_interpolation": "simulation.rate_interpolation",
     "max_loop_delay_s": "simulation.max_loop_delay_s",
     "noise_generator": "noise.generator",
+    "rate_noise": "noise.rate_noise",
+    "flicker_sections": "noise.flicker_sections",
 }
 """The sidecar key of each `LoopConfig` field, for messages."""
 
@@ -170,6 +173,8 @@ def telemetry_sidecar(
     noise = {
         "enabled": config.noise,
         "generator": config.noise_generator,
+        "rate_noise": config.rate_noise,
+        "flicker_sections": config.flicker_sections,
         **_module_dict(params.noise),
     }
     return {
@@ -201,7 +206,13 @@ def telemetry_sidecar(
 
 
 def _module(cls, d, where, file):
-    return cls(**{k: number(d, k, where, file) for k in cls.__dataclass_fields__})
+    """`cls` from the numbers at `where`; a field with a default may be absent (older
+    sidecars were written before it existed)."""
+    values = {}
+    for f in cls.__dataclass_fields__.values():
+        optional = {} if f.default is dataclasses.MISSING else {"default": f.default}
+        values[f.name] = number(d, f.name, where, file, **optional)
+    return cls(**values)
 
 
 def config_from_telemetry_sidecar(meta: dict, file="<sidecar>") -> tuple[LoopConfig, LoopParams]:
@@ -252,6 +263,16 @@ def config_from_telemetry_sidecar(meta: dict, file="<sidecar>") -> tuple[LoopCon
             rate_interpolation=interp,
             max_loop_delay_s=number(sim, "max_loop_delay_s", "simulation", file),
             noise_generator=generator,
+            # Older sidecars were written before the rate noise: off, the default count.
+            rate_noise=flag(noise, "rate_noise", "noise", file) if "rate_noise" in noise else False,
+            flicker_sections=number(
+                noise,
+                "flicker_sections",
+                "noise",
+                file,
+                integer=True,
+                default=LoopConfig.flicker_sections,
+            ),
         )
     tables = {k: number_list(env, k, "environment", file) for k in _TABLES}
     where = dict.fromkeys(_TABLES, "environment")

@@ -21,6 +21,7 @@ import numpy as np
 from jaxtyping import Array
 
 from .. import _x64  # noqa: F401
+from ..errors import ConfigError
 from ..noise import (
     RateNoiseCoefficients,
     gauss_markov_coefficients,
@@ -513,6 +514,42 @@ def closed_loop_jvp(params: LoopParams, config: LoopConfig, key, tangents: LoopP
     return _jvp_any(params, config, key, tangents)
 
 
+def check_noise_terms(params: LoopParams, config: LoopConfig) -> None:
+    """Raise `ConfigError` where `params.noise`'s IEEE 952 terms cannot run under `config`.
+
+    Host-side (concrete values; the drivers call it): levels ≥ 0; bias instability or rate
+    random walk only with `LoopConfig.rate_noise`; flicker corners 0 < low ≤ high ≤ a tenth
+    of the output rate (the sections are updated once per row); a warm-up only with
+    `time_varying_plant` (the plant sees the temperature only then). Nothing without
+    `config.noise`, where `NoiseParams` is unused.
+    """
+    if not config.noise:
+        return
+    nz = params.noise
+    v = {k: float(np.asarray(getattr(nz, k))) for k in nz.__dataclass_fields__}
+    for k in ("bias_instability_dph", "rate_random_walk_dph_rth", "warmup_time_s"):
+        if not v[k] >= 0.0:
+            raise ConfigError(f"NoiseParams.{k} must be >= 0, got {v[k]}")
+    for k in ("bias_instability_dph", "rate_random_walk_dph_rth"):
+        if v[k] > 0.0 and not config.rate_noise:
+            raise ConfigError(
+                f"NoiseParams.{k} is {v[k]} but LoopConfig.rate_noise is False: "
+                "set rate_noise=True to simulate it"
+            )
+    lo, hi = v["flicker_corner_low_hz"], v["flicker_corner_high_hz"]
+    top = 0.1 * config.output_rate_hz
+    if v["bias_instability_dph"] > 0.0 and not 0.0 < lo <= hi <= top:
+        raise ConfigError(
+            "NoiseParams.flicker_corner_low_hz, flicker_corner_high_hz must satisfy "
+            f"0 < low <= high <= {top:g} Hz (a tenth of the output rate), got {lo}, {hi}"
+        )
+    if v["warmup_c"] != 0.0 and not config.time_varying_plant:
+        raise ConfigError(
+            f"NoiseParams.warmup_c is {v['warmup_c']} but LoopConfig.time_varying_plant is "
+            "False: the plant sees the temperature only with time_varying_plant=True"
+        )
+
+
 _chunk = jax.jit(scan_rows, static_argnums=(1, 5))
 
 
@@ -543,6 +580,7 @@ def iter_closed_loop_chunks(
     """
     from tqdm import tqdm  # plain text bars: no widget warning in notebooks
 
+    check_noise_terms(params, config)
     row_s = config.decimation * config.sample_period_s
     per_chunk = max(1, min(int(round(chunk_s / (row_s * config.rows_per_group))), config.n_groups))
     rows_per_chunk = per_chunk * config.rows_per_group
