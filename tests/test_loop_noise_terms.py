@@ -1,0 +1,273 @@
+"""The IEEE Std 952 noise terms of the closed loop: bias instability, rate random walk,
+warm-up (`NoiseParams`, `LoopConfig.rate_noise`; docs/design.md §4).
+
+Oracles: the runs without the terms (bit for bit), the closed-form PSD of the
+Gauss–Markov sum against 1/f, the discrete random walk's exact Allan variance, the
+warm-up's closed form and the same trajectory given as an `Environment` table.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.signal
+
+from gyrojax.allan import greenhall_edf, overlapping_adev
+from gyrojax.loop import Environment, LoopConfig, NoiseParams, run_closed_loop
+from gyrojax.loop.run import check_noise_terms, rate_noise_normals, run_constants
+from gyrojax.noise import (
+    DPH_PER_DPS,
+    DPH_RTH_PER_DPS_RTS,
+    flicker_psd,
+    rate_noise_coefficients,
+    rate_noise_update,
+    warmup_offset_c,
+)
+from gyrojax.scenario import paper_params
+
+KEY = jax.random.PRNGKey(21)
+
+
+def _noise(**levels) -> NoiseParams:
+    """Zero white noise and drift, the given terms: a deterministic loop but for them."""
+    return NoiseParams(0.0, 0.0, 0.0, 0.0, 1.0, **levels)
+
+
+SEED = jax.random.bits(KEY, (), jnp.uint64)
+
+
+def _generate(noise: NoiseParams, config: LoopConfig, step_s: float, n: int, seed=SEED):
+    """The rate-noise generator alone, as the loop runs it per row: $\\Omega_n$ (°/s), n steps
+    (`seed`: the stream's uint64 seed, `RunConstants.key_rate`)."""
+    coeffs = rate_noise_coefficients(noise, config.flicker_sections, step_s)
+
+    def body(state, i):
+        state = rate_noise_update(state, coeffs, rate_noise_normals(config, seed, i), i == 0)
+        return state, jnp.sum(state)
+
+    _, out = jax.lax.scan(body, jnp.zeros(config.flicker_sections + 1), jnp.arange(n))
+    return np.asarray(out)
+
+
+# --- (a) the terms at zero change nothing --------------------------------------------
+
+
+def test_terms_at_zero_are_bit_identical_to_the_loop_without_them():
+    """Default params (terms 0) without and with the rate-noise state and the warm-up's
+    code path (time-varying plant, noise on): every channel bit for bit. The rate noise
+    draws from a stream of its own, so the loop's draws are untouched."""
+    cfg = LoopConfig(duration_s=0.05, noise=True, time_varying_plant=True, plant_update_rows=5)
+    params = paper_params(cfg)
+    run = jax.jit(run_closed_loop, static_argnums=1)
+    plain = run(params, cfg, KEY)
+    with_terms = run(params, cfg.with_(rate_noise=True), KEY)
+    for name, a, b in zip(plain._fields, plain, with_terms, strict=True):
+        assert np.array_equal(np.asarray(a), np.asarray(b)), name
+
+
+# --- (b) bias instability: the Gauss–Markov sum is 1/f --------------------------------
+
+LOW_HZ, HIGH_HZ, SECTIONS = 1e-3, 100.0, 11
+"""Corners over five decades at two sections per decade; the band tested is the three
+decades a decade inside them, 1e-2 .. 10 Hz."""
+BAND = (1e-2, 10.0)
+
+
+def test_gauss_markov_sum_is_one_over_f_over_three_decades():
+    """Closed form: $\\sum_i 2\\sigma^2T_i/(1+(2\\pi fT_i)^2)$ against $B^2/(2\\pi f)$.
+
+    The sum is the midpoint rule, cells $\\Delta$ wide in $\\ln f$, of an integral that is
+    exactly 1/f; what it lacks are the cells beyond the corners, whose share at $f$ is
+    $(2/\\pi)(a/f + f/b)$, $a = f_le^{-\\Delta/2}$, $b = f_he^{\\Delta/2}$ (the tails of
+    $\\int du/(1+u^2)$): 3.6 % at the band's ends. Allowed: the level within 0.5 % of
+    1 − that share (the midpoint ripple at two sections per decade is ±0.2 %, the share's
+    second order 0.1 %), the local slope within 0.01 of its slope (ripple: 2π/Δ × 0.2 %),
+    and the fitted slope over the three decades −1 within 2e-3 (the ends tilt it alike).
+    """
+    f = np.geomspace(*BAND, 601)
+    psd = np.asarray(flicker_psd(f, 1.0, LOW_HZ, HIGH_HZ, SECTIONS))
+    spacing = np.log(HIGH_HZ / LOW_HZ) / (SECTIONS - 1)
+    a, b = LOW_HZ * np.exp(-spacing / 2), HIGH_HZ * np.exp(spacing / 2)
+    share = (2.0 / np.pi) * (a / f + f / b)
+    ratio = psd * 2.0 * np.pi * f
+    assert np.max(np.abs(ratio - (1.0 - share))) < 0.005
+    assert ratio.min() > 0.96 and ratio.max() < 1.0
+    local = np.gradient(np.log(psd), np.log(f))
+    tilt = np.gradient(np.log(1.0 - share), np.log(f))
+    assert np.max(np.abs(local + 1.0 - tilt)) < 0.01
+    assert np.polyfit(np.log(f), np.log(psd), 1)[0] == pytest.approx(-1.0, abs=2e-3)
+    # Outside the corners: flat below (finite variance), f^-2 above.
+    lo, hi = np.asarray(flicker_psd(np.array([1e-6, 1e4]), 1.0, LOW_HZ, HIGH_HZ, SECTIONS))
+    assert lo == pytest.approx(float(flicker_psd(1e-7, 1.0, LOW_HZ, HIGH_HZ, SECTIONS)), rel=1e-3)
+    hi2 = float(flicker_psd(2e4, 1.0, LOW_HZ, HIGH_HZ, SECTIONS))
+    assert hi / hi2 == pytest.approx(4.0, rel=1e-3)
+
+
+def test_generated_flicker_has_the_closed_form_psd():
+    """The generator as the loop runs it (1 ms steps, the loop's stream, stationary start):
+    its two-sided Welch PSD over 2^22 samples against the closed form, in 1/5-decade
+    bins over 1e-2 .. 10 Hz.
+
+    A bin's estimate is a mean over a band $W$ of a T = 4194 s record: about $TW$
+    independent values of 2 degrees of freedom each, halved for the Hann window's
+    overlap and correlated neighbours (conservative), so sd(ln P) ≈ $\\sqrt{2/(TW)}$.
+    Each bin within 4 sd of the closed form; the weighted log-log slope within 4 of its
+    standard errors (+0.01 for the closed form's own slope) of −1.
+    """
+    cfg = LoopConfig(rate_noise=True, flicker_sections=SECTIONS)
+    b = 3600.0  # °/h: B = 1 °/s, so the closed form is in (°/s)²/Hz with B = 1
+    noise = _noise(
+        bias_instability_dph=b, flicker_corner_low_hz=LOW_HZ, flicker_corner_high_hz=HIGH_HZ
+    )
+    step = 1e-3
+    x = _generate(noise, cfg, step, 2**22)
+    f, p = scipy.signal.welch(x, fs=1.0 / step, nperseg=2**19, return_onesided=False)
+    keep = (f >= BAND[0]) & (f <= BAND[1])
+    f, p = f[keep], p[keep]
+    model = np.asarray(flicker_psd(f, b / DPH_PER_DPS, LOW_HZ, HIGH_HZ, SECTIONS))
+    edges = np.geomspace(*BAND, 16)
+    idx = np.digitize(f, edges[1:-1])
+    T = x.size * step
+    ln_ratio, ln_f, sd = [], [], []
+    for k in range(15):
+        m = idx == k
+        ln_ratio.append(np.log(p[m].mean() / model[m].mean()))
+        ln_f.append(np.log(f[m]).mean())
+        sd.append(np.sqrt(2.0 / (T * (edges[k + 1] - edges[k]))))
+    ln_ratio, ln_f, sd = map(np.asarray, (ln_ratio, ln_f, sd))
+    assert np.all(np.abs(ln_ratio) < 4.0 * sd)
+    ln_p = ln_ratio + np.log(np.asarray(flicker_psd(np.exp(ln_f), 1.0, LOW_HZ, HIGH_HZ, SECTIONS)))
+    w = 1.0 / sd**2
+    X = np.stack([ln_f, np.ones_like(ln_f)], axis=1)
+    cov = np.linalg.inv(X.T @ (w[:, None] * X))
+    slope = (cov @ X.T @ (w * ln_p))[0]
+    assert abs(slope + 1.0) < 4.0 * np.sqrt(cov[0, 0]) + 0.01
+
+
+# --- (c) rate random walk ------------------------------------------------------------
+
+
+def test_rate_random_walk_has_allan_variance_k2_tau_over_3():
+    """The walk alone, 2^18 steps of 1 ms: its overlapping Allan variance against the
+    discrete walk's exact $q(2m^2+1)/(6m)$, $q = K^2\\Delta t$ ($\\to K^2\\tau/3$), at each
+    octave within the 99.99 % χ² interval of Greenhall's edf (α = −2), and the log-log
+    slope +1/2 within the bound those intervals put on it."""
+    cfg = LoopConfig(rate_noise=True)
+    k = DPH_RTH_PER_DPS_RTS  # 1 °/s/√s
+    step = 1e-3
+    x = _generate(_noise(rate_random_walk_dph_rth=k), cfg, step, 2**18)
+    m = 2 ** np.arange(2, 14)
+    ad = overlapping_adev(x, 1.0 / step, m * step, alpha=-2, ci=0.9999)
+    exact = np.sqrt(step * (2.0 * ad.m**2 + 1.0) / (6.0 * ad.m))
+    assert np.all((ad.lo <= exact) & (exact <= ad.hi))
+    fit = (ad.m >= 16) & (ad.m <= 1024)
+    t, s = np.log(ad.taus[fit]), np.log(ad.adev[fit])
+    slope = np.polyfit(t, s, 1)[0]
+    edf = [greenhall_edf(-2, mi, x.size) for mi in ad.m[fit][[0, -1]]]
+    bound = 4.0 * sum(1.0 / np.sqrt(2.0 * e) for e in edf) / (t[-1] - t[0])
+    assert abs(slope - 0.5) < bound + 0.01  # +0.01: exact/K²τ/3 − 1 ≤ 2e-3 from m = 16
+
+
+# --- (d) the warm-up, and the rate noise in the loop ----------------------------------
+
+WARM_C, WARM_S = 2.0, 0.05
+DURATION_S = 4.5  # the raw ZRO settles to 1e-5 of itself by 4 s (slowest pole)
+ROWS = 10  # plant_update_rows: the temperature is read every 10 ms
+
+
+@pytest.fixture(scope="module")
+def batch():
+    """One compilation, five runs (vmap over params), noise on with the white terms at 0:
+    baseline; the warm-up; the warm-up's closed form at every group start as an
+    `Environment` table; constant $T_0 + A$; a flicker of very low corners."""
+    cfg = LoopConfig(
+        duration_s=DURATION_S,
+        noise=True,
+        compensation=False,
+        time_varying_plant=True,
+        plant_update_rows=ROWS,
+        rate_noise=True,
+        adc_bits=None,  # no rounding: without white noise the sense ADC would be a deadband
+    )
+    base = paper_params(cfg)
+    base = eqx.tree_at(lambda p: p.noise, base, _noise())
+    t0_c = float(base.environment.temperature_c[0])
+    times = np.arange(cfg.n_groups) * ROWS * cfg.decimation * cfg.sample_period_s
+    warm = t0_c + np.asarray(warmup_offset_c(_noise(warmup_c=WARM_C, warmup_time_s=WARM_S), times))
+
+    def env(temps):
+        return Environment(base.environment.rate_times_s, base.environment.rate_dps, times, temps)
+
+    flat = np.full_like(times, t0_c)
+    members = [
+        (env(flat), _noise()),
+        (env(flat), _noise(warmup_c=WARM_C, warmup_time_s=WARM_S)),
+        (env(warm), _noise()),
+        (env(flat + WARM_C), _noise()),
+        (
+            env(flat),
+            _noise(
+                bias_instability_dph=4e3, flicker_corner_low_hz=1e-12, flicker_corner_high_hz=1e-11
+            ),
+        ),
+    ]
+    ps = [eqx.tree_at(lambda p: (p.environment, p.noise), base, m) for m in members]
+    for p in ps:
+        check_noise_terms(p, cfg)
+    stacked = jax.tree.map(lambda *a: jnp.stack(a), *ps)
+    tel = jax.jit(jax.vmap(lambda p: run_closed_loop(p, cfg, KEY)))(stacked)
+    return cfg, ps, times, jax.tree.map(np.asarray, tel)
+
+
+def test_warmup_temperature_is_the_closed_form(batch):
+    """The telemetry's temperature is $T_0 + A(1-e^{-t/\\tau_w})$ at each group's start
+    (the plant is re-discretised per group): to round-off."""
+    cfg, ps, times, tel = batch
+    t0_c = float(ps[0].environment.temperature_c[0])
+    group = np.repeat(times, ROWS)[: cfg.n_rows]
+    expect = t0_c + WARM_C * (1.0 - np.exp(-group / WARM_S))
+    np.testing.assert_allclose(tel.temperature_c[1], expect, rtol=0, atol=1e-12)
+    assert np.all(tel.temperature_c[0] == t0_c)
+
+
+def test_warmup_acts_through_the_thermal_coefficients(batch):
+    """The warm-up run is the run whose `Environment` table holds the same temperatures:
+    every channel to round-off (the tables' interpolation against the closed form,
+    1e-15 K, through the plant). Once warm its bias is the constant-($T_0+A$) run's, the
+    model's own, to 1e-5 °/s: what is left of the difference of the two start-up
+    transients after 4.2 s (it decays at ≈2.8 rad/s; measured 2e-5 °/s at 4 s for a
+    4× slower warm-up). The shift is the calibrated raw ZRO tempco (−0.009 °/s/°C,
+    `gyrojax.scenario`) times A within 1 %: the start-up residual of both runs
+    (0.7 °/s × e^{-2.3·4.2} = 4e-5 °/s, 0.2 % of the shift) and the tempco's
+    linearisation (measured 0.06 % at 4.9 s)."""
+    from gyrojax.scenario import PAPER_ZRO_TEMPCO_RAW_DPS_PER_C
+
+    cfg, ps, times, tel = batch
+    for c in ("rate_dps", "quad_out", "drive_freq_hz", "true_loop_delay_s"):
+        a, b = getattr(tel, c)[1], getattr(tel, c)[2]
+        assert np.max(np.abs(a - b)) <= 1e-9 * np.max(np.abs(a)), c
+    late = slice(-300, None)
+    warm = tel.rate_dps[1, late].mean()
+    hot = tel.rate_dps[3, late].mean()
+    cold = tel.rate_dps[0, late].mean()
+    assert warm == pytest.approx(hot, abs=1e-5)
+    assert (warm - cold) / WARM_C == pytest.approx(PAPER_ZRO_TEMPCO_RAW_DPS_PER_C, rel=0.01)
+
+
+def test_rate_noise_reads_as_an_equivalent_input_rate(batch):
+    """The flicker enters where the FTR's rate feedback does, so the rate output reads
+    $\\Omega + \\Omega_n$: the difference from the baseline (the same key, the same loop)
+    is the generator's $\\Omega_n$ once the FTR has settled. Corners 1e-12 .. 1e-11 Hz
+    make $\\Omega_n$ a constant (its stationary draw at t = 0, then kicks of 1e-7 of it),
+    so the loop has no lag to follow; allowed 1e-4 of it: the residual of the loops'
+    start-up transients after 4.2 s and Eq. 17's tiny nonlinearity."""
+    cfg, ps, times, tel = batch
+    seed = run_constants(ps[4], cfg, KEY).key_rate
+    omega_n = _generate(ps[4].noise, cfg, cfg.decimation * cfg.sample_period_s, cfg.n_rows, seed)
+    diff = tel.rate_dps[4] - tel.rate_dps[0]
+    late = slice(-300, None)
+    assert abs(omega_n[-1]) > 0.05  # °/s, far above the noise-free loop's round-off
+    np.testing.assert_allclose(diff[late], omega_n[late], rtol=1e-4)
