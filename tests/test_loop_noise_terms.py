@@ -16,8 +16,9 @@ import pytest
 import scipy.signal
 
 from gyrojax.allan import greenhall_edf, overlapping_adev
-from gyrojax.loop import Environment, LoopConfig, NoiseParams, run_closed_loop
-from gyrojax.loop.run import check_noise_terms, rate_noise_normals, run_constants
+from gyrojax.errors import ConfigError
+from gyrojax.loop import Environment, LoopConfig, NoiseParams, closed_loop_jvp, run_closed_loop
+from gyrojax.loop.run import _run, check_noise_terms, rate_noise_normals, run_constants
 from gyrojax.noise import (
     DPH_PER_DPS,
     DPH_RTH_PER_DPS_RTS,
@@ -26,7 +27,7 @@ from gyrojax.noise import (
     rate_noise_update,
     warmup_offset_c,
 )
-from gyrojax.scenario import paper_params
+from gyrojax.scenario import PAPER_ZRO_TEMPCO_RAW_DPS_PER_C, paper_params
 
 KEY = jax.random.PRNGKey(21)
 
@@ -243,8 +244,6 @@ def test_warmup_acts_through_the_thermal_coefficients(batch):
     `gyrojax.scenario`) times A within 1 %: the start-up residual of both runs
     (0.7 °/s × e^{-2.3·4.2} = 4e-5 °/s, 0.2 % of the shift) and the tempco's
     linearisation (measured 0.06 % at 4.9 s)."""
-    from gyrojax.scenario import PAPER_ZRO_TEMPCO_RAW_DPS_PER_C
-
     cfg, ps, times, tel = batch
     for c in ("rate_dps", "quad_out", "drive_freq_hz", "true_loop_delay_s"):
         a, b = getattr(tel, c)[1], getattr(tel, c)[2]
@@ -271,3 +270,79 @@ def test_rate_noise_reads_as_an_equivalent_input_rate(batch):
     late = slice(-300, None)
     assert abs(omega_n[-1]) > 0.05  # °/s, far above the noise-free loop's round-off
     np.testing.assert_allclose(diff[late], omega_n[late], rtol=1e-4)
+
+
+# --- (e) vmap and forward mode with the rate-noise state ------------------------------
+
+
+@pytest.mark.slow
+def test_jvp_lanes_and_vmap_carry_the_rate_noise():
+    """With bias instability and rate random walk on: `closed_loop_jvp` (lanes, which
+    compute every row's rate offset before the scan) against `vmap(jax.jvp)` of the
+    primal scan (which carries the state), along B and $f_x$: round-off as in
+    tests/test_loop_tangent.py (1e-8 of each derivative, 1e-9 of the primal). A vmap over
+    two keys (the custom batching rule) reproduces the single run (1e-9) and the keys'
+    rate noise differs."""
+    cfg = LoopConfig(duration_s=0.1, noise=True, rate_noise=True, adc_bits=None)
+    terms = {"bias_instability_dph": 2e3, "rate_random_walk_dph_rth": 1e4}
+    params = paper_params(cfg)
+    params = eqx.tree_at(
+        lambda p: tuple(getattr(p.noise, k) for k in terms),
+        params,
+        tuple(jnp.asarray(v) for v in terms.values()),
+    )
+    zero = jax.tree.map(jnp.zeros_like, params)
+    dirs = [
+        eqx.tree_at(lambda p: p.noise.bias_instability_dph, zero, jnp.asarray(1e3)),
+        eqx.tree_at(lambda p: p.resonator.fx_hz, zero, jnp.asarray(1.0)),
+    ]
+    T = jax.tree.map(lambda *a: jnp.stack(a), *dirs)
+    tel1, d1 = jax.jit(lambda p, t: closed_loop_jvp(p, cfg, KEY, t))(params, T)
+
+    def plain(p, t):
+        run = lambda q: _run(q, cfg, KEY, batched=False)  # noqa: E731
+        return jax.vmap(lambda x: jax.jvp(run, (p,), (x,)), out_axes=(None, 0))(t)
+
+    tel0, d0 = jax.jit(plain)(params, T)
+    for c in ("rate_out", "quad_out", "drive_freq_hz", "d_i"):
+        a, b = np.asarray(getattr(d0, c)), np.asarray(getattr(d1, c))
+        size = np.max(np.abs(a), axis=1, keepdims=True)
+        assert np.max(np.abs(a - b) / np.where(size > 0, size, 1.0)) < 1e-8, c
+        p0, p1 = np.asarray(getattr(tel0, c)), np.asarray(getattr(tel1, c))
+        assert np.max(np.abs(p0 - p1)) <= 1e-9 * np.max(np.abs(p0)), c
+    assert np.max(np.abs(np.asarray(d0.rate_out[0]))) > 0  # B moves the rate output
+
+    keys = jnp.stack([KEY, jax.random.PRNGKey(22)])
+    both = jax.jit(jax.vmap(lambda k: run_closed_loop(params, cfg, k)))(keys)
+    a, b = np.asarray(both.rate_out), np.asarray(tel0.rate_out)
+    assert np.max(np.abs(a[0] - b)) <= 1e-9 * np.max(np.abs(b))
+    assert np.max(np.abs(a[1] - a[0])) > 1e-3 * np.max(np.abs(b))
+
+
+def test_check_noise_terms_names_the_field():
+    """Bad levels and terms the config cannot run are `ConfigError`s naming the field."""
+    cfg = LoopConfig(duration_s=0.05, noise=True)
+    params = paper_params(cfg)
+
+    def with_(**levels):
+        keys = tuple(levels)
+        return eqx.tree_at(
+            lambda p: tuple(getattr(p.noise, k) for k in keys),
+            params,
+            tuple(jnp.asarray(v, float) for v in levels.values()),
+        )
+
+    check_noise_terms(params, cfg)  # defaults: nothing on
+    with pytest.raises(ConfigError, match="bias_instability_dph.*rate_noise"):
+        check_noise_terms(with_(bias_instability_dph=0.3), cfg)
+    with pytest.raises(ConfigError, match="rate_random_walk_dph_rth must be >= 0"):
+        check_noise_terms(with_(rate_random_walk_dph_rth=-1.0), cfg.with_(rate_noise=True))
+    with pytest.raises(ConfigError, match="flicker_corner_low_hz"):
+        bad = with_(bias_instability_dph=0.3, flicker_corner_high_hz=500.0)
+        check_noise_terms(bad, cfg.with_(rate_noise=True))
+    with pytest.raises(ConfigError, match="warmup_c.*time_varying_plant"):
+        check_noise_terms(with_(warmup_c=2.0), cfg)
+    check_noise_terms(with_(warmup_c=2.0), cfg.with_(time_varying_plant=True))
+    check_noise_terms(with_(bias_instability_dph=0.3), cfg.with_(noise=False))  # unused
+    with pytest.raises(ConfigError, match="flicker_sections"):
+        LoopConfig(flicker_sections=1)
