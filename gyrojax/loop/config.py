@@ -44,7 +44,8 @@ class LoopConfig:
     - `reference_lpf_order`, `reference_lpf_cutoff_hz`: the compensator's LPF (6th order,
       7 Hz).
     - `adc_bits`: ADC width (rounding to integer LSB and clipping); `None` = ideal.
-    - `noise`: simulate force, pick-off and delay-drift noise (`LoopParams.noise`).
+    - `noise`: simulate the noise terms of `LoopParams.noise` (force, pick-off and
+      delay-drift noise; the warm-up; with `rate_noise` also the rate noise).
     - `compensation`: inject the reference tone and run the $\varphi_0$ integrator;
       `False` holds $\varphi_0$ at `demod_phase_deg` and injects nothing.
     - `time_varying_plant`: re-discretise the plant every row from $T(t)$ and the delay
@@ -63,7 +64,7 @@ class LoopConfig:
       their levels unused and the run as it was before they existed, bit for bit.
     - `flicker_sections`: the sections of the bias-instability generator (≥ 2, a
       structural count: it sets the carry's shape); 2 per decade of corner range keep
-      the PSD within 5 % of 1/f a decade inside the corners (docs/design.md §4).
+      the PSD within 4 % of 1/f from a decade inside the corners (docs/design.md §4).
     """
 
     sample_rate_hz: float = 200_000.0

@@ -170,8 +170,8 @@ class NoiseParams(eqx.Module):
       log-spaced $\Delta$ apart in $\ln f$; needs `LoopConfig.rate_noise`.
     - `flicker_corner_low_hz`, `flicker_corner_high_hz`: the lowest and highest corner.
       Below the lowest the PSD is flat (finite variance), above the highest it falls as
-      $f^{-2}$; one section inside either end it follows $1/f$ within 5 % at two
-      sections per decade.
+      $f^{-2}$; at two sections per decade it follows $1/f$ within 4 % from a decade
+      inside either end (`gyrojax.noise.flicker_psd`, docs/design.md §4).
     - `rate_random_walk_dph_rth`: $K$ (°/h/√h), a random walk of the rate: two-sided
       PSD $K^2/(2\pi f)^2$, Allan variance $K^2	au/3$; the integrated drift of the
       bias (stress relaxation, the electronics' slow offsets). Starts at 0; needs

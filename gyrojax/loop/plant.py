@@ -1,6 +1,7 @@
 r"""The device the loop drives, at a given time: environment, temperature, delayed plant.
 
-`environment_rate_dps` and `environment_temperature_c` read the `Environment` tables;
+`environment_rate_dps` and `environment_temperature_c` read the `Environment` tables
+(`device_temperature_c` adds the warm-up);
 `effective_resonator` and `effective_loop_delay_s` apply the `Thermal` coefficients
 (and the delay drift); `delayed_plant` discretises the resonator with the delay line's
 taps (`gyrojax.plant`, Eq. 1 with $\Omega$ in the state matrix through
