@@ -16,7 +16,7 @@ import pytest
 import scipy.signal
 
 from gyrojax.allan import greenhall_edf, overlapping_adev
-from gyrojax.errors import ConfigError
+from gyrojax.errors import ConfigError, RecordingError
 from gyrojax.loop import Environment, LoopConfig, NoiseParams, closed_loop_jvp, run_closed_loop
 from gyrojax.loop.run import _run, check_noise_terms, rate_noise_normals, run_constants
 from gyrojax.noise import (
@@ -346,3 +346,34 @@ def test_check_noise_terms_names_the_field():
     check_noise_terms(with_(bias_instability_dph=0.3), cfg.with_(noise=False))  # unused
     with pytest.raises(ConfigError, match="flicker_sections"):
         LoopConfig(flicker_sections=1)
+
+
+def test_sidecar_records_the_terms_and_older_sidecars_have_them_off():
+    """The telemetry sidecar writes `rate_noise`, `flicker_sections` and every level, and
+    rebuilds them; a sidecar written before them reads with the terms off (their
+    defaults), which reruns the old recording bit for bit (test (a))."""
+    from gyrojax.telemetry import config_from_telemetry_sidecar, telemetry_sidecar
+
+    cfg = LoopConfig(duration_s=0.05, rate_noise=True, flicker_sections=7)
+    levels = {"bias_instability_dph": 0.3, "rate_random_walk_dph_rth": 0.02, "warmup_c": 2.5}
+    p = paper_params(cfg)
+    p = eqx.tree_at(
+        lambda q: tuple(getattr(q.noise, k) for k in levels),
+        p,
+        tuple(jnp.asarray(v) for v in levels.values()),
+    )
+    meta = telemetry_sidecar(p, cfg, seed=0)
+    cfg2, p2 = config_from_telemetry_sidecar(meta)
+    assert (cfg2.rate_noise, cfg2.flicker_sections) == (True, 7)
+    for k, v in levels.items():
+        assert float(getattr(p2.noise, k)) == v
+    for k in ("rate_noise", "flicker_sections", *levels, "warmup_time_s"):
+        del meta["noise"][k]
+    for k in ("flicker_corner_low_hz", "flicker_corner_high_hz"):
+        del meta["noise"][k]
+    cfg3, p3 = config_from_telemetry_sidecar(meta)
+    assert not cfg3.rate_noise and cfg3.flicker_sections == LoopConfig.flicker_sections
+    assert float(p3.noise.bias_instability_dph) == 0.0 and float(p3.noise.warmup_c) == 0.0
+    del meta["noise"]["thermomechanical"]  # a field without a default is still required
+    with pytest.raises(RecordingError, match="noise.thermomechanical"):
+        config_from_telemetry_sidecar(meta)
