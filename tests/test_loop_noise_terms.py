@@ -377,3 +377,22 @@ def test_sidecar_records_the_terms_and_older_sidecars_have_them_off():
     del meta["noise"]["thermomechanical"]  # a field without a default is still required
     with pytest.raises(RecordingError, match="noise.thermomechanical"):
         config_from_telemetry_sidecar(meta)
+
+
+@pytest.mark.parametrize("generator", ["splitmix", "threefry"])
+def test_rate_noise_stream_is_standard_normal_and_apart_from_the_rows(generator):
+    """Both generators' rate-noise draws over 4000 rows × 10: mean 0 and variance 1 within
+    5 standard errors (1/√n, √(2/n)), no correlation with the loop's own row draws of the
+    same rows beyond 5/√n (the streams are apart)."""
+    from gyrojax.loop.run import row_normals
+
+    cfg = LoopConfig(rate_noise=True, noise_generator=generator, decimation=20)
+    rc = run_constants(paper_params(LoopConfig(duration_s=0.05)), cfg, KEY)
+    rows = jnp.arange(4000)
+    z = np.asarray(jax.vmap(lambda n: rate_noise_normals(cfg, rc.key_rate, n))(rows))
+    w = np.asarray(jax.vmap(lambda n: row_normals(cfg, rc.key_rows, n))(rows))
+    n = z.size
+    assert abs(z.mean()) < 5.0 / np.sqrt(n)
+    assert abs(z.var() - 1.0) < 5.0 * np.sqrt(2.0 / n)
+    c = np.corrcoef(z[:, 0], w[:, 0, 0])[0, 1]
+    assert abs(c) < 5.0 / np.sqrt(rows.size)
