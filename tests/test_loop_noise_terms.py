@@ -342,6 +342,9 @@ def test_check_noise_terms_names_the_field():
         check_noise_terms(bad, cfg.with_(rate_noise=True))
     with pytest.raises(ConfigError, match="warmup_c.*time_varying_plant"):
         check_noise_terms(with_(warmup_c=2.0), cfg)
+    with pytest.raises(ConfigError, match="0 < low < high"):
+        bad = with_(bias_instability_dph=0.3, flicker_corner_high_hz=1e-4)
+        check_noise_terms(bad, cfg.with_(rate_noise=True))
     check_noise_terms(with_(warmup_c=2.0), cfg.with_(time_varying_plant=True))
     check_noise_terms(with_(bias_instability_dph=0.3), cfg.with_(noise=False))  # unused
     with pytest.raises(ConfigError, match="flicker_sections"):

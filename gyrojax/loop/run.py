@@ -518,7 +518,7 @@ def check_noise_terms(params: LoopParams, config: LoopConfig) -> None:
     """Raise `ConfigError` where `params.noise`'s IEEE 952 terms cannot run under `config`.
 
     Host-side (concrete values; the drivers call it): levels ≥ 0; bias instability or rate
-    random walk only with `LoopConfig.rate_noise`; flicker corners 0 < low ≤ high ≤ a tenth
+    random walk only with `LoopConfig.rate_noise`; flicker corners 0 < low < high ≤ a tenth
     of the output rate (the sections are updated once per row); a warm-up only with
     `time_varying_plant` (the plant sees the temperature only then). Nothing without
     `config.noise`, where `NoiseParams` is unused.
@@ -538,10 +538,10 @@ def check_noise_terms(params: LoopParams, config: LoopConfig) -> None:
             )
     lo, hi = v["flicker_corner_low_hz"], v["flicker_corner_high_hz"]
     top = 0.1 * config.output_rate_hz
-    if v["bias_instability_dph"] > 0.0 and not 0.0 < lo <= hi <= top:
+    if v["bias_instability_dph"] > 0.0 and not 0.0 < lo < hi <= top:
         raise ConfigError(
             "NoiseParams.flicker_corner_low_hz, flicker_corner_high_hz must satisfy "
-            f"0 < low <= high <= {top:g} Hz (a tenth of the output rate), got {lo}, {hi}"
+            f"0 < low < high <= {top:g} Hz (a tenth of the output rate), got {lo}, {hi}"
         )
     if v["warmup_c"] != 0.0 and not config.time_varying_plant:
         raise ConfigError(
