@@ -399,3 +399,25 @@ def test_rate_noise_stream_is_standard_normal_and_apart_from_the_rows(generator)
     assert abs(z.var() - 1.0) < 5.0 * np.sqrt(2.0 / n)
     c = np.corrcoef(z[:, 0], w[:, 0, 0])[0, 1]
     assert abs(c) < 5.0 / np.sqrt(rows.size)
+
+
+@pytest.mark.slow
+def test_chunked_run_carries_the_rate_noise_state():
+    """`simulate_closed_loop` in chunks of 30 ms equals one `run_closed_loop` call with
+    bias instability and rate random walk on: the state travels in `LoopState` and row
+    $n$'s draws depend on (key, $n$) only. Two compilations may round differently:
+    1e-9 of the signal, as `test_loop.py::test_chunked_simulation_is_the_same_run`."""
+    from gyrojax.loop import simulate_closed_loop
+
+    cfg = LoopConfig(duration_s=0.1, noise=True, rate_noise=True)
+    levels = {"bias_instability_dph": 2e3, "rate_random_walk_dph_rth": 1e4}
+    p = paper_params(cfg)
+    p = eqx.tree_at(
+        lambda q: tuple(getattr(q.noise, k) for k in levels),
+        p,
+        tuple(jnp.asarray(v) for v in levels.values()),
+    )
+    whole = jax.jit(run_closed_loop, static_argnums=1)(p, cfg, KEY)
+    parts = simulate_closed_loop(p, cfg, KEY, chunk_s=0.03)
+    a, b = np.asarray(whole.rate_out), np.asarray(parts.rate_out)
+    assert np.max(np.abs(a - b)) <= 1e-9 * np.max(np.abs(a))
