@@ -1,6 +1,6 @@
 """What `--chain` costs: emcee steps/s of the posterior with and without an HDF5 chain file.
 
-Times `fitting.sampling.run_ensemble` on one compiled log-posterior with the chain in
+Times `fitting.posterior.sampling.run_ensemble` on one compiled log-posterior with the chain in
 memory, in an HDF5 file written in blocks (`--chain`), and in emcee's `HDFBackend` saving
 every step; the method is in `benchmarks/README.md` ("How each script measures").
 Writes `benchmarks/results/chain.md`.
@@ -60,9 +60,9 @@ def main(argv=None) -> int:
     import emcee
     import jax
 
-    from fitting.least_squares import TimeDomainFitter, fit_sweep
-    from fitting.posterior import SweepPosterior
-    from fitting.sampling import BLOCK_STEPS, open_backend, run_ensemble
+    from fitting.posterior.sampling import BLOCK_STEPS, open_backend, run_ensemble
+    from fitting.posterior.sweep import SweepPosterior
+    from fitting.sweep.fit import TimeDomainFitter, fit_sweep
 
     rec, what = _recording(args.bundled)
     fitter = TimeDomainFitter(rec.config)

@@ -70,8 +70,8 @@ def measure(csv: Path, repeat: int) -> dict:
     """The in-process timings (first call, median of `repeat`) on the recording `csv`."""
     import jax
 
-    from fitting.closed_loop_model import ClosedLoopModel, noise_realisations
-    from fitting.closed_loop_start import pf_start
+    from fitting.closed_loop.model import ClosedLoopModel, noise_realisations
+    from fitting.closed_loop.start import pf_start
     from fitting.parameters import RESONATOR, ParameterReference
     from gyrojax.telemetry import read_telemetry
 

@@ -1,6 +1,6 @@
 """Design-study throughput: trajectory-steps per second against batch, devices and numba.
 
-Runs the compiled chunk of `gyrojax.design.runner` for the paper's instrument (noise on,
+Runs the compiled chunk of `gyrojax.studies.runner` for the paper's instrument (noise on,
 16-bit ADC) at several total batches over 1, 2 and 4 forced host devices, against the
 numba closed loop of `bench_closed_loop.py` on one core and in a `prange` over all
 cores; `--profile` breaks the chunk's cost down. The method (what is timed, how load is
@@ -30,7 +30,6 @@ HERE = Path(__file__).resolve().parent
 def study_for(batch: int, seconds: float, n_dev: int):
     """The benchmark's study: `batch` settings of a_r (every trajectory differs)."""
     import numpy as np
-
     from gyrojax.design.study import Axis, Study
 
     amps = tuple(np.linspace(0.1, 0.5, batch))
@@ -63,7 +62,6 @@ def numba_reference(seconds: float, n_par: int):
         noise_sigma,
         reference_inputs,
     )
-
     from gyrojax.design.batch import group_trajectories
     from gyrojax.design.study import static_groups
 
@@ -166,11 +164,11 @@ def measure(
     """
     import jax
     import numpy as np
-
     from gyrojax.design.batch import group_trajectories
-    from gyrojax.design.runner import compiled_chunk, window_spec
-    from gyrojax.design.sharding import batch_mesh, batch_sharding, replicated, to_global
     from gyrojax.design.study import static_groups
+
+    from gyrojax.studies.runner import compiled_chunk, window_spec
+    from gyrojax.studies.sharding import batch_mesh, batch_sharding, replicated, to_global
 
     n_dev = jax.device_count()
     study = study_for(batch, seconds, n_dev)

@@ -50,8 +50,8 @@ def main(argv=None) -> int:
     import jax
     import jax.numpy as jnp
 
-    from fitting.least_squares import TimeDomainFitter, fit_sweep
-    from fitting.posterior import SweepPosterior, sweep_posterior
+    from fitting.posterior.sweep import SweepPosterior, sweep_posterior
+    from fitting.sweep.fit import TimeDomainFitter, fit_sweep
     from gyrojax.datasets import DEFAULT_SWEEP, bundled_path
     from gyrojax.io import read_sweep
 

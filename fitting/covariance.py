@@ -63,7 +63,7 @@ def covariance_from_jacobian(jacobian, residual, n_params: int | None = None, n_
     - `n_params`: fitted parameters $p$ (default: the Jacobian's columns).
     - `n_effective`: the expected $r^\top r/\sigma^2$ of pure noise, $N$ (default: the
       number of residual entries). A whitener with a floor
-      (`fitting.noise.RowNoiseWhitener.degrees_of_freedom`) has fewer.
+      (`fitting.whitening.RowNoiseWhitener.degrees_of_freedom`) has fewer.
 
     **Returns:** `(covariance, sigma_hat)`.
     """

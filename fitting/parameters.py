@@ -543,6 +543,6 @@ def wrap_degrees(phi_deg, upper: float = 180.0) -> float:
     """`phi_deg` on the branch (`upper` − 360, `upper`]: the one phase wrap of the fits.
 
     `upper=0` is the delay branch of $\varphi_e$ (a sweep's $\tau \\in [-T_s/2,
-    1/f - T_s/2)$, `fitting.steady_state`); 180 a reference phase's (−180, 180]."""
+    1/f - T_s/2)$, `fitting.sweep.steady_state`); 180 a reference phase's (−180, 180]."""
     wrapped = (float(phi_deg) - upper) % 360.0 + upper - 360.0
     return wrapped + 360.0 if wrapped <= upper - 360.0 + 1e-12 else wrapped

@@ -30,7 +30,7 @@ import scipy.stats
 
 from .covariance import robust_sigma
 from .interfaces import AbstractQuality
-from .noise import whiten_rows
+from .whitening import whiten_rows
 
 __all__ = [
     "ALPHA",
@@ -62,7 +62,7 @@ OUTLIER_ALPHA = 1e-3
 """Family-wise false-alarm probability of the spike test over all entries of a recording."""
 
 WHITE_REFERENCE = 0.1
-r"""A whitener with a floor (`fitting.noise.FIT_FLOOR`) leaves pure noise white only to
+r"""A whitener with a floor (`fitting.whitening.FIT_FLOOR`) leaves pure noise white only to
 within its deficit $N - N_\mathrm{eff}$ (the floor band's missing variance), which biases
 each $\rho_k$ by up to $(N - N_\mathrm{eff})/N$ and the Ljung–Box $Q$ by up to
 $K(N - N_\mathrm{eff})^2/N$: the test is run where the deficit is below this many
@@ -313,7 +313,7 @@ class FitQuality(AbstractQuality):
     - `outliers`: the isolated spikes (`Outlier`); `more_outliers`: more than
       `MAX_OUTLIERS` entries were beyond `outlier_z`, the bound on $|z|$.
     - `robust`: the spikes were profiled out of the fit (`fit_sweep(robust=True)`).
-    - `whiteness_tested`: False where the whitener's floor (`fitting.noise`) makes the
+    - `whiteness_tested`: False where the whitener's floor (`fitting.whitening`) makes the
       whitened noise itself coloured beyond what the test tolerates (`WHITE_REFERENCE`):
       then nothing is flagged or widened.
     """

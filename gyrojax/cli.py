@@ -116,8 +116,8 @@ try:
     import importlib
     from importlib import metadata
 
-    from gyrojax.commands import COMMAND_MODULES
-    from gyrojax.commands.exit_codes import EXIT_CODES, exit_code_help, exit_code_of
+    from .commands import COMMAND_MODULES
+    from .commands.exit_codes import EXIT_CODES, exit_code_help, exit_code_of
 except KeyboardInterrupt:
     print("interrupted", file=sys.stderr)
     sys.exit(130)

@@ -293,7 +293,7 @@ class SweepModel(eqx.Module):
     Build once per recording (`SweepModel(config)` precomputes the drive code, the
     mixer references and the LPF's block kernels, which depend only on the
     configuration); call with a `DriveMode` to get the noise-free `(d_i, d_q)`. The
-    fit's `fitting.model.TimeDomainModel` wraps one and evaluates the same chain
+    fit's `fitting.sweep.model.TimeDomainModel` wraps one and evaluates the same chain
     (`block_displacement`, `demodulate_rows`) with its own discretisation.
     """
 

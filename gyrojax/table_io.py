@@ -4,7 +4,7 @@ A frequency-response analyser, a lock-in's sweeper or a network analyser writes 
 per drive frequency with the settled complex response there. `read_response_table`
 reads CSV/text (header names matched by base and unit, `,`/`;`/tab separators, decimal
 commas, `#`/`%` comments), Touchstone and Nanonis files into a `ResponseTable`;
-`fitting.table_fit.fit_response_table` fits it. Every malformed input is a
+`fitting.table.fit.fit_response_table` fits it. Every malformed input is a
 `RecordingError` naming the file, and the row (the file's line number) and column.
 
 Public names: `read_response_table`, `ResponseTable`, `looks_like_response_table`,

@@ -55,7 +55,7 @@ def _robustness(kind, whitener):
     import equinox as eqx
 
     import fitting
-    from fitting.noise import FIT_FLOOR
+    from fitting.whitening import FIT_FLOOR
     from gyrojax import Chirp, DriveMode, Stepped, SweepConfig
     from gyrojax.synthetic import synthesize_sweep
 
@@ -101,7 +101,7 @@ def _steady_state():
 
 
 def _lab_table(robust):
-    from fitting.table_fit import fit_response_table
+    from fitting.table.fit import fit_response_table
     from gyrojax.datasets import bundled_path
     from gyrojax.table_io import read_response_table
 
@@ -110,7 +110,7 @@ def _lab_table(robust):
 
 
 def _pf_start():
-    from fitting.closed_loop_start import pf_start
+    from fitting.closed_loop.start import pf_start
     from gyrojax.datasets import bundled_path
     from gyrojax.telemetry import read_telemetry
 
@@ -125,7 +125,7 @@ def _closed_loop():
 
     import jax
 
-    from fitting.closed_loop_fit import fit_closed_loop
+    from fitting.closed_loop.fit import fit_closed_loop
     from gyrojax.loop import simulate_closed_loop
     from gyrojax.scenario import build_scenario
     from gyrojax.telemetry import read_telemetry, write_telemetry

@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 from scipy.stats import binom
 
-from fitting.closed_loop_fit import autocorrelation, fit_closed_loop, long_run_covariance
-from fitting.closed_loop_model import ClosedLoopModel
-from fitting.closed_loop_start import locked_state, pf_start, settled_levels
+from fitting.closed_loop.fit import autocorrelation, fit_closed_loop, long_run_covariance
+from fitting.closed_loop.model import ClosedLoopModel
+from fitting.closed_loop.start import locked_state, pf_start, settled_levels
 from fitting.parameters import RESONATOR, ParameterReference
 from gyrojax.cli import main
 from gyrojax.errors import NotIdentified
@@ -280,7 +280,7 @@ def test_coverage_over_seeds(short_sweep, tmp_path):
     small-signal gains, and the fits' θ differ by 1e-7), so the test costs three
     Jacobians a seed. One draw of 32 runs scatters the std by ~12 %, alike for all seeds.
     """
-    from fitting.closed_loop_model import noise_realisations
+    from fitting.closed_loop.model import noise_realisations
 
     truth = truth_block(short_sweep.params, short_sweep.config)
     names = ("f_hz", "Q", "loop_delay_s", "gain", "phase_delay_deg")
@@ -346,7 +346,7 @@ def test_old_sidecars_read_with_setpoint_zero(short_recording):
 def test_rows_at_a_loop_limit_are_found(short_recording):
     """The fit notes fitted rows where the AGC sits at its drive limit or the PLL at its
     range (there the model is not smooth in θ): found by row, none in a normal sweep."""
-    from fitting.closed_loop_fit import _rows_at_a_limit
+    from fitting.closed_loop.fit import _rows_at_a_limit
 
     window = slice(100, None)
     assert _rows_at_a_limit(short_recording, window).size == 0

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from fitting.compare import compare_online, online_reading, predicted_bias
+from fitting.compare.online import compare_online, online_reading, predicted_bias
 from gyrojax.analytic import compensator_fixed_point_deg, compensator_residual_phase_deg
 from gyrojax.errors import CompensatorNotSettled
 from gyrojax.params import phase_delay_deg
@@ -98,7 +98,7 @@ def test_closed_loop_estimate_is_the_fits_phase_at_the_drive():
     plus the P-F bias (`predicted_bias`, itself tested against Eq. 25-30 above)."""
     from types import SimpleNamespace
 
-    from fitting.compare import OnlineReading, closed_loop_estimate
+    from fitting.compare.online import OnlineReading, closed_loop_estimate
 
     fs, fd, df_r = 200_000.0, 3436.86, 80.0
     values = {"f_hz": 3436.88, "Q": 8129.82, "loop_delay_s": 1.99374e-6, "phase_delay_deg": -5.56}

@@ -1,4 +1,4 @@
-"""Design studies (`gyrojax.design`, `gyrojax design`): metrics, sharding, resume, gradients.
+"""Design studies (`gyrojax.studies`, `gyrojax design`): metrics, sharding, resume, gradients.
 
 One small noisy study (2 offsets × 2 drawn devices × 3 kinds = 12 trajectories of 1.5 s
 at 200 kHz, blocks of 2) is run once in-process on one device and shared: its metrics
@@ -20,31 +20,31 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import xarray as xr
+from gyrojax.design.batch import group_trajectories, take
+from gyrojax.design.study import Axis, Study, load_study, static_groups, study_from_dict
 
 from gyrojax import analytic
 from gyrojax.cli import main
-from gyrojax.design.batch import group_trajectories, take
-from gyrojax.design.metrics import (
+from gyrojax.errors import ConfigError
+from gyrojax.loop import LoopConfig, Telemetry, design_controller, run_closed_loop
+from gyrojax.scenario import paper_params
+from gyrojax.studies.metrics import (
     WindowSpec,
     band_density_dph_rthz,
     chunk_statistics,
     merge_statistics,
     settling_time_s,
 )
-from gyrojax.design.recommend import pareto_mask, per_setting, recommend
-from gyrojax.design.refine import (
+from gyrojax.studies.recommend import pareto_mask, per_setting, recommend
+from gyrojax.studies.refine import (
     compensator_gain,
     refine,
     refine_problem,
     value,
     value_and_gradient,
 )
-from gyrojax.design.results import build_dataset, read_dataset
-from gyrojax.design.runner import run_study, window_spec
-from gyrojax.design.study import Axis, Study, load_study, static_groups, study_from_dict
-from gyrojax.errors import ConfigError
-from gyrojax.loop import LoopConfig, Telemetry, design_controller, run_closed_loop
-from gyrojax.scenario import paper_params
+from gyrojax.studies.results import build_dataset, read_dataset
+from gyrojax.studies.runner import run_study, window_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -349,7 +349,7 @@ def test_sharded_over_four_devices_is_bit_identical(small, small_toml, tmp_path)
 
     Blocks of `device_batch` trajectories run per device whatever the device count, so
     each device computes the same shapes as the single device did (see
-    `gyrojax.design.sharding`); the 12 trajectories are 6 blocks, i.e. 2 calls of 4
+    `gyrojax.studies.sharding`); the 12 trajectories are 6 blocks, i.e. 2 calls of 4
     devices, the second padded with copies.
     """
     out = tmp_path / "four"
@@ -490,7 +490,7 @@ def test_cli_refine_improves_the_recommended_setting(small_toml, tmp_path, capsy
 
 
 def test_distributed_launch_is_read_from_the_environment():
-    from gyrojax.design.sharding import distributed_requested
+    from gyrojax.studies.sharding import distributed_requested
 
     assert not distributed_requested({})
     assert not distributed_requested({"SLURM_JOB_ID": "1", "SLURM_NTASKS": "1"})

@@ -215,8 +215,9 @@ def _wait(procs, cwd: Path, timeout_s: float = TIMEOUT_S) -> list[int]:
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     """The tiny study (6 trajectories, 3 blocks of 2, 3 chunks) in-process, one device."""
-    from gyrojax.design.runner import run_study
     from gyrojax.design.study import load_study
+
+    from gyrojax.studies.runner import run_study
 
     folder = tmp_path_factory.mktemp("tiny")
     toml = folder / "tiny.toml"
@@ -235,7 +236,7 @@ def _assert_same(ds, reference) -> None:
 def test_two_processes_give_the_one_process_study_bit_for_bit(tiny, tmp_path):
     """2 processes x 2 host devices (one call of 4 slots: 3 blocks and a padded one, two
     on each process) against one process on 1 device and on 4 forced devices."""
-    from gyrojax.design.results import read_dataset
+    from gyrojax.studies.results import read_dataset
 
     toml, reference = tiny
     four = tmp_path / "four"
@@ -261,8 +262,9 @@ def test_two_processes_give_the_one_process_study_bit_for_bit(tiny, tmp_path):
 def test_a_study_whose_process_dies_resumes(tiny, tmp_path):
     """Process 1 killed once it has saved a chunk: what the two saved resumes (here in
     one process, another process count) to the same numbers, recomputing less."""
-    from gyrojax.design.runner import run_study
     from gyrojax.design.study import load_study
+
+    from gyrojax.studies.runner import run_study
 
     toml, reference = tiny
     out = tmp_path / "dies"

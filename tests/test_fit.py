@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 
 import fitting
-from fitting.least_squares import TimeDomainFitter, solve_time_domain
-from fitting.model import recording_rows, steady_state_response
+from fitting.sweep.fit import TimeDomainFitter, solve_time_domain
+from fitting.sweep.model import recording_rows, steady_state_response
 from gyrojax.datasets import DEFAULT_SWEEP, bundled_path
 from gyrojax.io import read_sweep
 from gyrojax.params import DriveMode
@@ -272,7 +272,7 @@ def test_no_recompile_across_recordings(small):
     fitter = TimeDomainFitter(config, model)
     fitting.fit_sweep(rec, fitter=fitter)
     traces = []
-    original = fitting.least_squares.TimeDomainProblem.residual_theta
+    original = fitting.sweep.fit.TimeDomainProblem.residual_theta
 
     def counting(self, theta):
         traces.append(1)
@@ -282,10 +282,10 @@ def test_no_recompile_across_recordings(small):
         DriveMode(3436.0, 420.0, 1e-6, 1.1e10), config, 3.0, seed=4, model=model
     )
     try:
-        fitting.least_squares.TimeDomainProblem.residual_theta = counting
+        fitting.sweep.fit.TimeDomainProblem.residual_theta = counting
         result = fitting.fit_sweep(rec2, fitter=fitter)
     finally:
-        fitting.least_squares.TimeDomainProblem.residual_theta = original
+        fitting.sweep.fit.TimeDomainProblem.residual_theta = original
     assert traces == []  # nothing was traced again: the compiled solve was reused
     assert_accurate(result, rec2.truth)
 
@@ -432,7 +432,7 @@ def test_weak_signal_does_not_identify_q(coverage_fitter):
         fitting.fit_sweep(rec, fitter=coverage_fitter)
     # The failure says which parameter and why, as fields, not only in words.
     assert e.value.parameters == ("Q",) and e.value.reason == "std"
-    assert e.value.relative_std > fitting.least_squares.MAX_RELATIVE_STD_Q
+    assert e.value.relative_std > fitting.sweep.fit.MAX_RELATIVE_STD_Q
 
 
 def test_fit_that_does_not_converge_is_refused(coverage_fitter):

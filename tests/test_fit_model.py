@@ -1,7 +1,7 @@
-"""The fit's chain (`fitting.model.TimeDomainModel`) against the simulator's (`SweepModel`).
+"""The fit's chain (`fitting.sweep.model.TimeDomainModel`) against the simulator's (`SweepModel`).
 
 The fit evaluates the drive mode's discretisation in closed form and the demodulator as
-matrix products (`fitting.model`, module docstring); the simulator takes both from a
+matrix products (`fitting.sweep.model`, module docstring); the simulator takes both from a
 balanced Padé `expm` and an `einsum`. Oracles: `gyrojax.plant.discretize_drive_mode`
 (plant and its forward-mode derivatives) and `SweepModel` with the drive code advanced by
 one sample (the chain, its Jacobian, the NaN outside the delay line).
@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fitting.model import TimeDomainModel, discretize_drive
+from fitting.sweep.model import TimeDomainModel, discretize_drive
 from gyrojax.params import DriveMode
 from gyrojax.plant import discretize_drive_mode
 from gyrojax.stimulus import Chirp, Stepped
@@ -175,7 +175,7 @@ def test_outside_the_delay_line_is_nan():
 
 def test_envelope_lowpass_matches_the_block_filter():
     """The envelope's row-rate LPF (impulse response by FFT) is the chain's row recursion."""
-    from fitting.envelope import EnvelopeModel
+    from fitting.sweep.envelope import EnvelopeModel
     from gyrojax.dsp import block_filter
 
     config = CASES[2][0]
@@ -200,8 +200,8 @@ def test_envelope_of_a_narrow_sixth_order_lpf_does_not_overflow():
     modulus 1.0066 and the basis overflowed; the impulse response is exact."""
     import warnings
 
-    from fitting.envelope import fit_envelope
-    from fitting.steady_state import estimate_start
+    from fitting.sweep.envelope import fit_envelope
+    from fitting.sweep.steady_state import estimate_start
     from gyrojax.synthetic import synthesize_sweep
 
     config = SweepConfig(

@@ -20,7 +20,6 @@ import pytest
 
 import fitting
 from fitting.clock import with_clock_uncertainty
-from fitting.least_squares import TimeDomainFitter, check_recording_values
 from fitting.quality import (
     ALPHA,
     coloured_energy,
@@ -29,6 +28,7 @@ from fitting.quality import (
     lpf_peak_gain,
     outlier_threshold,
 )
+from fitting.sweep.fit import TimeDomainFitter, check_recording_values
 from gyrojax.errors import RecordingError
 from gyrojax.io import SweepRecording, write_sweep
 from gyrojax.params import DriveMode

@@ -14,14 +14,14 @@ character:
 - a grid over Q 1e3…1e5, LPF order 2…6, cutoff/row rate 0.005…0.1, fs 100…500 kHz,
   chirp and stepped, delay 0…30 µs converges with errors within 4 σ, and at its hardest
   corner (order 6, 0.005) the standard deviations cover the errors over seeds (c);
-- the floored whitener (`fitting.noise`) against its dense oracle, and what the floor
+- the floored whitener (`fitting.whitening`) against its dense oracle, and what the floor
   buys.
 
 Two whiteners appear, built explicitly by the tests: the exact likelihood, and the one
-with `fitting.noise.FIT_FLOOR`, needed where the exact whitener amplifies float64
+with `fitting.whitening.FIT_FLOOR`, needed where the exact whitener amplifies float64
 round-off above the noise (the grid's order-6, 0.005 corner: σ̂ ~ 4e3 σ). The default
 `TimeDomainFitter` picks by the exact whitener's RMS gain
-(`fitting.least_squares.fit_whitener`: floored above 1e5). With a floor the expected
+(`fitting.sweep.fit.fit_whitener`: floored above 1e5). With a floor the expected
 whitened sum of squares is σ² N_eff, not σ² N: `fit_sweep` estimates σ against
 `RowNoiseWhitener.degrees_of_freedom`, so `honest_factor` is 1 (checked).
 
@@ -40,7 +40,7 @@ import pytest
 import scipy.linalg
 
 import fitting
-from fitting.noise import FIT_FLOOR, row_noise_covariance, whiten_rows
+from fitting.whitening import FIT_FLOOR, row_noise_covariance, whiten_rows
 from gyrojax import Chirp, DriveMode, Stepped, SweepConfig, SweepModel, synthesize_sweep
 
 NAMES = ("f_hz", "Q", "loop_delay_s", "gain", "phase_delay_deg")
@@ -83,7 +83,7 @@ class Case:
         self.model = SweepModel(config)
         self.rec = synthesize_sweep(device, config, noise_lsb, seed=seed, model=self.model)
         # Both whiteners explicitly: the default fitter picks one by the whitener's gain
-        # (`fitting.least_squares.fit_whitener`), and these recordings are above its limit.
+        # (`fitting.sweep.fit.fit_whitener`), and these recordings are above its limit.
         self.exact = floored(fitting.TimeDomainFitter(config, self.model), 0.0)
         self.floor = floored(self.exact)
         self._fits = {}

@@ -7,13 +7,13 @@ import math
 
 import pytest
 
-from fitting.closed_loop_fit import ClosedLoopQuality
+from fitting.closed_loop.fit import ClosedLoopQuality
 from fitting.interfaces import AbstractQuality, AbstractResult
 from fitting.quality import FitQuality
 from fitting.result import FitResult
-from fitting.table_fit import fit_response_table
-from fitting.table_quality import TableQuality
-from fitting.table_result import ResponseFit
+from fitting.table.fit import fit_response_table
+from fitting.table.quality import TableQuality
+from fitting.table.result import ResponseFit
 from gyrojax.datasets import bundled_path
 from gyrojax.errors import NotIdentified
 from gyrojax.table_io import read_response_table

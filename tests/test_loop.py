@@ -26,7 +26,7 @@ from gyrojax.loop import (
     simulate_closed_loop,
     with_drive_mode,
 )
-from gyrojax.loop.design import ftr_baseband
+from gyrojax.loop.controller import ftr_baseband
 from gyrojax.loop.plant import environment_rate_dps, environment_temperature_c
 from gyrojax.params import DriveMode, Resonator, phase_delay_deg
 from gyrojax.scenario import paper_electronics, paper_params, paper_resonator

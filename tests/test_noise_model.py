@@ -17,7 +17,7 @@ import scipy.linalg
 import scipy.signal
 import scipy.stats
 
-from fitting.noise import RowNoiseWhitener, row_noise_covariance
+from fitting.whitening import RowNoiseWhitener, row_noise_covariance
 from gyrojax.params import DriveMode
 from gyrojax.stimulus import Chirp
 from gyrojax.sweep import SweepConfig, SweepModel, adc_noise, paper_chirp_config

@@ -1,4 +1,4 @@
-"""The sweep planner (`fitting.plan`, docs/design.md §17) against fits of simulated recordings.
+"""The sweep planner (`fitting.plan.design`, docs/design.md §17) against fits of simulations.
 
 Small, fast chain (f = 1 kHz, Q = 500, 20 kHz controller, 1 kHz rows) so that a fit takes
 well under a second once compiled. The oracle is the fit itself: its reported covariance
@@ -14,9 +14,16 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from fitting.least_squares import TimeDomainFitter, fit_sweep
-from fitting.plan import FIT_NAMES, DeviceClass, JacobianBank, Targets, family_candidates, predict
-from fitting.plan_study import PlanStudy, run_plan
+from fitting.plan.design import (
+    FIT_NAMES,
+    DeviceClass,
+    JacobianBank,
+    Targets,
+    family_candidates,
+    predict,
+)
+from fitting.plan.study import PlanStudy, run_plan
+from fitting.sweep.fit import TimeDomainFitter, fit_sweep
 from gyrojax.params import DriveMode
 from gyrojax.stimulus import Chirp, Multisine, Stepped
 from gyrojax.sweep import SweepConfig
@@ -75,7 +82,7 @@ def test_constraints_are_named():
     narrow = family_candidates(
         "chirp", {"half_span_hz": [3.0], "duration_s": [1.0]}, DESIGNS["chirp"], 1000.0
     )
-    from fitting.plan import check_constraints
+    from fitting.plan.design import check_constraints
 
     assert any("inside the band" in v for v in check_constraints(narrow[0], devices))
     loud = dataclasses.replace(devices, gain=1e12)

@@ -14,9 +14,9 @@ import pytest
 import scipy.stats
 
 import gyrojax as gj
-from fitting.compare import posterior_draws
-from fitting.least_squares import TimeDomainFitter, fit_sweep
-from fitting.posterior import sweep_posterior
+from fitting.compare.online import posterior_draws
+from fitting.posterior.sweep import sweep_posterior
+from fitting.sweep.fit import TimeDomainFitter, fit_sweep
 from gyrojax.cli import main
 from gyrojax.errors import ChainNotConverged
 from gyrojax.io import read_sweep, write_sweep

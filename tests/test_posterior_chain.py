@@ -18,20 +18,20 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import fitting.sampling as sampling
+import fitting.posterior.sampling as sampling
 import gyrojax as gj
-from fitting.least_squares import TimeDomainFitter, fit_sweep
 from fitting.parameters import ParameterSpace
-from fitting.posterior import PosteriorResult, sweep_posterior
-from fitting.result import FitResult
-from fitting.sampling import (
+from fitting.posterior.sampling import (
     ChainDiagnostics,
     format_at_spread,
     format_spread,
     open_backend,
     run_ensemble,
 )
-from fitting.surrogate import SurrogateCheck
+from fitting.posterior.surrogate import SurrogateCheck
+from fitting.posterior.sweep import PosteriorResult, sweep_posterior
+from fitting.result import FitResult
+from fitting.sweep.fit import TimeDomainFitter, fit_sweep
 from gyrojax.cli import main
 from gyrojax.errors import RecordingError
 from gyrojax.io import read_sweep, write_sweep

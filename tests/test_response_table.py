@@ -17,13 +17,13 @@ import numpy as np
 import pytest
 import scipy.optimize
 
-from fitting.table_fit import (
+from fitting.table.fit import (
     IDENTIFIES,
     OUTLIER_SIGMA,
     fit_response_table,
     response_model,
 )
-from fitting.table_plots import plot_response_fit
+from fitting.table.plots import plot_response_fit
 from gyrojax.errors import (
     ConfigError,
     FitNotConverged,

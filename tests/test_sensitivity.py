@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 import fitting
-from fitting.model import recording_rows
-from fitting.sensitivity import QUANTITIES, _design_tangents, sweep_sensitivity
 from fitting.solver import solve
+from fitting.sweep.model import recording_rows
+from fitting.sweep.sensitivity import QUANTITIES, _design_tangents, sweep_sensitivity
 from gyrojax import Chirp, DriveMode, SweepConfig
 from gyrojax.params import phase_delay_deg
 from gyrojax.synthetic import synthesize_sweep

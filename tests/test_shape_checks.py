@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from jaxtyping import TypeCheckError
 
-from fitting.noise import RowNoiseWhitener
+from fitting.whitening import RowNoiseWhitener
 from gyrojax.params import DriveMode
 
 

@@ -99,7 +99,7 @@ def test_a_new_stimulus_runs_through_the_simulators_bit_for_bit():
 
 
 def test_a_new_stimulus_bounds_the_planners_peak_reading():
-    from fitting.plan import peak_reading_lsb
+    from fitting.plan.design import peak_reading_lsb
 
     tone, stepped = _configs()
     device = fast_device()

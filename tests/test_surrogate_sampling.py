@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fitting.sampling import diagnose, open_backend, run_ensemble, summarize
-from fitting.surrogate import QuadraticSurrogate, check_surrogate, expand_residual
+from fitting.posterior.sampling import diagnose, open_backend, run_ensemble, summarize
+from fitting.posterior.surrogate import QuadraticSurrogate, check_surrogate, expand_residual
 
 
 def _quadratic_residual(rng, m=50, p=3):

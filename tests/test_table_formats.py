@@ -18,7 +18,7 @@ import math
 import numpy as np
 import pytest
 
-from fitting.table_fit import circle_sense, fit_response_table, response_model
+from fitting.table.fit import circle_sense, fit_response_table, response_model
 from gyrojax.errors import ConfigError, RecordingError
 from gyrojax.table_io import ResponseTable, read_response_table
 

@@ -16,7 +16,7 @@ import sys
 import numpy as np
 import pytest
 
-from fitting.table_fit import MODES_ALPHA, fit_response_table, response_model
+from fitting.table.fit import MODES_ALPHA, fit_response_table, response_model
 from gyrojax.errors import NotIdentified
 from gyrojax.table_io import ResponseTable, format_response_table
 
@@ -102,7 +102,7 @@ def test_a_second_mode_is_fitted_or_undetected_never_blended_silently():
 
 
 def test_a_second_mode_the_fit_cannot_identify_is_refused_by_name(monkeypatch):
-    import fitting.table_fit as tf
+    import fitting.table.fit as tf
 
     table, truth = two_modes(1.0, 0.3)
     real = tf._fit_once

@@ -82,7 +82,7 @@ def fig5_14_sweeps(sizes: Sizes, seed: int = 0, phi0_deg: float | None = None) -
     `analytic.sampled_compensator_fixed_point_deg`; the runner passes the Fig. 13 runs'
     settled mean when it has them).
     """
-    from fitting import fit_sweep
+    from .. import fit_sweep
 
     t0 = time.perf_counter()
     source = "Fig. 13 runs (settled mean)" if phi0_deg is not None else "analytic fixed point"
@@ -191,9 +191,9 @@ def fig5_14_sweeps(sizes: Sizes, seed: int = 0, phi0_deg: float | None = None) -
 
 def fig13_compensation(sizes: Sizes, seed: int = 0) -> ExperimentResult:
     """Five seeded runs of the paper scenario (noise and delay drift on), the compensator
-    switched on at `compensation_on_s`; each read by `fitting.compare.online_reading`
+    switched on at `compensation_on_s`; each read by `fitting.compare.online.online_reading`
     (settling time and settled φ0)."""
-    from fitting.compare import online_reading
+    from ..compare.online import online_reading
 
     t0 = time.perf_counter()
     sc = build_scenario("paper", duration_s=sizes.compensation_s)

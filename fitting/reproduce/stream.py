@@ -9,7 +9,7 @@ atomically, so a killed run resumes with the numbers of an uninterrupted one (no
 depend on the global row index only); a folder of another digest is started over.
 
 Public names: `streamed_run`, `StreamedRun`, `ChunkFolder`, `run_digest`. The layout
-follows `gyrojax.design.store` (docs/design.md §14); `gyrojax reproduce` is §9.
+follows `gyrojax.studies.store` (docs/design.md §14); `gyrojax reproduce` is §9.
 """
 
 from __future__ import annotations

@@ -125,14 +125,13 @@ def read_rate(args):
     """`(rate_dps, sample_rate_hz, source)` from the command's file and options."""
     import numpy as np
 
-    from gyrojax.errors import RecordingError
-    from gyrojax.io import read_csv_columns
-
+    from ..errors import RecordingError
+    from ..io import read_csv_columns
     from .kinds import TELEMETRY, detect_kind
 
     path = args.rate_csv
     if path is not None and detect_kind(path) is TELEMETRY:
-        from gyrojax.telemetry import read_telemetry
+        from ..telemetry import read_telemetry
 
         rec = read_telemetry(path)
         if args.rate_column not in rec.columns:
@@ -172,7 +171,7 @@ def sample_rate_of(time_s, path, column: str) -> float:
     first row that breaks it; data row i is file row i + 2)."""
     import numpy as np
 
-    from gyrojax.errors import RecordingError
+    from ..errors import RecordingError
 
     if time_s.size < 2:
         raise RecordingError(f"{path}: {time_s.size} data rows; the Allan variance needs 3")
@@ -198,9 +197,9 @@ def sample_rate_of(time_s, path, column: str) -> float:
 
 def run(args) -> int:
     """Read, compute the deviation, fit the terms, print the table, write JSON and plot."""
-    from gyrojax.allan import chi2_interval, fit_noise_terms, octave_taus, overlapping_adev
-    from gyrojax.errors import RecordingError
-    from gyrojax.io import write_json
+    from ..allan import chi2_interval, fit_noise_terms, octave_taus, overlapping_adev
+    from ..errors import RecordingError
+    from ..io import write_json
 
     rate, fs, source, file = read_rate(args)
     taus = args.taus or octave_taus(rate.size, 1.0 / fs, args.per_octave)
@@ -266,7 +265,7 @@ def run(args) -> int:
 
 def table_lines(fit) -> list[str]:
     """The coefficients as a table: name, value ± 1σ or an upper bound, unit."""
-    from gyrojax.allan import TERM_NAMES
+    from ..allan import TERM_NAMES
 
     lines = [f"{'term':<22} {'value':>12}   {'±1σ':>10}  unit"]
     for name, t in fit.terms.items():
@@ -284,8 +283,8 @@ def table_lines(fit) -> list[str]:
 
 def plot(path, adev, lo, hi, fit, title: str) -> None:
     """Log-log ADEV (°/h) with its χ² intervals, each fitted term and their sum."""
-    from gyrojax.allan import TERM_NAMES
-    from gyrojax.figures import save_figure, use_agg
+    from ..allan import TERM_NAMES
+    from ..figures import save_figure, use_agg
 
     use_agg()
     import matplotlib.pyplot as plt

@@ -15,8 +15,7 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from gyrojax.scenario_names import SCENARIO_DESCRIPTIONS
-
+from ..scenario_names import SCENARIO_DESCRIPTIONS
 from .options import (
     UsageError,
     add_duration,
@@ -100,9 +99,9 @@ def register(subparsers) -> None:
 
 def like_scenario(args):
     """The `Scenario` a telemetry sidecar describes, with `--seed`/`--duration-s`/`--noise`."""
-    from gyrojax.scenario import Scenario
-    from gyrojax.telemetry import config_from_telemetry_sidecar, sidecar_seed
-    from gyrojax.validation import read_sidecar
+    from ..scenario import Scenario
+    from ..telemetry import config_from_telemetry_sidecar, sidecar_seed
+    from ..validation import read_sidecar
 
     refused = [
         flag
@@ -141,9 +140,9 @@ def run(args) -> int:
     import jax
     import numpy as np
 
-    from gyrojax.loop.run import iter_closed_loop_chunks
-    from gyrojax.scenario import build_scenario
-    from gyrojax.telemetry import TelemetryWriter
+    from ..loop.run import iter_closed_loop_chunks
+    from ..scenario import build_scenario
+    from ..telemetry import TelemetryWriter
 
     if args.like is not None:
         sc, seed = like_scenario(args)
@@ -211,7 +210,7 @@ class LastRows:
         """The kept rows (the last `n`, or all when fewer) as one numpy `Telemetry`."""
         import numpy as np
 
-        from gyrojax.loop import Telemetry
+        from ..loop import Telemetry
 
         cols = zip(*self.parts, strict=True)
         return Telemetry(*(np.concatenate(c)[-self.n :] for c in cols))

@@ -76,14 +76,14 @@ def run(args) -> int:
     import numpy as np
 
     from fitting import posterior_draws
-    from fitting.compare import (
+    from fitting.compare.online import (
         compare_online,
         online_reading,
         predict_online_phase,
     )
-    from fitting.posterior import sweep_posterior
-    from gyrojax.io import write_json
+    from fitting.posterior.sweep import sweep_posterior
 
+    from ..io import write_json
     from .inputs import load_sweep, load_telemetry
     from .options import UsageError, show_progress
 
@@ -133,8 +133,8 @@ def run(args) -> int:
             report["truth"], phase_delay_during_reading_deg=float(np.mean(true_phi))
         )
     if args.closed_loop:
-        from fitting.closed_loop_fit import fit_closed_loop
-        from fitting.compare import closed_loop_estimate
+        from fitting.closed_loop.fit import fit_closed_loop
+        from fitting.compare.online import closed_loop_estimate
 
         fit = fit_closed_loop(tel, progress=progress, seed=args.seed)
         report["closed_loop"] = closed_loop_estimate(
@@ -157,7 +157,7 @@ def run(args) -> int:
         write_json(args.json, report)
         print(f"wrote {args.json}")
     if args.plot:
-        from fitting.compare_plots import plot_compare
+        from fitting.compare.plots import plot_compare
 
         plot_compare(report, tel, post, traces, args.plot)
         print(f"wrote {args.plot}")

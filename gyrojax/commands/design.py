@@ -1,6 +1,6 @@
 """`gyrojax design`: map the compensator's trade-offs in one batched, resumable study.
 
-Runs a design study (`gyrojax.design`): every point of a grid over the online
+Runs a design study (`gyrojax.studies`): every point of a grid over the online
 compensator's settings (reference offset and amplitude, LPF orders and cutoffs,
 integrator time constant) and a seeded production spread of devices, as `vmap`ped
 batches of the closed loop sharded over every device JAX sees, in chunks of simulated
@@ -169,7 +169,7 @@ def run(args) -> int:
     if note:
         print(f"note: {note}")
     start_distributed(args)  # before the first JAX computation
-    from gyrojax.design.study import load_study, quick_study
+    from ..design.study import load_study, quick_study
 
     study = quick_study() if args.quick else load_study(args.config)
     if args.seed is not None:
@@ -177,8 +177,8 @@ def run(args) -> int:
     out = Path(args.out)
     out.mkdir(exist_ok=True)  # every process: a missing shared folder is an error later
 
-    from gyrojax.design.report import refine_recommended, write_report
-    from gyrojax.design.runner import run_study
+    from ..studies.report import refine_recommended, write_report
+    from ..studies.runner import run_study
 
     progress = show_progress(args)
     result = run_study(study, out, progress=progress, max_chunks=args.max_chunks, fresh=args.fresh)
@@ -189,11 +189,11 @@ def run(args) -> int:
         )
     refinement = None
     if args.refine:
-        from gyrojax.design.recommend import recommend
+        from ..studies.recommend import recommend
 
         best = recommend(result.dataset, study)["setting"]
         refinement = refine_recommended(study, best, progress=progress)
-    from gyrojax.design.sharding import is_writer
+    from ..studies.sharding import is_writer
 
     if not is_writer():  # multi-host: process 0 writes the files
         return 0

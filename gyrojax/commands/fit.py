@@ -276,8 +276,8 @@ def fit_paths(args, paths):
     typed failure (`gyrojax.errors`) is its recording's outcome; the others still run.
     """
     import fitting
-    from gyrojax.errors import GyrojaxError
 
+    from ..errors import GyrojaxError
     from .kinds import SWEEP, kind_for
 
     done: dict = {}
@@ -322,7 +322,7 @@ def fit_paths(args, paths):
 
 def finish(args, result, plot, t0: float) -> int:
     """Print the notes, write `--json` and `--plot`, print the wall time; exit code 0."""
-    from gyrojax.io import write_json
+    from ..io import write_json
 
     for note in result.notes:
         print(f"note: {note}")

@@ -136,9 +136,8 @@ def run_batch(args, fit_all) -> int:
     """
     from tqdm import tqdm
 
-    from gyrojax.errors import GyrojaxError
-    from gyrojax.io import atomic_write_text
-
+    from ..errors import GyrojaxError
+    from ..io import atomic_write_text
     from .options import show_progress
     from .shard import batch_share
 

@@ -25,7 +25,7 @@ OUTPUT_FORMATS = (
 
 def recording_path(arg, default_name: str):
     """`arg`, or the bundled recording `default_name` when `arg` is None."""
-    from gyrojax.datasets import bundled_path
+    from ..datasets import bundled_path
 
     if arg is not None:
         return arg
@@ -78,7 +78,7 @@ def input_kind(path) -> str:
 
 def has_recording_sidecar(path) -> bool:
     """Whether `path` has a sidecar that is a recording's (not an earlier run's output)."""
-    from gyrojax.validation import sidecar_path
+    from ..validation import sidecar_path
 
     if path is None:
         return True
@@ -104,9 +104,8 @@ def load_sweep(arg, default_name: str | None = None, command: str = "this comman
     command needs. `known`: `gyrojax.commands.kinds.detect(arg)` if the caller has it (the
     sidecar is then not parsed again).
     """
-    from gyrojax.datasets import DEFAULT_SWEEP
-    from gyrojax.io import read_sweep
-
+    from ..datasets import DEFAULT_SWEEP
+    from ..io import read_sweep
     from .kinds import detect
 
     path = recording_path(arg, default_name or DEFAULT_SWEEP)
@@ -131,7 +130,7 @@ def load_sweep(arg, default_name: str | None = None, command: str = "this comman
 def load_telemetry(arg, default_name: str = "online_paper.csv", command: str = "this command"):
     """Read and validate a telemetry recording (`RecordingError` if malformed); a lab
     table given instead is a `UsageError`."""
-    from gyrojax.telemetry import read_telemetry
+    from ..telemetry import read_telemetry
 
     path = recording_path(arg, default_name)
     if arg is not None and input_kind(path) == "table":

@@ -76,9 +76,8 @@ def _sweep_options(args) -> None:
 
 
 def _read_sweep(args, path, sidecar=None):
-    from gyrojax.datasets import DEFAULT_SWEEP
-    from gyrojax.io import read_sweep
-
+    from ..datasets import DEFAULT_SWEEP
+    from ..io import read_sweep
     from .inputs import recording_path
 
     return read_sweep(recording_path(path, DEFAULT_SWEEP), sidecar)
@@ -116,7 +115,7 @@ def _report_sweep(recording, result) -> None:
 
 
 def _plot_sweep(recording, result, out) -> None:
-    from fitting.plots import plot_fit
+    from fitting.sweep.plots import plot_fit
 
     plot_fit(recording, result, out)
 
@@ -143,13 +142,13 @@ def _telemetry_options(args) -> None:
 
 
 def _read_telemetry(args, path, sidecar=None):
-    from gyrojax.telemetry import read_telemetry
+    from ..telemetry import read_telemetry
 
     return read_telemetry(path, sidecar)
 
 
 def _fit_telemetry(args, recording):
-    from fitting.closed_loop_fit import fit_closed_loop
+    from fitting.closed_loop.fit import fit_closed_loop
 
     from .options import show_progress
 
@@ -162,7 +161,7 @@ def _fit_telemetry(args, recording):
 
 
 def _report_telemetry(recording, result) -> None:
-    from fitting.closed_loop_start import settled_levels
+    from fitting.closed_loop.start import settled_levels
 
     cfg = recording.config
     scenario = recording.sidecar.get("simulation", {}).get("scenario")
@@ -184,7 +183,7 @@ def _report_telemetry(recording, result) -> None:
 
 
 def _plot_telemetry(recording, result, out) -> None:
-    from fitting.closed_loop_plots import plot_closed_loop_fit
+    from fitting.closed_loop.plots import plot_closed_loop_fit
 
     plot_closed_loop_fit(recording, result, out)
 
@@ -193,8 +192,7 @@ def _plot_telemetry(recording, result, out) -> None:
 
 
 def _detect_table(path: Path, has_sidecar: bool) -> bool:
-    from gyrojax.table_io import looks_like_response_table
-
+    from ..table_io import looks_like_response_table
     from .inputs import has_sweep_header
 
     # A sidecar without a format is a sweep's unless the file reads as a table (the
@@ -210,7 +208,7 @@ def _table_options(args) -> None:
 
 
 def _read_table(args, path, sidecar=None):  # a table has no sidecar
-    from gyrojax.table_io import read_response_table
+    from ..table_io import read_response_table
 
     return read_response_table(
         path, columns=args.columns, phase_unit=args.phase_unit, s_param=args.s_param
@@ -218,7 +216,7 @@ def _read_table(args, path, sidecar=None):  # a table has no sidecar
 
 
 def _fit_table(args, table):
-    from fitting.table_fit import fit_response_table
+    from fitting.table.fit import fit_response_table
 
     return fit_response_table(
         table,
@@ -237,7 +235,7 @@ def _report_table(table, result) -> None:
 
 
 def _plot_table(table, result, out) -> None:
-    from fitting.table_plots import plot_response_fit
+    from fitting.table.plots import plot_response_fit
 
     plot_response_fit(table, result, out)
 
@@ -295,9 +293,8 @@ def detect(path) -> tuple[RecordingKind, dict | None]:
     sweep. Raises `RecordingError` for a missing file, a folder and an earlier run's
     output (a result JSON, a `--summary` CSV), which are never inputs or sidecars.
     """
-    from gyrojax.errors import RecordingError
-    from gyrojax.validation import sidecar_path
-
+    from ..errors import RecordingError
+    from ..validation import sidecar_path
     from .inputs import OUTPUT_FORMATS, is_summary_csv, sidecar_object
 
     if path is None:

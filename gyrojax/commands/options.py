@@ -51,7 +51,7 @@ def output_file(suffixes: tuple[str, ...] | None = None):
 
 def output_stem(text: str) -> Path:
     """An argparse `type` for `--out STEM` (STEM.csv and STEM.json are written)."""
-    from gyrojax.validation import stem_files, stem_of
+    from ..validation import stem_files, stem_of
 
     if Path(text).is_dir():
         raise argparse.ArgumentTypeError(

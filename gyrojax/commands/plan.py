@@ -2,7 +2,7 @@
 
 Predicts, for each candidate sweep (chirp: band and duration; stepped: step, dwell,
 span; multisine: tones and band), the Cramér–Rao covariance a time-domain fit of its
-recording reports (`fitting.plan`), enforces the hardware's constraints, and recommends
+recording reports (`fitting.plan.design`), enforces the hardware's constraints, and recommends
 the least duration that meets every target for the worst device of the class. Writes
 `plan.json`, `plan.md` and `front.png` into `--out` (resumable from its
 `plan_cache.json`). docs/design.md §17.
@@ -65,7 +65,7 @@ def register(subparsers) -> None:
 def run(args) -> int:
     from tqdm import tqdm
 
-    from fitting.plan_study import PlanStudy, run_plan
+    from fitting.plan.study import PlanStudy, run_plan
 
     study = PlanStudy.quick() if args.quick else PlanStudy.from_toml(args.config)
     n = len(study.candidates())

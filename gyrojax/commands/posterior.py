@@ -86,10 +86,10 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from fitting.posterior import sweep_posterior
-    from fitting.sampling import read_chain_fingerprint
-    from gyrojax.io import write_json
+    from fitting.posterior.sampling import read_chain_fingerprint
+    from fitting.posterior.sweep import sweep_posterior
 
+    from ..io import write_json
     from .inputs import load_sweep
     from .options import show_progress
 
@@ -123,7 +123,7 @@ def run(args) -> int:
         write_json(args.json, post.to_json())
         print(f"wrote {args.json}")
     if args.plot:
-        from fitting.posterior_plots import plot_corner
+        from fitting.posterior.plots import plot_corner
 
         plot_corner(post, args.plot)
         print(f"wrote {args.plot}")

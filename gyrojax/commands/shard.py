@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 def coordinator_address(text: str) -> str:
     """An argparse `type` for `--coordinator HOST:PORT`."""
-    from gyrojax.distributed import split_address
+    from ..distributed import split_address
 
     try:
         split_address(text)
@@ -66,8 +66,7 @@ def add_distributed(parser) -> None:
 
 def start_distributed(args) -> bool:
     """Start `jax.distributed` from the options (or the environment): True when on."""
-    from gyrojax.distributed import initialize
-
+    from ..distributed import initialize
     from .options import UsageError
 
     n, k = args.num_processes, args.process_id
@@ -123,7 +122,7 @@ class BatchShare:
         if self.parts:
             return merge_summaries(self.all_paths, self.parts)
         if self.distributed:
-            from gyrojax.distributed import allgather_bytes
+            from ..distributed import allgather_bytes
 
             parts = allgather_bytes(json.dumps(rows).encode())
             rows = [r for part in parts for r in json.loads(part)]
@@ -149,7 +148,7 @@ def batch_share(args, paths: list) -> BatchShare:
     on = start_distributed(args)
     if not on:
         return BatchShare(paths, mine)
-    from gyrojax.distributed import process_count, process_index
+    from ..distributed import process_count, process_index
 
     p, n_proc = process_index(), process_count()
     return BatchShare(paths, mine[p::n_proc], writes=p == 0, distributed=True)
@@ -157,8 +156,7 @@ def batch_share(args, paths: list) -> BatchShare:
 
 def read_summary(path) -> list[dict]:
     """The rows of a summary written by `--summary` (its columns checked)."""
-    from gyrojax.errors import RecordingError
-
+    from ..errors import RecordingError
     from .fit_batch import SUMMARY_COLUMNS
 
     try:
@@ -182,7 +180,7 @@ def merge_summaries(all_paths: list, parts: list) -> list[dict]:
     A row for a recording not on the command line, a recording with two rows or with none
     is an error that names it (and the part files).
     """
-    from gyrojax.errors import ConfigError
+    from ..errors import ConfigError
 
     order = {str(p): i for i, p in enumerate(all_paths)}
     found: dict[str, tuple] = {}

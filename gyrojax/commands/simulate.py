@@ -15,8 +15,7 @@ from __future__ import annotations
 import sys
 import warnings
 
-from gyrojax import paper
-
+from .. import paper
 from . import closed_loop
 from .options import UsageError, add_noise, add_out_stem, add_seed
 
@@ -144,11 +143,11 @@ def run_sweep(args) -> int:
     """`gyrojax simulate sweep`: build device and config, simulate, write, summarise."""
     import jax
 
-    from gyrojax.errors import AdcClipping
-    from gyrojax.io import write_sweep
-    from gyrojax.params import DriveMode, phase_delay_deg
-    from gyrojax.sweep import MAX_LOOP_DELAY_S
-    from gyrojax.synthetic import synthesize_sweep
+    from ..errors import AdcClipping
+    from ..io import write_sweep
+    from ..params import DriveMode, phase_delay_deg
+    from ..sweep import MAX_LOOP_DELAY_S
+    from ..synthetic import synthesize_sweep
 
     # A malformed --like sidecar is a RecordingError, an impossible sweep a ConfigError
     # (SweepConfig refuses it): both reach gyrojax.cli as exit 2 with their message.
@@ -202,7 +201,7 @@ def _seed(args, default: int) -> int:
 
 
 def _like(args):
-    from gyrojax.io import config_from_sidecar, read_sidecar, truth_from_sidecar
+    from ..io import config_from_sidecar, read_sidecar, truth_from_sidecar
 
     given = [
         flag for flag, *_ in SWEEP_OPTIONS + DELAY_OPTIONS if getattr(args, _dest(flag)) is not None
@@ -223,10 +222,10 @@ def _like(args):
 
 
 def _new(args):
-    from gyrojax.params import loop_delay_from_phase
-    from gyrojax.stimulus import STIMULUS_KINDS
-    from gyrojax.sweep import SweepConfig
-    from gyrojax.validation import check_adc_bits, check_band, check_positive
+    from ..params import loop_delay_from_phase
+    from ..stimulus import STIMULUS_KINDS
+    from ..sweep import SweepConfig
+    from ..validation import check_adc_bits, check_band, check_positive
 
     opt = {}
     for flag, _, default, _ in SWEEP_OPTIONS + DELAY_OPTIONS:

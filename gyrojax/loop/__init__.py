@@ -13,8 +13,8 @@ from .channels import TELEMETRY_CHANNELS as TELEMETRY_CHANNELS
 from .channels import TELEMETRY_UNITS as TELEMETRY_UNITS
 from .channels import Telemetry as Telemetry
 from .config import LoopConfig as LoopConfig
-from .design import LoopDesign as LoopDesign
-from .design import design_controller as design_controller
+from .controller import LoopDesign as LoopDesign
+from .controller import design_controller as design_controller
 from .params import DEG as DEG
 from .params import TWO_PI as TWO_PI
 from .params import Controller as Controller

@@ -1,0 +1,2 @@
+"""Planning the identification sweep: the Cramér–Rao prediction and the search
+(docs/design.md §17)."""

@@ -1,0 +1,424 @@
+"""A planning study from PLAN.toml (or `--quick`), run and written as plan.md, plan.json, a figure.
+
+`PlanStudy` (`from_toml`, `quick`) holds the controller (a sidecar to copy it from), the
+`fitting.plan.design.DeviceClass`, the `Targets` and the families' grids; `run_plan` searches,
+refines the duration of each family's shortest feasible design, and writes
+`DIR/plan.json`, `DIR/plan.md`, `DIR/front.png` (resumable from `DIR/plan_cache.json`).
+docs/design.md §17; every key is in data/plan_example.toml.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from gyrojax.datasets import bundled_path
+from gyrojax.errors import ConfigError
+from gyrojax.io import atomic_write_text, config_from_sidecar, read_sidecar, sidecar_from_config
+from gyrojax.sweep import SweepConfig
+
+from .design import (
+    FIT_NAMES,
+    Candidate,
+    DeviceClass,
+    JacobianBank,
+    PlanResult,
+    Prediction,
+    Targets,
+    family_candidates,
+    feasible,
+    search,
+)
+
+__all__ = ["PlanStudy", "run_plan"]
+
+QUICK_FAMILIES = {
+    "chirp": {"half_span_hz": [0.75, 1.0], "duration_s": [4.0, 6.0, 9.0, 14.0]},
+    "multisine": {"half_span_hz": [0.75], "n_tones": [12], "duration_s": [6.0, 9.0, 14.0]},
+    "stepped": {"half_span_hz": [0.75], "step_hz": [0.1], "dwell_s": [0.4, 0.7]},
+}
+"""The small default search of `--quick` (durations shared across families: one compile each)."""
+
+QUICK_SPREAD = {"f_hz": 0.2, "Q": 0.05, "loop_delay_s": 0.0, "gain": 0.05}
+"""The device spread `--quick` plans for around the paper's gyro: ±0.2 Hz, ±5 % Q and gain."""
+
+QUICK_TARGET_DEG = 0.01
+
+
+@dataclass(frozen=True)
+class PlanStudy:
+    """What to plan: the controller's `base` config, the device class, targets, families."""
+
+    base: SweepConfig
+    devices: DeviceClass
+    targets: Targets
+    families: dict
+    reference: SweepConfig | None = None
+    source: str = "<memory>"
+
+    @classmethod
+    def quick(cls) -> PlanStudy:
+        """The paper's gyro on the bundled chirp's controller, at the noise where that 20 s
+        ±2 Hz chirp gives σ(φe) = 0.01° (found by one prediction), target 0.01°."""
+        path = bundled_path("chirp_20s.json")
+        meta, file = read_sidecar(path)
+        ref = config_from_sidecar(meta, file)
+        t = meta["truth"]
+        nominal = DeviceClass(t["f_hz"], t["Q"], t["loop_delay_s"], t["gain"], 1.0)
+        from .design import predict
+
+        unit = predict(ref, nominal.nominal, 0.0).std("phase_delay_deg") / math.sqrt(1 / 12)
+        sigma = QUICK_TARGET_DEG / unit
+        noise = math.sqrt(max(sigma**2 - (1.0 / 12.0 if ref.adc_bits else 0.0), 0.0))
+        spread = {f"spread_{k}": v for k, v in QUICK_SPREAD.items()}
+        devices = dataclasses.replace(nominal, noise_lsb=noise, **spread)
+        return cls(
+            ref,
+            devices,
+            Targets({"phase_delay_deg": QUICK_TARGET_DEG}),
+            QUICK_FAMILIES,
+            reference=ref,
+            source="--quick",
+        )
+
+    @classmethod
+    def from_toml(cls, path: Path) -> PlanStudy:
+        """Read PLAN.toml (keys of data/plan_example.toml); `ConfigError` names the key."""
+        try:
+            doc = tomllib.loads(Path(path).read_text())
+        except (OSError, tomllib.TOMLDecodeError) as e:
+            raise ConfigError(f"{path}: cannot read the plan: {e}") from None
+
+        def need(table, key, where):
+            if key not in table:
+                raise ConfigError(f"{path}: missing key '{where}{key}'")
+            return table[key]
+
+        ctl = need(doc, "controller", "")
+        like = Path(need(ctl, "like", "controller."))
+        if not like.is_absolute():
+            like = Path(path).parent / like
+        meta, file = read_sidecar(like)
+        base = config_from_sidecar(meta, file)
+        dev = need(doc, "device", "")
+        vals = {}
+        for k in ("f_hz", "Q", "loop_delay_s", "gain", "noise_lsb"):
+            v = need(dev, k, "device.")
+            if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v):
+                raise ConfigError(f"{path}: key 'device.{k}' must be a finite number, got {v!r}")
+            vals[k] = float(v)
+        spread = dev.get("spread", {})
+        for k, v in spread.items():
+            if k not in ("f_hz", "Q", "loop_delay_s", "gain"):
+                raise ConfigError(f"{path}: unknown key 'device.spread.{k}'")
+            if not isinstance(v, int | float) or not v >= 0:
+                raise ConfigError(f"{path}: key 'device.spread.{k}' must be >= 0, got {v!r}")
+            vals[f"spread_{k}"] = float(v)
+        targets = need(doc, "targets", "")
+        for k, v in targets.items():
+            if k not in FIT_NAMES:
+                raise ConfigError(f"{path}: key 'targets.{k}' is not one of {', '.join(FIT_NAMES)}")
+            if not isinstance(v, int | float) or not v > 0:
+                raise ConfigError(f"{path}: key 'targets.{k}' must be > 0, got {v!r}")
+        if not targets:
+            raise ConfigError(f"{path}: [targets] names no σ target")
+        fams = need(doc, "families", "")
+        needs = {
+            "chirp": ("half_span_hz", "duration_s"),
+            "stepped": ("half_span_hz", "step_hz", "dwell_s"),
+            "multisine": ("half_span_hz", "n_tones", "duration_s"),
+        }
+        for name, spec in fams.items():
+            if name not in needs:
+                raise ConfigError(
+                    f"{path}: unknown family 'families.{name}' (chirp, stepped, multisine)"
+                )
+            for k in needs[name]:
+                v = need(spec, k, f"families.{name}.")
+                if not isinstance(v, list) or not v:
+                    raise ConfigError(f"{path}: key 'families.{name}.{k}' must be a non-empty list")
+        return cls(
+            base,
+            DeviceClass(**vals),
+            Targets(dict(targets)),
+            fams,
+            reference=base,
+            source=str(path),
+        )
+
+    def candidates(self) -> list[Candidate]:
+        out = []
+        for name, spec in self.families.items():
+            try:
+                out.extend(family_candidates(name, spec, self.base, self.devices.f_hz))
+            except (ValueError, ConfigError) as e:
+                raise ConfigError(f"{self.source}: families.{name}: {e}") from None
+        return out
+
+
+def _pred_json(p: Prediction) -> dict:
+    return {
+        "values": p.values.tolist(),
+        "covariance": p.covariance.tolist(),
+        "noise_lsb": p.noise_lsb,
+    }
+
+
+def _pred_of(d: dict) -> Prediction:
+    return Prediction(
+        FIT_NAMES, np.asarray(d["values"]), np.asarray(d["covariance"]), d["noise_lsb"]
+    )
+
+
+def _load_cache(path: Path) -> dict:
+    if not path.exists():
+        return {}
+    raw = json.loads(path.read_text())
+    out = {}
+    for k, v in raw.items():
+        out[k] = {"nominal": _pred_of(v["nominal"])}
+        if "class" in v:
+            out[k]["class"] = [_pred_of(p) for p in v["class"]]
+    return out
+
+
+def _save_cache(path: Path, cache: dict) -> None:
+    raw = {}
+    for k, v in cache.items():
+        raw[k] = {"nominal": _pred_json(v["nominal"])}
+        if "class" in v:
+            raw[k]["class"] = [_pred_json(p) for p in v["class"]]
+    atomic_write_text(path, json.dumps(raw))
+
+
+def _refined(study: PlanStudy, best, evals, bank, cache):
+    """One step on the duration of the shortest feasible chirp or multisine: the duration
+    where the worst target ratio, interpolated as a power of the duration between the
+    last infeasible and the first feasible grid point, reaches 1 (rounded up to 0.1 s)."""
+    fam = best.candidate.family
+    if fam not in ("chirp", "multisine"):
+        return None
+    same = [
+        e
+        for e in evals
+        if e.candidate.family == fam
+        and {k: v for k, v in e.candidate.params.items() if k != "duration_s"}
+        == {k: v for k, v in best.candidate.params.items() if k != "duration_s"}
+        and e.candidate.duration_s < best.candidate.duration_s
+    ]
+    if not same:
+        return None
+    prev = max(same, key=lambda e: e.candidate.duration_s)
+    r1 = study.targets.worst_ratio(best.worst)
+    # The shorter design's worst device is not evaluated: scale its nominal ratio by the
+    # worst-to-nominal ratio of the feasible one.
+    r0 = study.targets.worst_ratio(prev.nominal.stds()) * r1
+    r0 /= study.targets.worst_ratio(best.nominal.stds())
+    t0, t1 = prev.candidate.duration_s, best.candidate.duration_s
+    if not (r0 > 1 >= r1) or r0 <= r1:
+        return None
+    slope = math.log(r1 / r0) / math.log(t1 / t0)
+    t = t0 * (1.0 / r0) ** (1.0 / slope)
+    t = math.ceil(t * 10.0) / 10.0
+    if not t0 < t < t1:
+        return None
+    st = dataclasses.replace(best.candidate.config.stimulus, duration_s=t)
+    params = {**best.candidate.params, "duration_s": t}
+    cand = Candidate(fam, params, dataclasses.replace(best.candidate.config, stimulus=st))
+    ev = search([cand], study.devices, study.targets, bank=bank, cache=cache)[0]
+    return ev if feasible(ev, study.targets) else None
+
+
+def run_plan(study: PlanStudy, out: Path | None = None, progress=None) -> PlanResult:
+    """Search `study`; with `out`, write plan.json, plan.md, front.png there (module docstring)."""
+    cache_path = None if out is None else Path(out) / "plan_cache.json"
+    cache = _load_cache(cache_path) if cache_path is not None else {}
+    bank = JacobianBank()
+    cands = study.candidates()
+    evals = search(cands, study.devices, study.targets, bank=bank, progress=progress, cache=cache)
+    ok = [e for e in evals if feasible(e, study.targets)]
+    best = min(ok, key=lambda e: e.candidate.duration_s) if ok else None
+    if best is not None:
+        better = _refined(study, best, evals, bank, cache)
+        if better is not None:
+            evals.append(better)
+            best = better
+    reference = None
+    if study.reference is not None:
+        ref_c = Candidate(
+            "reference", {"stimulus": study.reference.stimulus.to_json()}, study.reference
+        )
+        reference = search([ref_c], study.devices, Targets({}), bank=bank, cache=cache)[0]
+    if cache_path is not None:
+        _save_cache(cache_path, cache)
+    result = PlanResult(evals, best, reference)
+    if out is not None:
+        write_plan(study, result, Path(out))
+    return result
+
+
+def plan_json(study: PlanStudy, result: PlanResult) -> dict:
+    best = result.recommended
+    doc = {
+        "format": "gyrojax-plan/1",
+        "source": study.source,
+        "assumed": study.devices.assumed(),
+        "spread": {
+            k: getattr(study.devices, f"spread_{k}") for k in ("f_hz", "Q", "loop_delay_s", "gain")
+        },
+        "targets": study.targets.std,
+        "recommended": None,
+        "reference": None,
+        "candidates": [e.to_json() for e in result.evaluations],
+    }
+    if best is not None:
+        cfg = best.candidate.config
+        doc["recommended"] = {
+            "family": best.candidate.family,
+            "params": best.candidate.params,
+            "duration_s": best.candidate.duration_s,
+            "sidecar": sidecar_from_config(cfg, adc_noise_lsb=study.devices.noise_lsb),
+            "predicted_std": best.nominal.stds(),
+            "worst_std": best.worst,
+            "worst_device": best.worst_device,
+        }
+    if result.reference is not None:
+        doc["reference"] = {
+            "stimulus": result.reference.candidate.config.stimulus.to_json(),
+            "duration_s": result.reference.candidate.duration_s,
+            "predicted_std": result.reference.nominal.stds(),
+        }
+    return doc
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.3g}"
+
+
+def plan_markdown(study: PlanStudy, result: PlanResult) -> str:
+    d = study.devices
+    lines = [
+        "# Identification sweep plan",
+        "",
+        f"Plan from `{study.source}`. Device: f = {d.f_hz:g} Hz (±{d.spread_f_hz:g}), "
+        f"Q = {d.Q:g} (±{100 * d.spread_Q:g} %), τ = {d.loop_delay_s:.4g} s "
+        f"(±{d.spread_loop_delay_s:g}), gain = {d.gain:.4g} (±{100 * d.spread_gain:g} %); "
+        f"ADC noise {d.noise_lsb:.4g} LSB per controller sample "
+        f"({study.base.adc_bits or 'ideal'} bits).",
+        "Targets: " + ", ".join(f"σ({k}) ≤ {v:g}" for k, v in study.targets.std.items()) + ".",
+        "",
+    ]
+    best = result.recommended
+    if best is None:
+        lines += ["**No candidate meets every target for the worst device.** Constraints hit:", ""]
+        seen = sorted({v for e in result.evaluations for v in e.violations})
+        lines += [f"- {v}" for v in seen] or ["- (none: the targets need longer sweeps)"]
+        return "\n".join(lines) + "\n"
+    st = best.candidate.config.stimulus.to_json()
+    lines += [
+        f"## Recommended: {best.candidate.family}, {best.candidate.duration_s:g} s",
+        "",
+        "Sidecar stimulus block (`gyrojax simulate sweep --like` the plan.json sidecar):",
+        "",
+        "```json",
+        json.dumps(st, indent=2),
+        "```",
+        "",
+        "| parameter | σ nominal | σ worst device | worst device |",
+        "|---|---|---|---|",
+    ]
+    for n in FIT_NAMES:
+        lines.append(
+            f"| {n} | {_fmt(best.nominal.std(n))} | {_fmt(best.worst[n])} "
+            f"| {best.worst_device[n]} |"
+        )
+    ref = result.reference
+    if ref is not None:
+        s_ref = ref.nominal.std("phase_delay_deg")
+        s_rec = best.nominal.std("phase_delay_deg")
+        t_ref = ref.candidate.duration_s
+        # Time at equal σ(φe): σ² scales as 1/T on the reference's own design family.
+        t_eq = t_ref * (s_ref / s_rec) ** 2
+        lines += [
+            "",
+            f"Reference (the controller's own sweep, {t_ref:g} s): σ(φe) = {_fmt(s_ref)}° nominal. "
+            f"The recommendation gives {_fmt(s_rec)}° in {best.candidate.duration_s:g} s; "
+            f"the reference would need about {t_eq:.3g} s for that (σ² ∝ 1/T): "
+            f"{t_eq / best.candidate.duration_s:.3g}× as long.",
+        ]
+    lines += ["", "## Front", "", "![σ(φe) against duration](front.png)", ""]
+    lines += [
+        "| family | parameters | duration s | σ(φe) nominal ° | feasible |",
+        "|---|---|---|---|---|",
+    ]
+    for e in sorted(result.evaluations, key=lambda e: (e.candidate.family, e.candidate.duration_s)):
+        why = "yes" if feasible(e, study.targets) else ("; ".join(e.violations) or "misses target")
+        p = ", ".join(f"{k}={v:g}" for k, v in e.candidate.params.items())
+        lines.append(
+            f"| {e.candidate.family} | {p} | {e.candidate.duration_s:g} | "
+            f"{_fmt(e.nominal.std('phase_delay_deg'))} | {why} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def plot_front(study: PlanStudy, result: PlanResult, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for fam in sorted({e.candidate.family for e in result.evaluations}):
+        pts: dict = {}
+        for e in result.evaluations:
+            if e.candidate.family == fam and not e.violations:
+                t = e.candidate.duration_s
+                s = e.nominal.std("phase_delay_deg")
+                pts[t] = min(pts.get(t, np.inf), s)
+        if pts:
+            ts = sorted(pts)
+            ax.loglog(ts, [pts[t] for t in ts], "o-", label=fam)
+    if "phase_delay_deg" in study.targets.std:
+        ax.axhline(study.targets.std["phase_delay_deg"], color="k", ls="--", lw=1, label="target")
+    if result.reference is not None:
+        r = result.reference
+        ax.plot(
+            [r.candidate.duration_s],
+            [r.nominal.std("phase_delay_deg")],
+            "k*",
+            ms=10,
+            label="reference sweep",
+        )
+    if result.recommended is not None:
+        b = result.recommended
+        ax.plot(
+            [b.candidate.duration_s],
+            [b.nominal.std("phase_delay_deg")],
+            "rs",
+            mfc="none",
+            ms=12,
+            label="recommended",
+        )
+    ax.set_xlabel("duration (s)")
+    ax.set_ylabel("predicted σ(φe) (deg), nominal device")
+    ax.set_title("Best σ(φe) per duration (designs within the constraints)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    tmp = path.with_name(path.name + ".tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def write_plan(study: PlanStudy, result: PlanResult, out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "plan.json", json.dumps(plan_json(study, result), indent=2) + "\n")
+    atomic_write_text(out / "plan.md", plan_markdown(study, result))
+    plot_front(study, result, out / "front.png")

@@ -1,0 +1,1031 @@
+r"""Fitting a lab frequency-response table: $f$, $Q$, gain, delay slope and reference phase.
+
+The model is `fitting.table.model.response_model`, the start `fitting.table.start`, the
+result `fitting.table.result.ResponseFit`. A table identifies $f_0$, $Q$, $g$, the delay's
+slope and a reference phase, not a sweep's absolute $\varphi_e$; a delay not identified
+across a narrow band is held at 0 with a note. The fit is `fitting.solver.solve` on the
+real and imaginary residuals, iid or robust (Huber, `soft_l1`, with Huber's sandwich
+covariance); outliers are reported by file row, drift by lag-1 correlations. Several
+modes: as many as the residual's peak test, confirmed by an F test, finds, or `modes=N`.
+
+Public names: `fit_response_table`, `circle_sense`, `HUBER_C`, `LOSSES`, `GROSS_FACTOR`,
+`IDENTIFICATION_LIMITS`, `OUTLIER_SIGMA`, `MAX_MODES`, `MODES_ALPHA`, `MODES_CRITERION`.
+
+docs/design.md §5 ("Lab tables": fit and errors, quality, several modes).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import replace
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.stats
+from jaxtyping import Array, Float
+
+from gyrojax.errors import (
+    ConfigError,
+    FitNotConverged,
+    NotIdentified,
+    RecordingError,
+    ResonanceNotInSweep,
+)
+from gyrojax.table_io import ResponseTable
+
+from ..covariance import normal_inverse, robust_sigma
+from ..parameters import wrap_degrees
+from ..solver import ResidualProblem, solve
+from .model import response_model as response_model
+from .result import FORMATS
+from .result import IDENTIFIES as IDENTIFIES
+from .result import MODEL_NAME as MODEL_NAME
+from .result import OUTLIER_SIGMA as OUTLIER_SIGMA
+from .result import PARAMETER_UNITS as PARAMETER_UNITS
+from .result import ResponseFit as ResponseFit
+from .start import Layout, ModeCandidate, Start, mode_candidate, starting_point
+
+__all__ = [
+    "GROSS_FACTOR",
+    "HUBER_C",
+    "IDENTIFICATION_LIMITS",
+    "IDENTIFIES",
+    "LOSSES",
+    "MODEL_NAME",
+    "OUTLIER_SIGMA",
+    "PARAMETER_UNITS",
+    "ResponseFit",
+    "fit_response_table",
+    "response_model",
+]
+
+HUBER_C = 1.345
+"""Huber's threshold in units of the scale: 95 % efficiency for Gaussian noise."""
+LOSSES = ("huber", "soft_l1")
+GROSS_FACTOR = 100.0
+"""A row with $|z|$ above this many times the resonance's peak is no measurement of it: the
+least-squares fit refuses the table (`RecordingError`), the robust fit leaves the row
+out (its square would swamp the cost's precision)."""
+PRECISION_FLOOR = 1e-12
+"""The smallest noise scale, relative to the peak, taken as noise (below it the residual
+is rounding: a table computed from the model)."""
+ROBUST_PASSES = 6
+"""At most this many robust solves, re-estimating the scale between them."""
+MAX_MODES = 4
+"""The most modes `fit_response_table` chooses by itself (`modes=N` fits any number)."""
+MODES_ALPHA = 1e-3
+"""The false-alarm probability of the modes test over its whole grid of trials."""
+MODES_GRID = (400, 40)
+"""Trial frequencies × linewidths of the residual's peak test (`mode_candidate`)."""
+MODES_EXPLAINED = 0.9
+"""A further mode must leave a residual at the noise reference (repeats or second
+differences, `fitting.table.quality.point_noise`) within `MODES_LEFT_SD` of its spread,
+or remove at least this fraction of the residual's excess over it: a misfit of the peak's
+shape (a nonlinear or drifting resonance) that a second resonance only partly mimics is
+not taken for one."""
+MODES_LEFT_SD = 3.0
+MODES_CRITERION = (
+    "the residual's peak test (the best resonator in the residual, chi2 with 2 dof against "
+    "the noise, Bonferroni over its grid at 1e-3), confirmed by an F test of the fit with "
+    "the mode, which must leave a residual at the noise or remove 90 % of its excess"
+)
+IDENTIFICATION_LIMITS = {
+    "f_hz": "the linewidth f/Q",
+    "Q": "Q/2",
+    "gain": "gain/2",
+    "delay_slope_s": "1/(4 f): the delay's phase at the resonance known to worse than ±90°",
+    "reference_phase_deg": "90°",
+}
+"""A converged fit is refused with `NotIdentified` when a std exceeds these (or is not
+finite): beyond them the linearisation the std comes from means nothing."""
+
+
+# --- the fit ----------------------------------------------------------------------
+
+
+def fit_response_table(
+    table: ResponseTable,
+    *,
+    fit_background: bool = True,
+    fit_delay: bool | None = None,
+    robust: bool = False,
+    loss: str = "huber",
+    reference_freq_hz: float | None = None,
+    max_evaluations: int = 2000,
+    conjugate: bool | None = None,
+    modes: int | None = None,
+) -> ResponseFit:
+    """Fit the steady-state resonator model to a frequency-response table.
+
+    **Arguments:**
+
+    - `table`: the `ResponseTable` (any row order; frequencies may repeat).
+    - `fit_background`: fit the complex feedthrough $b$ (default) or hold it at 0.
+    - `fit_delay`: `True` fits the delay slope $\\tau$ (`NotIdentified` if the band cannot
+      resolve it), `False` holds it at 0, `None` (default) fits it and, when the band
+      cannot resolve it, holds it at 0 and says so in the notes. Across a band a few
+      linewidths wide a delay is degenerate with the background to first order
+      ($-i\\alpha\\delta L = \\tfrac{\\alpha f_0}{2Q}(L - 1)$ for a Lorentzian $L$ and phase
+      slope $\\alpha$), so most resonance tables cannot; holding it at 0 then changes the
+      other parameters by a fraction $\\pi\\tau f_0/Q$ of the peak, far below the noise.
+    - `robust`: down-weight outliers with a robust loss (module docstring).
+    - `loss`: the robust loss, `"huber"` (default) or `"soft_l1"`; used when `robust`.
+    - `reference_freq_hz`: $f_\\mathrm{ref}$ of the reference phase; default the table
+      frequency with the largest response.
+    - `max_evaluations`: the solver's budget of model evaluations (per pass).
+    - `conjugate`: `True` fits the complex conjugate of the table (an instrument whose
+      phase convention is $e^{+i\\omega t}$), `False` the table as it is, `None`
+      (default) decides from the sense in which the response circles with frequency
+      (module docstring) and says so in a note when it conjugates.
+    - `modes`: fit this many resonances (each its own f, Q, gain and phase under the
+      common delay and background), or `None` (default): as many as the residual holds,
+      up to `MAX_MODES`, by `MODES_CRITERION` (a mode the test finds but a fit with it
+      cannot identify is `NotIdentified`, naming its frequency).
+
+    **Returns:** a `ResponseFit`.
+
+    **Raises:** `RecordingError` (fewer distinct frequencies than parameters),
+    `ResonanceNotInSweep`, `FitNotConverged`, `NotIdentified` (module docstring);
+    `ConfigError` for a bad argument.
+    """
+    t0 = time.perf_counter()
+    if loss not in LOSSES:
+        raise ConfigError(f"loss must be one of {', '.join(LOSSES)}, got {loss!r}")
+    if isinstance(max_evaluations, bool) or not isinstance(max_evaluations, int):
+        raise ConfigError(f"max_evaluations must be an integer, got {max_evaluations!r}")
+    if max_evaluations < 1:
+        raise ConfigError(f"max_evaluations must be >= 1, got {max_evaluations}")
+    if fit_delay not in (None, True, False):
+        raise ConfigError(f"fit_delay must be True, False or None, got {fit_delay!r}")
+    if conjugate not in (None, True, False):
+        raise ConfigError(f"conjugate must be True, False or None, got {conjugate!r}")
+    table = _with_convention(table, conjugate)
+    if reference_freq_hz is not None and not (
+        isinstance(reference_freq_hz, int | float)
+        and math.isfinite(reference_freq_hz)
+        and reference_freq_hz >= 0
+    ):
+        raise ConfigError(
+            f"reference_freq_hz must be a finite number >= 0, got {reference_freq_hz!r}"
+        )
+    if modes is not None and (isinstance(modes, bool) or not isinstance(modes, int) or modes < 1):
+        raise ConfigError(f"modes must be an integer >= 1 or None (chosen), got {modes!r}")
+    kw = dict(
+        fit_background=bool(fit_background),
+        robust=bool(robust),
+        loss=loss,
+        reference_freq_hz=reference_freq_hz,
+        max_evaluations=max_evaluations,
+    )
+    result = _fit_delay_or_not(table, fit_delay, kw)
+    # A robust fit's down-weighted residual is not the white noise the peak test assumes
+    # (a spike left a 12σ "mode" in a one-mode test table): it chooses no modes itself.
+    want = (1 if robust else MAX_MODES) if modes is None else modes
+    while result.n_modes < want:
+        test = _another_mode(table, result)
+        if modes is None and not test["found"]:
+            break
+        cand = test["candidate"]
+        try:
+            more = _fit_delay_or_not(
+                table, fit_delay, {**kw, "previous": result, "candidate": cand}
+            )
+        except (NotIdentified, FitNotConverged, ResonanceNotInSweep, RecordingError) as e:
+            n = result.n_modes
+            raise NotIdentified(
+                f"{table.name}: the residual of the {n}-mode fit holds another resonance "
+                f"near {cand.f_hz:.6g} Hz (Q ~ {cand.Q:.3g}, "
+                f"{math.sqrt(test['statistic']):.3g}σ), but a {n + 1}-mode fit does not "
+                f"identify it: {str(e).split(': ', 1)[-1]}"
+                + (f"; modes={n} (CLI --modes {n}) fits {n} anyway" if modes is None else "")
+            ) from e
+        if modes is None:
+            verdict = _accept_mode(result, more, test)
+            if not verdict["accepted"] and verdict["f_passed"] and more.n_modes < want:
+                # Several modes: one more may explain only part; two more a white residual.
+                ahead = _look_ahead(table, fit_delay, kw, result, more)
+                if ahead is not None:
+                    more, verdict = ahead
+            if not verdict["accepted"]:
+                result = replace(
+                    result,
+                    notes=(*result.notes, verdict["note"]),
+                    quality=replace(result.quality, modes_test=verdict["record"]),
+                )
+                break
+            more = replace(more, quality=replace(more.quality, modes_test=verdict["record"]))
+        result = more
+    if modes is not None:
+        test = _another_mode(table, result)
+        if test["found"]:
+            c = test["candidate"]
+            result = replace(
+                result,
+                notes=(
+                    *result.notes,
+                    f"the residual of this {result.n_modes}-mode fit holds another resonance "
+                    f"near {c.f_hz:.6g} Hz (Q ~ {c.Q:.3g}; the residual's peak test "
+                    f"{test['statistic']:.3g} > {test['threshold']:.3g}): modes=None (CLI "
+                    f"--modes auto) decides whether to fit it",
+                ),
+            )
+    if modes is None and result.n_modes > 1:
+        result = replace(
+            result,
+            notes=(
+                *result.notes,
+                f"{result.n_modes} modes are fitted: the residual of the "
+                f"{result.n_modes - 1}-mode fit held another resonance "
+                f"(chosen by {MODES_CRITERION}); modes=1 (CLI --modes 1) fits one",
+            ),
+        )
+    return replace(result, wall_s=time.perf_counter() - t0)
+
+
+def _fit_delay_or_not(table: ResponseTable, fit_delay, kw) -> ResponseFit:
+    """`_fit_once` with the delay fitted, held, or (None) fitted where the band resolves it."""
+    if fit_delay is not None:
+        return _fit_once(table, fit_delay=fit_delay, **kw)
+    previous = kw.get("previous")
+    if previous is not None and "delay_slope_s" in previous.fixed:
+        # The delay was held for fewer modes: one more mode does not resolve it better.
+        return _fit_once(table, fit_delay=False, **kw)
+    try:
+        return _fit_once(table, fit_delay=True, **kw)
+    except (NotIdentified, RecordingError) as e:
+        # RecordingError: too few frequencies for the delay's extra parameter.
+        result = _fit_once(table, fit_delay=False, **kw)
+        if isinstance(e, NotIdentified) and e.parameters == ("delay_slope_s",):
+            f_hz = result.value("f_hz")
+            why = (
+                f"fitted, tau = {e.value:.3g} ± {e.std:.3g} s: its phase at "
+                f"the resonance, 360 f tau, is known only to ±{360 * f_hz * e.std:.3g}°"
+            )
+        else:
+            why = "with it fitted: " + str(e).split(": ", 1)[-1]
+        return replace(
+            result,
+            notes=(
+                *result.notes,
+                f"the delay slope is not identified by this band and is held at 0 "
+                f"(reference_phase_deg includes the delay's phase at reference_freq_hz; "
+                f"across a few linewidths a delay looks like a background); {why}",
+            ),
+        )
+
+
+def _start_from(previous: ResponseFit, st: Start, cand: ModeCandidate | None, fit_delay):
+    """The start of a fit with the modes of `previous` (at its values) and `cand`."""
+    v = previous.value
+    tau = v("delay_slope_s") if fit_delay else 0.0
+    extra = tuple(
+        (v(f"f_hz_{k}"), v(f"Q_{k}"), v(f"gain_{k}"), v(f"reference_phase_deg_{k}"))
+        for k in range(2, previous.n_modes + 1)
+    )
+    if cand is not None:
+        extra = (*extra, cand.start(tau, previous.reference_freq_hz))
+    return replace(
+        st,
+        f_hz=v("f_hz"),
+        Q=v("Q"),
+        gain=v("gain"),
+        tau_s=tau,
+        phase_deg=v("reference_phase_deg"),
+        background=complex(v("background_re"), v("background_im")),
+        reference_freq_hz=previous.reference_freq_hz,
+        extra=extra,
+    )
+
+
+def _look_ahead(table, fit_delay, kw, fewer: ResponseFit, more: ResponseFit):
+    """`(fit, verdict)` with two modes more than `fewer` when the second of them is found
+    by the peak test and leaves a residual at the noise (`_accept_mode`'s `white`), else
+    None."""
+    test = _another_mode(table, more)
+    if not test["found"]:
+        return None
+    try:
+        two = _fit_delay_or_not(
+            table, fit_delay, {**kw, "previous": more, "candidate": test["candidate"]}
+        )
+    except (NotIdentified, FitNotConverged, ResonanceNotInSweep, RecordingError, OverflowError):
+        return None
+    verdict = _accept_mode(more, two, test)
+    if not (verdict["f_passed"] and verdict["white"]):
+        return None
+    return two, verdict
+
+
+def _another_mode(table: ResponseTable, result: ResponseFit) -> dict:
+    r"""The residual's peak test: the resonator closest to the residual (`mode_candidate`)
+    and its $T = \Delta\mathrm{RSS}/\sigma^2$ ($\chi^2_2$ for one trial under white noise,
+    σ the fit's noise) against $2\ln(M/\alpha)$, α = `MODES_ALPHA` over the M trials of
+    the grid (Bonferroni)."""
+    order = np.argsort(table.freq_hz, kind="stable")
+    f = np.asarray(table.freq_hz, dtype=np.float64)[order]
+    res = np.asarray(result.residual)[order]
+    keep = ~np.isin(np.asarray(table.rows)[order], np.asarray(result.outlier_rows, int))
+    sigma = float(result.noise)
+    if result.loss != "linear" and sigma > 0:
+        # A robust fit's residual enters as its loss sees it: each component clipped at the
+        # Huber threshold, so a spike it down-weights cannot pose as a resonance.
+        c = HUBER_C * sigma
+        res = np.clip(res.real, -c, c) + 1j * np.clip(res.imag, -c, c)
+    cand = mode_candidate(f[keep], res[keep], n_freq=MODES_GRID[0], n_q=MODES_GRID[1])
+    if cand is None or not sigma > 0:
+        return {"found": False, "candidate": cand, "statistic": 0.0, "threshold": math.inf}
+    stat = cand.delta_rss / sigma**2
+    threshold = 2.0 * math.log(MODES_GRID[0] * MODES_GRID[1] / MODES_ALPHA)
+    return {"found": stat > threshold, "candidate": cand, "statistic": stat, "threshold": threshold}
+
+
+def _accept_mode(fewer: ResponseFit, more: ResponseFit, test: dict) -> dict:
+    r"""Whether the fit with one mode more is the table's description (`MODES_CRITERION`):
+    an F test of the residual sums, $F = (\Delta\mathrm{RSS}/4)/(\mathrm{RSS}'/\nu')$
+    against the same Bonferroni level as the peak test, and the new mode explaining at
+    least `MODES_EXPLAINED` of the residual's excess over the noise reference (a smooth
+    misfit that a resonance only partly mimics is no mode)."""
+    q0, q1 = fewer.quality, more.quality
+    dof0, dof1 = fewer.diagnostics["dof"], more.diagnostics["dof"]
+    rss0, rss1 = q0.sigma_residual**2 * dof0, q1.sigma_residual**2 * dof1  # peak units
+    f_stat = ((rss0 - rss1) / 4.0) / (rss1 / dof1) if rss1 > 0 else math.inf
+    f_limit = float(scipy.stats.f.isf(MODES_ALPHA / (MODES_GRID[0] * MODES_GRID[1]), 4, dof1))
+    # What is left above the noise reference, against its own spread (chi2 and the
+    # reference's uncertainty): white noise leaves 0 ± sd.
+    ref, ref_dof = q1.sigma_reference, q1.reference_dof
+    if math.isfinite(ref) and ref > 0 and ref_dof > 0:
+        left = rss1 - dof1 * ref**2
+        sd = ref**2 * math.sqrt(2.0 * dof1 + 2.0 * dof1**2 / ref_dof)
+        excess = rss0 - dof0 * ref**2
+        explained = (rss0 - rss1) / excess if excess > 0 else 1.0
+        white = left <= MODES_LEFT_SD * sd
+    else:
+        explained, white = 1.0, True
+    accepted = f_stat > f_limit and (white or explained >= MODES_EXPLAINED)
+    cand = test["candidate"]
+    k = more.n_modes
+    record = {
+        "criterion": MODES_CRITERION,
+        "candidate_f_hz": cand.f_hz,
+        "candidate_Q": cand.Q,
+        "peak_statistic": test["statistic"],
+        "peak_threshold": test["threshold"],
+        "f_statistic": f_stat,
+        "f_limit": f_limit,
+        "explained_fraction": explained,
+        "explained_limit": MODES_EXPLAINED,
+        "accepted": bool(accepted),
+    }
+    note = (
+        f"the residual has structure near {cand.f_hz:.6g} Hz that one more resonance "
+        + (
+            f"would describe only in part ({100 * explained:.0f} % of the residual's excess "
+            f"over the noise)"
+            if f_stat > f_limit
+            else f"does not describe (F = {f_stat:.3g} ≤ {f_limit:.3g})"
+        )
+        + f": no further mode is fitted (a peak whose shape is not a resonator's: a "
+        f"nonlinear or drifting resonance?), the misfit widens the std; modes={k} "
+        f"(CLI --modes {k}) fits {k} modes anyway"
+    )
+    return {
+        "accepted": bool(accepted),
+        "f_passed": bool(f_stat > f_limit),
+        "white": bool(white),
+        "record": record,
+        "note": note,
+    }
+
+
+def circle_sense(freq_hz, response) -> float:
+    """The signed area (shoelace) of the response's path in frequency order, closed,
+    in units of the largest $|z - \bar z|^2$: negative for this model's convention
+    (the circle is traversed clockwise as $f$ rises), positive for $e^{+i\\omega t}$."""
+    f = np.asarray(freq_hz, dtype=np.float64)
+    z = np.asarray(response, dtype=np.complex128)
+    fu, inv = np.unique(f, return_inverse=True)
+    zu = np.zeros(fu.size, dtype=np.complex128)
+    np.add.at(zu, inv, z)
+    zu /= np.bincount(inv)
+    zc = zu - np.mean(zu)
+    scale = float(np.max(np.abs(zc)) ** 2)
+    if not scale > 0:
+        return 0.0
+    area = 0.5 * float(np.sum((np.conj(zc) * np.roll(zc, -1)).imag))
+    return area / scale
+
+
+def _with_convention(table: ResponseTable, conjugate: bool | None) -> ResponseTable:
+    r"""The table in this model's $e^{-i\omega t}$ convention, with a note if conjugated."""
+    if conjugate is None:
+        conjugate = circle_sense(table.freq_hz, table.response) > 0.0
+        why = (
+            "the response circles counter-clockwise as the frequency rises (its phase rises "
+            "through the resonance): the instrument's phase convention is e^{+i omega t}, "
+            "so the fit is of the table's complex conjugate (detected from the circle's sense; "
+            "conjugate=False, CLI --no-conjugate, fits the table as it is)"
+        )
+    else:
+        why = (
+            "the fit is of the table's complex conjugate, as conjugate=True (CLI --conjugate) says"
+        )
+    if not conjugate:
+        return table
+    return replace(
+        table,
+        response=np.conj(table.response),
+        notes=(
+            *table.notes,
+            why + "; reference_phase_deg and background_im are those of the conjugate",
+        ),
+    )
+
+
+def _fit_once(
+    table: ResponseTable,
+    *,
+    fit_background: bool,
+    fit_delay: bool,
+    robust: bool,
+    loss: str,
+    reference_freq_hz: float | None,
+    max_evaluations: int,
+    previous: ResponseFit | None = None,
+    candidate: ModeCandidate | None = None,
+) -> ResponseFit:
+    """One fit with a fixed set of parameters (`fit_response_table`'s arguments); with
+    `previous` and `candidate`, one mode more than `previous`, started from its values."""
+    name = table.name
+    order = np.argsort(table.freq_hz, kind="stable")
+    f = np.asarray(table.freq_hz, dtype=np.float64)[order]
+    z = np.asarray(table.response, dtype=np.complex128)[order]
+    rows = np.asarray(table.rows)[order]
+    n_modes = 1 if previous is None else previous.n_modes + (candidate is not None)
+    lay = Layout(fit_delay, fit_background, n_modes)
+    p = lay.p
+    n_distinct = int(np.unique(f).size)
+    if n_distinct < p:
+        raise RecordingError(
+            f"{name}: {n_distinct} distinct frequencies (in {f.size} rows) are fewer than the "
+            f"{p} parameters fitted ({', '.join(lay.names)}); a table needs at least {p}, "
+            f"and many more across the resonance for useful errors"
+        )
+    st = starting_point(f, z, rows, name, lay, reference_freq_hz)
+    if previous is not None:
+        st = _start_from(previous, st, candidate, fit_delay)
+    notes = list(table.notes)
+    gross = np.abs(z) > GROSS_FACTOR * st.scale
+    if np.any(gross):
+        k = int(np.flatnonzero(gross)[0])
+        cols = table.columns
+        where = (
+            f"column '{cols['amplitude']}'"
+            if "amplitude" in cols
+            else f"columns '{cols.get('x', 'x')}', '{cols.get('y', 'y')}'"
+        )
+        ratio = abs(z[k]) / st.scale
+        if not robust:
+            raise RecordingError(
+                f"{name}: row {rows[k]}, {where}: |z| = {abs(z[k]):.4g} is {ratio:.3g} times "
+                f"the resonance's peak response ({st.scale:.4g}): a corrupted value? Remove "
+                f"the row, or fit with robust=True (CLI --robust), which leaves such rows out"
+                + (f" ({int(gross.sum())} rows are)" if gross.sum() > 1 else "")
+            )
+        gross_rows = ", ".join(str(int(x)) for x in np.sort(rows[gross])[:10])
+        one = int(gross.sum()) == 1
+        notes.append(
+            f"{'row' if one else 'rows'} {gross_rows} (|z| above {GROSS_FACTOR:g} times the "
+            f"resonance's peak response) {'is' if one else 'are'} left out of the fit"
+        )
+        f_fit, z_fit = f[~gross], z[~gross]
+        if np.unique(f_fit).size < p:
+            raise RecordingError(
+                f"{name}: without the rows left out, {np.unique(f_fit).size} distinct "
+                f"frequencies are fewer than the {p} parameters fitted"
+            )
+    else:
+        f_fit, z_fit = f, z
+    problem = _Problem(f_fit, z_fit, lay, st)
+    theta0 = lay.theta0(st)
+    n = 2 * f_fit.size
+
+    if not robust:
+        sol = _solve(problem, theta0, "linear", 1.0, max_evaluations, name)
+        nfev = int(sol.nfev)
+        used_loss = "linear"
+    else:
+        s = robust_sigma(problem.residual(theta0))
+        theta, nfev = theta0, 0
+        for _ in range(ROBUST_PASSES):
+            scale = max(s, PRECISION_FLOOR)
+            sol = _solve(problem, theta, loss, HUBER_C * scale, max_evaluations, name)
+            nfev += int(sol.nfev)
+            theta = sol.x
+            s_new = robust_sigma(sol.fun)
+            done = abs(s_new - s) <= 1e-3 * s
+            s = s_new
+            if done:
+                break
+        used_loss = loss
+    theta = np.asarray(sol.x, dtype=np.float64)
+    r = problem.residual(theta)
+    J = problem.jacobian(theta)
+    inv = normal_inverse(J)
+    s_mad = robust_sigma(r)
+    s_floor = max(s_mad, PRECISION_FLOOR)
+    if not robust:
+        sigma = math.sqrt(float(r @ r) / (n - p))
+        cov_theta = sigma**2 * inv
+        noise = sigma * st.scale
+    else:
+        u = r / s_floor
+        psi, dpsi = _psi(u, loss)
+        m = float(np.mean(dpsi))
+        if not m > 0:
+            raise NotIdentified(
+                f"{name}: every residual lies beyond the robust loss's threshold; the robust "
+                f"fit has no information (fit without robust=True to see why)"
+            )
+        k = 1.0 + (p / n) * float(np.var(dpsi)) / m**2
+        cov_theta = k**2 * (float(np.sum(psi**2)) / (n - p)) / m**2 * s_floor**2 * inv
+        noise = s_floor * st.scale
+
+    from .quality import assess
+
+    clip_at = OUTLIER_SIGMA * max(robust_sigma(r), PRECISION_FLOOR)
+    cov_widened, quality, _ = assess(f_fit, J, r, cov_theta, p, clip_at)
+    _, cov_unwidened, _ = _reported(theta, cov_theta, lay, st)
+    values, cov, names = _reported(theta, cov_widened, lay, st)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.sqrt(np.diag(cov)) / np.sqrt(np.diag(cov_unwidened))
+    inflation = {
+        nm: float(ratio[i]) if np.isfinite(ratio[i]) else 1.0 for i, nm in enumerate(names)
+    }
+    quality = replace(
+        quality,
+        std_inflation=max(v for k, v in inflation.items() if _base(k) in ("f_hz", "Q", "gain")),
+        std_inflation_by_parameter=inflation,
+    )
+    get = dict(zip(names, values, strict=True))
+    for sfx in ["", *(f"_{k}" for k in range(2, lay.n_modes + 1))]:
+        f0, q = get["f_hz" + sfx], get["Q" + sfx]
+        lo, hi = f0 - 0.5 * f0 / q, f0 + 0.5 * f0 / q
+        if lo < f[0] or hi > f[-1]:
+            which = "resonance" if lay.n_modes == 1 else f"mode {sfx[1:] or 1}"
+            raise ResonanceNotInSweep(
+                f"{name}: the fitted {which} f = {f0:.6f} Hz with half-power points "
+                f"{lo:.6f}–{hi:.6f} Hz (Q = {q:.4g}) is not inside the table's band "
+                f"{f[0]:.6f}–{f[-1]:.6f} Hz: a table must hold both half-power points"
+            )
+    span = float(f[-1] - f[0])
+    _check_identified(name, names, values, cov)
+
+    r_all = _Problem(f, z, lay, st).residual(theta) if np.any(gross) else r
+    res_sorted = -(r_all[: f.size] + 1j * r_all[f.size :])  # data - model, peak units
+    residual = np.empty_like(res_sorted)
+    residual[order] = res_sorted
+    mag = np.abs(res_sorted) / s_floor
+    outliers = tuple(sorted(int(x) for x in rows[mag > OUTLIER_SIGMA]))
+    clip = OUTLIER_SIGMA * s_floor
+    fitted = np.empty_like(gross)
+    fitted[order] = ~gross
+    if s_mad > PRECISION_FLOOR:
+        rho_rows = _lag1(_clip(residual[fitted], clip))
+        rho_freq = _lag1(_clip(res_sorted[~gross], clip))
+    else:  # a table without noise: the residual is rounding, its correlation means nothing
+        rho_rows = rho_freq = 0.0
+    rho_limit = 4.0 / math.sqrt(n)
+    monotone = bool(np.all(np.diff(table.freq_hz) >= 0) or np.all(np.diff(table.freq_hz) <= 0))
+
+    if outliers:
+        shown = ", ".join(str(x) for x in outliers[:10]) + (" ..." if len(outliers) > 10 else "")
+        one = len(outliers) == 1
+        which = f"row {shown} lies" if one else f"rows {shown} lie"
+        it, they = ("it", "it inflates") if one else ("them", "they inflate")
+        if robust:
+            notes.append(
+                f"{which} more than {OUTLIER_SIGMA:g} robust σ from the model; the {loss} "
+                f"loss down-weights {it}"
+            )
+        else:
+            notes.append(
+                f"{which} more than {OUTLIER_SIGMA:g} robust σ from the model; {they} the "
+                f"residual σ and every std: check {it}, or fit with robust=True (CLI --robust)"
+            )
+    notes += _drift_notes(rho_rows, rho_freq, rho_limit, monotone, quality)
+    if fit_delay:
+        i_tau = names.index("delay_slope_s")
+        tau, tau_s = get["delay_slope_s"], math.sqrt(max(cov[i_tau, i_tau], 0.0))
+        if abs(tau) < 2.0 * tau_s:
+            notes.append(
+                f"the delay slope is not resolved by this band: tau = {tau * 1e6:.3g} ± "
+                f"{tau_s * 1e6:.3g} µs (a phase change of ±{360 * tau_s * span:.3g}° across "
+                f"the {span:.4g} Hz span); fit_delay=False holds it at 0 if it is known to "
+                f"be small"
+            )
+
+    fixed = {}
+    if not fit_delay:
+        fixed["delay_slope_s"] = 0.0
+    if not fit_background:
+        fixed["background_re"] = 0.0
+        fixed["background_im"] = 0.0
+    diagnostics = {
+        "points": int(f.size),
+        "points_fitted": int(f_fit.size),
+        "distinct_frequencies": int(np.unique(f_fit).size),
+        "band_hz": [float(f[0]), float(f[-1])],
+        "dof": int(n - p),
+        "noise_mad": float(s_mad * st.scale),
+        "lag1_correlation_rows": float(rho_rows),
+        "lag1_correlation_freq": float(rho_freq),
+        "lag1_limit": float(rho_limit),
+    }
+    start = {
+        "f_hz": st.f_hz,
+        "Q": st.Q,
+        "gain": st.gain,
+        "delay_slope_s": st.tau_s,
+        "reference_phase_deg": st.phase_deg,
+        "background_re": st.background.real,
+        "background_im": st.background.imag,
+    }
+    return ResponseFit(
+        names=names,
+        values=values,
+        covariance=cov,
+        fixed=fixed,
+        reference_freq_hz=st.reference_freq_hz,
+        converged=True,
+        iterations=nfev,
+        residual_rms=float(np.sqrt(np.mean(r**2))) * st.scale,
+        noise=float(noise),
+        loss=used_loss,
+        outlier_rows=outliers,
+        diagnostics=diagnostics,
+        start=start,
+        input=name,
+        quality=quality,
+        covariance_unwidened=cov_unwidened,
+        columns=dict(table.columns),
+        phase_unit=table.phase_unit,
+        notes=tuple(notes),
+        residual=residual * st.scale,
+    )
+
+
+class _Problem:
+    """Residuals (model − data, in units of the peak) and their analytic Jacobian."""
+
+    def __init__(self, f, z, lay: Layout, st: Start):
+        self.f, self.z, self.lay, self.st = f, z, lay, st
+        self.w = 2.0 * math.pi * f
+
+    def _modes(self, theta):
+        """`(w0, q, h, z)` of each mode, `z` its term in units of the peak (with the delay)."""
+        lay, st = self.lay, self.st
+        tau = theta[lay.i_tau] * 1e-6 if lay.fit_delay else 0.0
+        rot = np.exp(-2j * math.pi * (self.f - st.reference_freq_hz) * tau)
+        starts = [(st.f_hz, st.Q, st.gain, st.phase_deg), *st.extra]
+        at = [(0, 1, 2, lay.i_phi)] + [
+            tuple(lay.i_extra + 4 * k + j for j in range(4)) for k in range(len(st.extra))
+        ]
+        out = []
+        for (f_s, q_s, g_s, phi_s), (i_f, i_q, i_g, i_p) in zip(starts, at, strict=True):
+            f0 = f_s + theta[i_f]
+            q = q_s * math.exp(min(max(theta[i_q], -50.0), 50.0))
+            g = g_s * math.exp(min(max(theta[i_g], -50.0), 50.0))
+            phi = math.radians(phi_s + theta[i_p])
+            w0 = 2.0 * math.pi * f0
+            h = 1.0 / ((w0 - self.w) * (w0 + self.w) + 1j * self.w * w0 / q)
+            out.append((w0, q, h, g * h * rot * np.exp(-1j * phi) / st.scale))
+        return out
+
+    def residual(self, theta) -> np.ndarray:
+        lay = self.lay
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            theta = np.asarray(theta, dtype=np.float64)
+            d = sum(m[3] for m in self._modes(theta)) - self.z / self.st.scale
+            if lay.fit_background:
+                d = d + complex(theta[lay.i_b], theta[lay.i_b + 1])
+        return np.concatenate([d.real, d.imag])
+
+    def jacobian(self, theta) -> np.ndarray:
+        lay = self.lay
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            modes = self._modes(np.asarray(theta, dtype=np.float64))
+            w = self.w
+
+            def mode_columns(w0, q, h, zr):
+                return [
+                    zr * h * (-(2.0 * w0 + 1j * w / q)) * 2.0 * math.pi,  # d/d f0 (Hz)
+                    zr * h * (1j * w * w0 / q),  # d/d ln Q
+                    zr,  # d/d ln g
+                ]
+
+            cols = mode_columns(*modes[0])
+            if lay.fit_delay:
+                zsum = sum(m[3] for m in modes)
+                cols.append(zsum * (-2j * math.pi * (self.f - self.st.reference_freq_hz)) * 1e-6)
+            cols.append(modes[0][3] * (-1j * math.pi / 180.0))  # d/d phi (deg)
+            if lay.fit_background:
+                one = np.ones_like(modes[0][3])
+                cols += [one, 1j * one]
+            for m in modes[1:]:
+                cols += [*mode_columns(*m), m[3] * (-1j * math.pi / 180.0)]
+            c = np.stack(cols, axis=-1)
+        return np.concatenate([c.real, c.imag], axis=0)
+
+
+def _solve(problem: _Problem, theta0, loss, f_scale, max_evaluations, name):
+    """The one nonlinear solve of a table fit (`_solve_table`), checked."""
+    r0 = problem.residual(theta0)
+    if not np.all(np.isfinite(r0)):
+        raise FitNotConverged(f"{name}: the model is not finite at the starting point")
+    sol = _solve_table(problem, theta0, loss, f_scale, max_evaluations)
+    if sol.status <= 0 or not np.all(np.isfinite(sol.x)):
+        raise FitNotConverged(
+            f"{name}: least squares stopped after {sol.nfev} evaluations without meeting "
+            f"its tolerance ({sol.message})"
+        )
+    return sol
+
+
+class _TableProblem(ResidualProblem):
+    r"""`_Problem`'s residual in jax.numpy, each entry weighted by `weights` (IRLS).
+
+    $\theta$ as `Layout` orders it; `start` holds $f_0$, $Q_0$, $g_0$, $\varphi_0$,
+    $f_\mathrm{ref}$ and the peak scale of the `Start`.
+    """
+
+    theta0: Float[Array, " p"]
+    scale: Float[Array, " p"]
+    f: Float[Array, " n"]
+    z: Float[Array, "2 n"]  # real and imaginary parts, in units of the peak
+    weights: Float[Array, " m"]  # 2n: one per residual entry
+    start: Float[Array, " 6"]
+    i_tau: int | None = eqx.field(static=True)
+    i_phi: int = eqx.field(static=True)
+    i_b: int | None = eqx.field(static=True)
+    extra: Float[Array, "modes 4"]  # f, Q, gain, phase (deg) of each further mode's start
+    i_extra: int = eqx.field(static=True)
+
+    @classmethod
+    def of(cls, problem: _Problem, theta0, weights=None):
+        st, lay = problem.st, problem.lay
+        z = problem.z / st.scale
+        n = problem.f.size
+        return cls(
+            theta0=jnp.asarray(theta0, dtype=float),
+            scale=jnp.ones(len(theta0)),
+            f=jnp.asarray(problem.f, dtype=float),
+            z=jnp.stack([jnp.asarray(z.real), jnp.asarray(z.imag)]),
+            weights=jnp.ones(2 * n) if weights is None else jnp.asarray(weights),
+            start=jnp.array(
+                [st.f_hz, st.Q, st.gain, st.phase_deg, st.reference_freq_hz, st.scale], float
+            ),
+            i_tau=lay.i_tau,
+            i_phi=lay.i_phi,
+            i_b=lay.i_b,
+            extra=jnp.asarray(np.reshape(np.asarray(st.extra, float), (-1, 4))),
+            i_extra=lay.i_extra,
+        )
+
+    def residual_theta(self, theta):
+        f0_s, q_s, g_s, phi_s, f_ref, peak = self.start
+        f0 = f0_s + theta[0]
+        q = q_s * jnp.exp(jnp.clip(theta[1], -50.0, 50.0))
+        g = g_s * jnp.exp(jnp.clip(theta[2], -50.0, 50.0))
+        tau = 0.0 if self.i_tau is None else theta[self.i_tau] * 1e-6
+        phi = jnp.deg2rad(phi_s + theta[self.i_phi])
+        w, w0 = 2.0 * jnp.pi * self.f, 2.0 * jnp.pi * f0
+        h = 1.0 / ((w0 - w) * (w0 + w) + 1j * w * w0 / q)
+        zr = g * h * jnp.exp(-1j * phi)
+        for k in range(self.extra.shape[0]):
+            f_k, q_k, g_k, phi_k = self.extra[k]
+            t = theta[self.i_extra + 4 * k : self.i_extra + 4 * k + 4]
+            w_k = 2.0 * jnp.pi * (f_k + t[0])
+            q_k = q_k * jnp.exp(jnp.clip(t[1], -50.0, 50.0))
+            g_k = g_k * jnp.exp(jnp.clip(t[2], -50.0, 50.0))
+            h_k = 1.0 / ((w_k - w) * (w_k + w) + 1j * w * w_k / q_k)
+            zr = zr + g_k * h_k * jnp.exp(-1j * jnp.deg2rad(phi_k + t[3]))
+        zr = zr * jnp.exp(-2j * jnp.pi * (self.f - f_ref) * tau) / peak
+        if self.i_b is not None:
+            zr = zr + theta[self.i_b] + 1j * theta[self.i_b + 1]
+        d = jnp.concatenate([zr.real - self.z[0], zr.imag - self.z[1]])
+        return self.weights * d
+
+
+TABLE_NOISE_FLOOR = 1e-12
+"""Least noise the table solve reads its step lengths against, in units of the peak
+response: above the model's own round-off, so a noise-free table ends too."""
+
+TABLE_ATOL = 1e-3
+"""The table solve stops at a Gauss–Newton step of 1e-3 σ (cheap: one evaluation is a
+few hundred complex numbers), then takes the final step."""
+
+IRLS_RTOL = 1e-10
+"""A robust solve's reweighting ends when no weight moves by more than this."""
+
+
+@eqx.filter_jit
+def _solve_weighted(problem: _TableProblem, max_steps: int):
+    return solve(problem, max_steps=max_steps, atol=TABLE_ATOL, noise_floor=TABLE_NOISE_FLOOR)
+
+
+def _robust_weights(r, loss, f_scale):
+    r"""$\sqrt{\rho'(z)}$ at $z = (r/c)^2$: the weights whose least squares has the robust
+    loss's stationary point (scipy's `huber`, `soft_l1` applied to each entry)."""
+    z = (np.asarray(r) / f_scale) ** 2
+    if loss == "huber":
+        dr = np.where(z <= 1.0, 1.0, 1.0 / np.sqrt(np.maximum(z, 1.0)))
+    else:  # soft_l1
+        dr = 1.0 / np.sqrt(1.0 + z)
+    return np.sqrt(dr)
+
+
+def _solve_table(problem: _Problem, x0, loss, f_scale, max_evaluations):
+    """The nonlinear least-squares solve: `fitting.solver.solve` (optimistix), with a robust
+    loss by iteratively reweighted least squares. Returns a namespace with `x`, `fun`
+    (the unweighted residual), `nfev`, `status` (> 0: converged), `message`."""
+    import types
+
+    weights = None
+    x = np.asarray(x0, dtype=np.float64)
+    nfev = 0
+    for _ in range(1 if loss == "linear" else 100):
+        jp = _TableProblem.of(problem, x, weights)
+        out = jax.device_get(_solve_weighted(jp, max_evaluations))
+        nfev += int(out.num_steps)
+        if not bool(out.successful):
+            return types.SimpleNamespace(
+                x=np.asarray(out.theta),
+                fun=None,
+                nfev=nfev,
+                status=0,
+                message=f"no Gauss-Newton step under {TABLE_ATOL:g} std",
+            )
+        x = np.asarray(out.theta)
+        if loss == "linear":
+            break
+        new = _robust_weights(problem.residual(x), loss, f_scale)
+        moved = weights is not None and np.max(np.abs(new - weights)) <= IRLS_RTOL
+        weights = new
+        if moved:
+            break
+    return types.SimpleNamespace(
+        x=x, fun=problem.residual(x), nfev=nfev, status=1, message="converged"
+    )
+
+
+def _psi(u, loss):
+    """$\\psi$ and $\\psi'$ of the robust loss at standardised residuals `u`."""
+    c = HUBER_C
+    if loss == "huber":
+        return np.clip(u, -c, c), (np.abs(u) <= c).astype(np.float64)
+    t = 1.0 + (u / c) ** 2  # soft_l1: rho = 2 c^2 (sqrt(1 + (u/c)^2) - 1)
+    return u / np.sqrt(t), t**-1.5
+
+
+def _reported(theta, cov_theta, lay: Layout, st: Start):
+    """Values, covariance and names of the reported quantities (delta method): the fitted
+    parameters, then `bandwidth_hz`, `peak_amplitude` of each mode (`_2`, ... after the first)."""
+    p = lay.p
+    names = list(lay.names)
+    for k in range(1, lay.n_modes + 1):
+        sfx = "" if k == 1 else f"_{k}"
+        names += [f"bandwidth_hz{sfx}", f"peak_amplitude{sfx}"]
+    values = np.zeros(len(names))
+    D = np.zeros((len(names), p))
+    if lay.fit_delay:
+        values[lay.i_tau], D[lay.i_tau, lay.i_tau] = theta[lay.i_tau] * 1e-6, 1e-6
+    if lay.fit_background:
+        for k in (lay.i_b, lay.i_b + 1):
+            values[k], D[k, k] = theta[k] * st.scale, st.scale
+    starts = [(st.f_hz, st.Q, st.gain, st.phase_deg), *st.extra]
+    at = [(0, 1, 2, lay.i_phi)] + [
+        tuple(lay.i_extra + 4 * k + j for j in range(4)) for k in range(lay.n_modes - 1)
+    ]
+    for k, ((f_s, q_s, g_s, phi_s), (i_f, i_q, i_g, i_p)) in enumerate(
+        zip(starts, at, strict=True)
+    ):
+        f0 = f_s + theta[i_f]
+        # Clipped as the model clips them: a trial mode that wandered off stays finite here
+        # and is refused by the mode tests, not by an overflow.
+        q = q_s * math.exp(min(max(theta[i_q], -50.0), 50.0))
+        g = g_s * math.exp(min(max(theta[i_g], -50.0), 50.0))
+        w0 = 2.0 * math.pi * f0
+        values[i_f], D[i_f, i_f] = f0, 1.0
+        values[i_q], D[i_q, i_q] = q, q
+        values[i_g], D[i_g, i_g] = g, g
+        values[i_p], D[i_p, i_p] = wrap_degrees(phi_s + theta[i_p]), 1.0
+        j = p + 2 * k
+        bw = f0 / q
+        values[j], D[j, i_f], D[j, i_q] = bw, 1.0 / q, -bw
+        peak = g * q / w0**2
+        values[j + 1] = peak
+        D[j + 1, i_f], D[j + 1, i_q], D[j + 1, i_g] = -2.0 * peak / f0, peak, peak
+    with np.errstate(invalid="ignore"):
+        cov = D @ cov_theta @ D.T
+    return values, cov, tuple(names)
+
+
+def _base(name: str) -> str:
+    """`f_hz_2` -> `f_hz`: the quantity a mode's parameter is."""
+    head, _, tail = name.rpartition("_")
+    return head if tail.isdigit() and head else name
+
+
+def _check_identified(name, names, values, cov):
+    get = dict(zip(names, values, strict=True))
+    for i, n in enumerate(names):
+        if _base(n) in ("bandwidth_hz", "peak_amplitude"):
+            continue
+        var = cov[i, i]
+        if not (np.isfinite(var) and var >= 0):
+            raise NotIdentified(
+                f"{name}: {n} is not identified: its variance is {float(var)} (the table does "
+                f"not constrain it, or it is degenerate with another parameter)"
+            )
+    for i, n in enumerate(names):
+        s, v = math.sqrt(cov[i, i]), values[i]
+        base = _base(n)
+        sfx = n[len(base) :]
+        limit = {
+            "f_hz": get["f_hz" + sfx] / get["Q" + sfx] if base == "f_hz" else None,
+            "Q": 0.5 * v,
+            "gain": 0.5 * v,
+            "delay_slope_s": 90.0 / (360.0 * get["f_hz"]),
+            "reference_phase_deg": 90.0,
+        }.get(base)
+        if limit is not None and s > limit:
+            raise NotIdentified(
+                f"{name}: {n} = {v:{FORMATS[base]}} ± {s:.3g} is not identified by this table "
+                f"(refused when its std exceeds {IDENTIFICATION_LIMITS[base]}); "
+                + (
+                    "fit_delay=False holds the delay slope at 0 (a band this narrow cannot "
+                    "tell a delay from the background)"
+                    if n == "delay_slope_s"
+                    else "the table needs more points, or less noise, across the half-power band"
+                ),
+                parameters=(n,),
+                relative_std=float(s / abs(v)) if v else None,
+                value=float(v),
+                std=float(s),
+                reason="std",
+            )
+
+
+def _clip(r: np.ndarray, limit: float) -> np.ndarray:
+    if not limit > 0:
+        return r
+    mag = np.abs(r)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        factor = np.where(mag > limit, limit / mag, 1.0)
+    return r * factor
+
+
+def _lag1(r: np.ndarray) -> float:
+    den = float(np.sum(np.abs(r) ** 2))
+    if r.size < 2 or not den > 0:
+        return 0.0
+    return float(np.sum((np.conj(r[:-1]) * r[1:]).real)) / den
+
+
+def _drift_notes(rho_rows, rho_freq, limit, monotone, quality) -> list[str]:
+    k = quality.std_inflation
+    widened = (
+        f"every std is widened ×{k:.3g} (f, Q, gain: the largest; Newey–West in frequency "
+        f"order, the unwidened std kept as std_unwidened)"
+        if quality.widened
+        else "the std are not widened"
+    )
+
+    def inflation(rho):
+        return f"{k:.3g}"
+
+    def stat(rho, order):
+        return f"lag-1 correlation {rho:.2f} in {order} order, above the {limit:.2f} of iid noise"
+
+    rows_hi, freq_hi = rho_rows > limit, rho_freq > limit
+    if monotone and rows_hi:
+        return [
+            f"the residuals are correlated from one row to the next ({stat(rho_rows, 'row')}): "
+            f"drift between points or a model that does not describe the table; {widened}"
+        ]
+    notes = []
+    if rows_hi:
+        notes.append(
+            f"the residuals are correlated in acquisition order ({stat(rho_rows, 'row')}): "
+            f"drift between points; {widened}"
+        )
+    if freq_hi:
+        notes.append(
+            f"the residuals are correlated in frequency order ({stat(rho_freq, 'frequency')})"
+            f": the model does not describe the table (a second mode nearby, a background "
+            f"that is not constant, repeated frequencies that are copies?); {widened}"
+        )
+    return notes
