@@ -144,3 +144,23 @@ def test_compare_verdict_uses_the_most_complete_comparison():
     assert verdict({"corrected_z_score": 1.0, "posterior_predictive": None}).startswith(
         "verdict: CONSISTENT"
     )
+
+
+def test_import_fitting_is_lazy():
+    """`import fitting` loads no JAX, emcee or h5py: its public names load on first use,
+    and a name used gives the object of its module (with float64 on)."""
+    code = (
+        "import sys\n"
+        "import fitting\n"
+        "heavy = [m for m in ('jax', 'emcee', 'h5py', 'matplotlib') if m in sys.modules]\n"
+        "assert not heavy, heavy\n"
+        "from fitting.sweep.fit import fit_sweep\n"
+        "assert fitting.fit_sweep is fit_sweep\n"
+        "import jax\n"
+        "assert jax.config.jax_enable_x64\n"
+        "assert 'emcee' not in sys.modules, 'a least-squares fit imported emcee'\n"
+        "assert sorted(fitting.__all__) == sorted(set(fitting.__all__))\n"
+        "for name in fitting.__all__:\n"
+        "    getattr(fitting, name)\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=300)
