@@ -30,7 +30,8 @@ HERE = Path(__file__).resolve().parent
 def study_for(batch: int, seconds: float, n_dev: int):
     """The benchmark's study: `batch` settings of a_r (every trajectory differs)."""
     import numpy as np
-    from gyrojax.design.study import Axis, Study
+
+    from gyrojax.studies.study import Axis, Study
 
     amps = tuple(np.linspace(0.1, 0.5, batch))
     return Study(
@@ -62,8 +63,9 @@ def numba_reference(seconds: float, n_par: int):
         noise_sigma,
         reference_inputs,
     )
-    from gyrojax.design.batch import group_trajectories
-    from gyrojax.design.study import static_groups
+
+    from gyrojax.studies.batch import group_trajectories
+    from gyrojax.studies.study import static_groups
 
     study = study_for(8, seconds, 1)
     static, settings = static_groups(study)[0]
@@ -164,11 +166,11 @@ def measure(
     """
     import jax
     import numpy as np
-    from gyrojax.design.batch import group_trajectories
-    from gyrojax.design.study import static_groups
 
+    from gyrojax.studies.batch import group_trajectories
     from gyrojax.studies.runner import compiled_chunk, window_spec
     from gyrojax.studies.sharding import batch_mesh, batch_sharding, replicated, to_global
+    from gyrojax.studies.study import static_groups
 
     n_dev = jax.device_count()
     study = study_for(batch, seconds, n_dev)

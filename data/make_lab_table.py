@@ -2,7 +2,7 @@ r"""Regenerate `data/lab_table_example.csv`: a synthetic bench frequency-respons
 
 Simulated (seed `SEED`) as a lock-in sweeper records the paper's drive mode on the
 bench, from the analytic steady state written out below independently of
-`fitting.table_fit`: a delay slope and reference phase, a drive-to-sense feedthrough,
+`fitting.table.fit`: a delay slope and reference phase, a drive-to-sense feedthrough,
 white noise, an up sweep then a down re-sweep across the peak, a slow drift, one
 outlier row (`OUTLIER_ROW`). The values and why: docs/design.md §5 ("The bundled
 example table"). The same bytes on every platform; `tests/test_response_table.py`

@@ -20,14 +20,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import xarray as xr
-from gyrojax.design.batch import group_trajectories, take
-from gyrojax.design.study import Axis, Study, load_study, static_groups, study_from_dict
 
 from gyrojax import analytic
 from gyrojax.cli import main
 from gyrojax.errors import ConfigError
 from gyrojax.loop import LoopConfig, Telemetry, design_controller, run_closed_loop
 from gyrojax.scenario import paper_params
+from gyrojax.studies.batch import group_trajectories, take
 from gyrojax.studies.metrics import (
     WindowSpec,
     band_density_dph_rthz,
@@ -45,6 +44,7 @@ from gyrojax.studies.refine import (
 )
 from gyrojax.studies.results import build_dataset, read_dataset
 from gyrojax.studies.runner import run_study, window_spec
+from gyrojax.studies.study import Axis, Study, load_study, static_groups, study_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 

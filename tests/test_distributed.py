@@ -215,9 +215,8 @@ def _wait(procs, cwd: Path, timeout_s: float = TIMEOUT_S) -> list[int]:
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     """The tiny study (6 trajectories, 3 blocks of 2, 3 chunks) in-process, one device."""
-    from gyrojax.design.study import load_study
-
     from gyrojax.studies.runner import run_study
+    from gyrojax.studies.study import load_study
 
     folder = tmp_path_factory.mktemp("tiny")
     toml = folder / "tiny.toml"
@@ -262,9 +261,8 @@ def test_two_processes_give_the_one_process_study_bit_for_bit(tiny, tmp_path):
 def test_a_study_whose_process_dies_resumes(tiny, tmp_path):
     """Process 1 killed once it has saved a chunk: what the two saved resumes (here in
     one process, another process count) to the same numbers, recomputing less."""
-    from gyrojax.design.study import load_study
-
     from gyrojax.studies.runner import run_study
+    from gyrojax.studies.study import load_study
 
     toml, reference = tiny
     out = tmp_path / "dies"

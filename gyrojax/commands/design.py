@@ -169,7 +169,7 @@ def run(args) -> int:
     if note:
         print(f"note: {note}")
     start_distributed(args)  # before the first JAX computation
-    from ..design.study import load_study, quick_study
+    from ..studies.study import load_study, quick_study
 
     study = quick_study() if args.quick else load_study(args.config)
     if args.seed is not None:

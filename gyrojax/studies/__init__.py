@@ -14,14 +14,14 @@ JAX; `run_study`, `write_report`, `refine_recommended`, `read_dataset`, `per_set
 docs/design.md §14.
 """
 
-from ..design.study import Axis as Axis
-from ..design.study import Objective as Objective
-from ..design.study import RefineSpec as RefineSpec
-from ..design.study import Study as Study
-from ..design.study import Tolerances as Tolerances
-from ..design.study import load_study as load_study
-from ..design.study import quick_study as quick_study
-from ..design.study import static_groups as static_groups
+from .study import Axis as Axis
+from .study import Objective as Objective
+from .study import RefineSpec as RefineSpec
+from .study import Study as Study
+from .study import Tolerances as Tolerances
+from .study import load_study as load_study
+from .study import quick_study as quick_study
+from .study import static_groups as static_groups
 
 _LAZY = {
     "run_study": "runner",

@@ -3,7 +3,7 @@ r"""Devices off a production line: seeded draws about the paper's calibrated ins
 `draw_devices` turns a study's `Tolerances` into one `Resonator` and `Electronics` per
 draw (numpy Generator seeded by `Study.device_seed`, one fixed order of draws, so the
 same seed gives the same devices on every machine and for every grid). The controller
-is designed once, for the nominal device (`gyrojax.design.batch`): the spread is what
+is designed once, for the nominal device (`gyrojax.studies.batch`): the spread is what
 the line's one design meets.
 """
 
@@ -13,9 +13,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..design.study import Study
 from ..loop import Electronics
 from ..params import Resonator
+from .study import Study
 
 DEVICE_FIELDS = ("fx_hz", "fy_hz", "Qx", "Qy", "loop_delay_s", "kxy", "dxy")
 """The device quantities a study reports per draw (the `device` variables of its dataset)."""

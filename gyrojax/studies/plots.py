@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..design.study import Study
 from .recommend import PARETO_AXES, per_setting
+from .study import Study
 
 PANELS = (
     ("abs_bias_true_deg", "|bias| vs true φe (deg)"),

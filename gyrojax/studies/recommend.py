@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 import xarray as xr
 
-from ..design.study import Study
+from .study import Study
 
 AGGREGATED = {
     # name in the summary -> (dataset variable, how it is reduced over devices)

@@ -22,10 +22,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..design.batch import setting_design, study_config
-from ..design.study import STATIC_AXES, Study
 from ..loop import TWO_PI, LoopConfig, LoopParams, run_closed_loop
 from ..scenario import paper_params
+from .batch import setting_design, study_config
+from .study import STATIC_AXES, Study
 
 
 def compensator_gain(params: LoopParams, config: LoopConfig, offset_hz, amplitude, tc_s):

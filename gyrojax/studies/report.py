@@ -21,11 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..design.study import Axis, Study
 from ..figures import save_figure, use_agg
 from ..io import write_json
 from .recommend import per_setting, recommend
 from .results import write_netcdf, write_points_csv
+from .study import Axis, Study
 
 SUMMARY_FORMAT = "gyrojax-design-summary/1"
 FILES = {
@@ -138,7 +138,7 @@ def write_report(run, folder, *, refinement: dict | None = None, plots: bool = T
     if plots:
         import matplotlib.pyplot as plt
 
-        from ..design.plots import heatmap_figure, pareto_figure
+        from .plots import heatmap_figure, pareto_figure
 
         use_agg()
         fig = heatmap_figure(ds, study, rec)

@@ -23,10 +23,10 @@ import numpy as np
 import xarray as xr
 
 from .. import __version__
-from ..design.study import Study
 from ..io import atomic_write_text, new_file_mode
 from .devices import DEVICE_FIELDS
 from .metrics import METRIC_UNITS, POINT_METRICS
+from .study import Study
 
 DATASET_FORMAT = "gyrojax-design/1"
 DEVICE_UNITS = {

@@ -25,12 +25,11 @@ from dataclasses import dataclass
 import jax
 import numpy as np
 
-from ..design.batch import Trajectories, group_trajectories
-from ..design.study import Study, static_groups
 from ..distributed import agree, allgather_bytes, barrier, broadcast
 from ..errors import ConfigError
 from ..loop import initial_state
 from ..loop.run import scan_rows
+from .batch import Trajectories, group_trajectories
 from .metrics import (
     WindowSpec,
     chunk_statistics,
@@ -49,6 +48,7 @@ from .sharding import (
     replicated,
 )
 from .store import ChunkStore
+from .study import Study, static_groups
 
 
 @dataclass
