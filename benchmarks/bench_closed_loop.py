@@ -1,24 +1,18 @@
 """Closed-loop step rate: `gyrojax.loop` (JAX, jit + scan) against numba, same model.
 
-The numba reference is the per-sample loop an FPGA engineer would write: every
-controller step it reads the ADC, evaluates the six carriers with `sin`/`cos`, mixes,
-runs the five Butterworth LPFs in transposed direct form II (`scipy.signal.sosfilt`'s
-recurrence), pushes the DAC forces through the delay line and the exact delayed-ZOH
-plant, and every `control_decimation` steps updates the PLL, AGC, FTR and compensator
-registers, which take effect from the next step: the model of `gyrojax.loop`, written
-independently (`tests/test_loop_reference.py` checks that the two agree).
+The numba reference is the per-sample loop an FPGA engineer would write (carriers from
+`sin`/`cos`, DF2T Butterworth LPFs, the delay line and the exact delayed-ZOH plant step
+by step, the PLL/AGC/FTR/compensator registers every `control_decimation` steps),
+written independently of `gyrojax.loop` (`tests/test_loop_reference.py` checks that the
+two agree).
 
 Usage::
 
     python benchmarks/bench_closed_loop.py [--seconds S] [--batches 1,8,64] [--repeat N]
 
-Prints steps per second (medians of `--repeat` calls) for numba (one trajectory;
-trajectories are independent, so its per-trajectory rate is the same at any batch size
-on one core), JAX single, and JAX `vmap` batches (per-trajectory and total),
-noise-free, plus JAX with noise on under both noise generators (`splitmix`, the
-default, and `threefry`, the one before 2026-12-15) and numba with the same four
-Gaussian draws per step, and the ratios against numba (noise off and on) measured in
-the same run.
+Prints steps per second (medians of `--repeat` calls) for numba, JAX single and `vmap`
+batches, noise off and on (both noise generators), and the ratios against numba
+measured in the same run (benchmarks/README.md).
 """
 
 from __future__ import annotations

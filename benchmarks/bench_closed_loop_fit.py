@@ -5,22 +5,12 @@ Usage::
     python benchmarks/bench_closed_loop_fit.py [--seconds S] [--repeat N] [--cli N]
         [--baseline DIR]
 
-On a `pf-sweep` recording (`--seconds`, default the scenario's 24 s at 200 kHz, noise
-on) it measures, medians of `--repeat` calls after one warm-up call each:
-
-- the model's primal run (`ClosedLoopModel.predict`, noise off, ideal ADC);
-- its Jacobian (`predict_and_jacobian`: the primal plus four forward-mode tangents,
-  `gyrojax.loop.closed_loop_jvp`), and the ratio of the two;
-- eight simulated noise runs of the recording's configuration (`noise_realisations`,
-  one `vmap`ped batch), per run;
-- the first call of each (trace + compile + run);
-
-and then `gyrojax fit REC.csv` as whole processes (`--cli` times, default 1), first
-with an empty JAX compilation cache, then with the cache it left: the number a user
-sees. With `--baseline DIR` (a source tree of the code before, e.g. `git archive main |
-tar -x -C DIR`) every measurement runs for both trees in one invocation, alternated
-round by round (each tree's own subprocess, `PYTHONPATH=DIR`), and the table compares
-them: on a shared machine only ratios of one invocation mean anything. Writes
+On a `pf-sweep` recording it measures (medians of `--repeat` calls after a warm-up) the
+model's primal run, its Jacobian (four forward-mode tangents) and their ratio, simulated
+noise runs, the first call of each, and `gyrojax fit REC.csv` as whole processes with
+an empty and then a warm compilation cache. `--baseline DIR` (a source tree of the code
+before) runs every measurement for both trees in one invocation, alternated round by
+round, so that the table compares them on a shared machine. Writes
 `benchmarks/results/closed_loop_fit.md`.
 """
 

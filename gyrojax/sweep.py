@@ -163,8 +163,8 @@ def paper_chirp_config(duration_s: float = 20.0, span_hz: float = 2.0, **kw) -> 
 
 
 BYTES_PER_STEP = 80
-"""Memory a `SweepModel` and its simulation hold per controller step (measured: 78 B as
-the difference of peak resident memory between 20 s and 80 s chirps at 200 kHz)."""
+"""Memory a `SweepModel` and its simulation hold per controller step, rounded up from the
+figure measured in `benchmarks/README.md` (peak resident memory of two chirp lengths)."""
 
 
 def physical_memory_bytes() -> int | None:

@@ -70,9 +70,7 @@ def first_lock_row(recording) -> int:
     drive limit and its anti-windup hold, the PLL's range, the lock detector, the
     phase detector's wrap at ±180°. Where those switch moves in steps with the device,
     so the model's rows before lock are not a smooth function of $\theta$ and the loss
-    over them has local minima (measured: a device 5.4 Hz below the controller's centre
-    with Q = 12 000 stopped 12σ from the truth in Q with the acquisition fitted; from
-    lock on the loss is quadratic along that line to 1e-3). Lock, read from the data:
+    over them has local minima (docs/design.md §15 has the case). Lock, read from the data:
     $|\mathrm{atan2}(D_I, -D_Q) + \varphi_s|$ within `LOCK_PHASE_DEG`, $|D|$ within
     `LOCK_AMPLITUDE_FRACTION` of $A_\mathrm{ref}$, the drive level below the limit and
     the frequency inside the PLL's range, all for `LOCK_HOLD_S`.

@@ -49,14 +49,14 @@ class LoopConfig:
     - `compensation`: inject the reference tone and run the $\varphi_0$ integrator;
       `False` holds $\varphi_0$ at `demod_phase_deg` and injects nothing.
     - `time_varying_plant`: re-discretise the plant every row from $T(t)$ and the delay
-      drift, every `plant_update_rows` rows (about 20 µs per update on a CPU core).
+      drift, every `plant_update_rows` rows (its cost: `benchmarks/README.md`).
     - `rate_interpolation`: "hold" or "linear" (see `Environment`).
     - `max_loop_delay_s`: longest $\tau$ the delay line holds (sets its length).
     - `noise_generator`: how the per-sample Gaussians are drawn (`NOISE_GENERATORS`):
       "splitmix" (default) SplitMix64 words of a per-run seed at the sample's global
       index, each 32-bit half through the float32 inverse error function; "threefry"
-      the generator before 2026-12-15, `jax.random.normal(fold_in(key_rows, n))` in
-      float64 per row $n$, 3-4x slower (`gyrojax.loop.run.row_normals`). Both make
+      the earlier generator, `jax.random.normal(fold_in(key_rows, n))` in
+      float64 per row $n$, slower (`gyrojax.loop.run.row_normals`). Both make
       row $n$'s noise a function of the key and $n$ only, so chunking changes nothing.
     - `rate_noise`: with `noise`, simulate the bias instability and rate random walk of
       `NoiseParams` (a carried state of `flicker_sections` + 1 Gauss–Markov sections,

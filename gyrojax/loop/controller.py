@@ -142,11 +142,10 @@ def design_controller(
     Why 4th-order 20 Hz demodulator LPFs and a 6th-order 7 Hz reference LPF: the 80 Hz
     beat of the reference tone leaks through the drive LPFs into the PLL and AGC, which
     then phase/amplitude-modulate the drive at 80 Hz and put a sideband on top of the
-    reference response. Measured here (noise-free, `tests/test_loop.py`): 2nd-order
-    20 Hz drive LPFs bias $\varphi_0$ by −0.082°, 4th-order (−48 dB at 80 Hz) by
-    +0.005°, 6th-order by +0.0003°; the 6th-order 7 Hz reference LPF (−128 dB at 80 Hz)
-    keeps the drive's own 80 Hz beat out of $D_{ref}$. 4th order is the default: under
-    0.01° at half the LPF phase lag of 6th order in the drive loops.
+    reference response. 4th order is the default: its bias of $\varphi_0$ stays under
+    0.01° at half the LPF phase lag of 6th order in the drive loops, and the 6th-order
+    7 Hz reference LPF keeps the drive's own 80 Hz beat out of $D_{ref}$ (the biases of
+    each order: docs/design.md §4; `tests/test_loop.py` checks them).
 
     **Arguments:**
 

@@ -203,11 +203,10 @@ def row_normals(config: LoopConfig, key_rows, n) -> Array:
     - "splitmix": `key_rows` is the run's uint64 seed. One SplitMix64 stream serves the
       whole run, indexed by the global sample: entry `[k, c]` of row $n$ is word
       $4(Dn + k) + c$ (`splitmix64`), its high 32 bits through `normals_from_bits`,
-      then float64. On a CPU ~8x cheaper than threefry normals (threefry's bits cost
-      ~13 ns per 32-bit word, float64's inverse error function ~12 ns per value;
+      then float64: on a CPU several times cheaper than threefry normals (measured in
       `benchmarks/README.md`).
     - "threefry": `jax.random.normal(fold_in(key_rows, n), (decimation, 4))` in float64,
-      the generator before 2026-12-15 (bit for bit).
+      the earlier generator (bit for bit).
     """
     dec = config.decimation
     if config.noise_generator == "threefry":
