@@ -19,7 +19,7 @@ import numpy as np
 
 from . import _x64  # noqa: F401
 from .errors import ConfigError
-from .validation import check_band, check_positive
+from .validation import check_band, check_either_way, check_positive
 
 __all__ = ["STIMULUS_KINDS", "AbstractStimulus", "AbstractSweptSine", "Chirp", "Multisine"]
 __all__ += ["Stepped", "stimulus_from_keys", "stimulus_kind_names"]
@@ -48,6 +48,11 @@ class AbstractStimulus(eqx.Module):
     sidecar_keys: eqx.AbstractClassVar[tuple[str, ...]]
     integer_keys: eqx.AbstractClassVar[tuple[str, ...]]
     swept: eqx.AbstractClassVar[bool]
+
+    @property
+    def band_hz(self) -> tuple[float, float]:
+        """`(low, high)`: the band the stimulus covers, whichever way it runs."""
+        return min(self.start_hz, self.stop_hz), max(self.start_hz, self.stop_hz)
 
     @abc.abstractmethod
     def n_steps(self, sample_rate_hz: float) -> int:
@@ -111,7 +116,8 @@ class AbstractSweptSine(AbstractStimulus):
 
 
 class Chirp(AbstractSweptSine):
-    """Linear chirp: $f_k = f_0 + (f_1 - f_0)\\,k/N$, $N = \\mathrm{round}(T f_s)$."""
+    """Linear chirp: $f_k = f_0 + (f_1 - f_0)\\,k/N$, $N = \\mathrm{round}(T f_s)$; up
+    ($f_1 > f_0$) or down ($f_1 < f_0$)."""
 
     start_hz: float
     stop_hz: float
@@ -122,7 +128,7 @@ class Chirp(AbstractSweptSine):
     integer_keys: ClassVar[tuple[str, ...]] = ()
 
     def __post_init__(self):
-        check_band(self.start_hz, self.stop_hz)
+        check_either_way(self.start_hz, self.stop_hz)
         check_positive(self.duration_s, "duration_s")
         check_positive(self.amplitude, "amplitude")
 

@@ -35,6 +35,7 @@ __all__ = [
     "ROW_TIME_TOLERANCE_SAMPLES",
     "check_adc_bits",
     "check_band",
+    "check_either_way",
     "check_decimation",
     "check_finite",
     "check_format",
@@ -212,6 +213,19 @@ def check_band(
         raise ConfigError(
             f"{name} must be > 0 and at most {stop_name} (a sweep runs upwards from a "
             f"positive start), got {name}={start_hz!r}, {stop_name}={stop_hz!r}"
+        )
+    return float(start_hz), float(stop_hz)
+
+
+def check_either_way(
+    start_hz, stop_hz, name: str = "start_hz", stop_name: str = "stop_hz"
+) -> tuple[float, float]:
+    """A band swept either way (a chirp up or down): both finite and positive."""
+    ok = all(_is_real(v) and math.isfinite(v) and v > 0 for v in (start_hz, stop_hz))
+    if not ok:
+        raise ConfigError(
+            f"{name} and {stop_name} must be finite and > 0 (a chirp may run up or down), "
+            f"got {name}={start_hz!r}, {stop_name}={stop_hz!r}"
         )
     return float(start_hz), float(stop_hz)
 

@@ -236,7 +236,11 @@ def fit_envelope(recording: SweepRecording, start: StartEstimate) -> EnvelopeFit
     lo, hi = start.half_power_hz
     width = max(hi - lo, f_pk / q_pk)
     st = cfg.stimulus
-    f_grid = np.linspace(max(st.start_hz, lo - width), f_pk + 0.25 * width, N_GRID_F)
+    # The sweep's lag moves the apparent peak the way it runs: the true f lies behind it.
+    if st.stop_hz >= st.start_hz:
+        f_grid = np.linspace(max(st.band_hz[0], lo - width), f_pk + 0.25 * width, N_GRID_F)
+    else:
+        f_grid = np.linspace(f_pk - 0.25 * width, min(st.band_hz[1], hi + width), N_GRID_F)
     q_grid = q_pk * np.logspace(math.log10(1 / 3), math.log10(30.0), N_GRID_Q)
     best = (np.inf, f_pk, q_pk)
     n_eval = 0

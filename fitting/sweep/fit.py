@@ -448,7 +448,7 @@ def check_result(result: FitResult, recording: SweepRecording) -> FitResult:
         )
     st = recording.config.stimulus
     f = result.value("f_hz")
-    if not st.start_hz < f < st.stop_hz:
+    if not st.band_hz[0] < f < st.band_hz[1]:
         raise ResonanceNotInSweep(
             f"{name}: fitted f = {f:.6f} Hz lies outside the sweep "
             f"{st.start_hz:g}–{st.stop_hz:g} Hz: the resonance is not inside the sweep{hint}"

@@ -104,7 +104,7 @@ def estimate_start(recording: SweepRecording) -> StartEstimate:
         raise ResonanceNotInSweep(
             f"{name}: the largest |D| ({peak:.4g} LSB) is at row {i_pk} of {n} "
             f"({freq[i_pk]:.6f} Hz), at the end of the sweep {st.start_hz:g}–{st.stop_hz:g} Hz: "
-            f"either the resonance lies above the sweep, or the sweep is too fast for the "
+            f"either the resonance lies beyond its end, or the sweep is too fast for the "
             f"resonator to ring up before the recording ends"
         )
     half = peak / math.sqrt(2.0)
@@ -127,8 +127,9 @@ def estimate_start(recording: SweepRecording) -> StartEstimate:
     f_hi = _crossing(freq, mag, i_hi - 1, i_hi, half)
     f0 = float(freq[i_pk])
     # A stepped sweep may put both crossings inside one step; the step bounds the width.
-    df = np.diff(freq)
+    df = np.abs(np.diff(freq))
     min_step = float(np.min(df[df > 0])) if np.any(df > 0) else 0.0
+    f_lo, f_hi = min(f_lo, f_hi), max(f_lo, f_hi)  # a down-chirp crosses the top first
     bandwidth = max(f_hi - f_lo, min_step, 1e-9 * f0)
     q0 = f0 / bandwidth
     fs = cfg.sample_rate_hz

@@ -178,10 +178,11 @@ def _check_same_device(sweep, tel) -> None:
     st = sweep.config.stimulus
     fd = np.asarray(tel["drive_freq_hz"], dtype=float)
     lo, hi = float(np.min(fd[len(fd) // 2 :])), float(np.max(fd[len(fd) // 2 :]))
-    if hi < st.start_hz or lo > st.stop_hz:
+    band_lo, band_hi = st.band_hz
+    if hi < band_lo or lo > band_hi:
         raise UsageError(
             f"{tel.path}: the loop drives at {lo:.4f}..{hi:.4f} Hz, outside the sweep "
-            f"{sweep.name}'s band {st.start_hz:g}..{st.stop_hz:g} Hz: the sweep and the "
+            f"{sweep.name}'s band {band_lo:g}..{band_hi:g} Hz: the sweep and the "
             f"telemetry are not of one device (or the sweep missed its resonance)"
         )
 

@@ -39,7 +39,13 @@ DEFAULT_SPAN_HZ = {"chirp": 2.0, "stepped": 1.0, "multisine": 1.0}
 # so that `--like` can tell which ones were given; the defaults below fill in the rest.
 SWEEP_OPTIONS = (
     ("--kind", str, "chirp", "stimulus: linear 'chirp', 'stepped' sine or 'multisine'"),
-    ("--start-hz", float, None, "first frequency (default: f_hz - 2 Hz chirp, - 1 Hz stepped)"),
+    (
+        "--start-hz",
+        float,
+        None,
+        "first frequency (default: f_hz - 2 Hz chirp, - 1 Hz stepped; a chirp runs down "
+        "when it is above --stop-hz)",
+    ),
     ("--stop-hz", float, None, "last frequency (default: f_hz + 2 Hz chirp, + 1 Hz stepped)"),
     ("--duration-s", float, 20.0, "chirp or multisine duration"),
     ("--n-tones", int, 12, "multisine: tones from --start-hz to --stop-hz (Schroeder phases)"),
@@ -225,7 +231,7 @@ def _new(args):
     from ..params import loop_delay_from_phase
     from ..stimulus import STIMULUS_KINDS
     from ..sweep import SweepConfig
-    from ..validation import check_adc_bits, check_band, check_positive
+    from ..validation import check_adc_bits, check_band, check_either_way, check_positive
 
     opt = {}
     for flag, _, default, _ in SWEEP_OPTIONS + DELAY_OPTIONS:
@@ -245,7 +251,8 @@ def _new(args):
     start = round(f_hz - span, 9) if opt["start_hz"] is None else opt["start_hz"]
     stop = round(f_hz + span, 9) if opt["stop_hz"] is None else opt["stop_hz"]
     # The library's rules, named by the options (ConfigError: exit 2).
-    check_band(start, stop, "--start-hz", "--stop-hz")
+    band_rule = check_either_way if kind == "chirp" else check_band  # a chirp may run down
+    band_rule(start, stop, "--start-hz", "--stop-hz")
     cls = STIMULUS_KINDS[kind]
     for name in cls.sidecar_keys:
         if name not in cls.integer_keys:
