@@ -359,13 +359,19 @@ def read_sweep(path, sidecar: dict | None = None) -> SweepRecording:
     config = config_from_sidecar(meta, side)
     cols = read_csv_columns(path, SWEEP_COLUMNS)
     _check_rows(path, cols, config)
+    truth = meta.get("truth")
+    if truth is not None and not isinstance(truth, dict):
+        raise RecordingError(
+            f"{side}: 'truth' must be a JSON object (the simulated device's values, for "
+            f"the printed truth columns), got {type(truth).__name__}"
+        )
     return SweepRecording(
         config=config,
         time_s=cols["time_s"],
         freq_hz=cols["freq_hz"],
         d_i=cols["d_i"],
         d_q=cols["d_q"],
-        truth=meta.get("truth"),
+        truth=truth,
         sidecar=meta,
         path=path,
         adc_noise_lsb=adc_noise_key(meta, side),

@@ -132,7 +132,7 @@ def test_sidecar_not_json(tiny):
         (lambda m: m.update(lpf=[]), ("'lpf'", "JSON object")),
         (lambda m: m["controller"].update(adc_bits=0), ("'controller.adc_bits'", "2..32")),
         (lambda m: m["controller"].update(adc_bits=40), ("'controller.adc_bits'", "null")),
-        (lambda m: m["stimulus"].update(start_hz=4000.0), ("'stimulus.start_hz'", "stop_hz")),
+        (lambda m: m["stimulus"].update(start_hz=-1.0), ("'stimulus.start_hz'", "stop_hz")),
         (lambda m: m["stimulus"].update(duration_s=0), ("'stimulus.duration_s'", "> 0")),
         (lambda m: m["stimulus"].update(amplitude=-1.0), ("'stimulus.amplitude'", "> 0")),
         (lambda m: m["output"].update(decimation=0), ("'output.decimation'",)),
@@ -277,6 +277,15 @@ def test_truth_validation(tiny):
         io.truth_from_sidecar(meta, side)
 
 
+def test_truth_that_is_not_an_object_is_refused(tiny):
+    # Found by the fuzzer once jaxtyping checked `SweepRecording`: `"truth": [null]` went
+    # through to the recording. A measured recording has no truth; a present one is an
+    # object.
+    _edit_json(tiny, lambda m: m.__setitem__("truth", [None]))
+    with pytest.raises(RecordingError, match=r"tiny\.json: 'truth' must be a JSON object"):
+        read_sweep(tiny)
+
+
 # --- exact round trip, extra keys --------------------------------------------------
 
 
@@ -373,7 +382,7 @@ def test_sweep_config_refuses_bad_values(options, fragments):
     "make, fragment",
     [
         (lambda: Chirp(0.0, 10.0, 1.0), "start_hz"),
-        (lambda: Chirp(20.0, 10.0, 1.0), "start_hz"),
+        (lambda: Stepped(20.0, 10.0, 1.0, 0.1), "start_hz"),  # a chirp may run down
         (lambda: Chirp(10.0, float("inf"), 1.0), "start_hz"),
         (lambda: Chirp(10.0, 20.0, -1.0), "duration_s"),
         (lambda: Chirp(10.0, 20.0, 1.0, 0.0), "amplitude"),

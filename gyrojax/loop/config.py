@@ -24,6 +24,10 @@ NOISE_GENERATORS = ("splitmix", "threefry")
 """Values of `LoopConfig.noise_generator` (the first is the default)."""
 
 
+_FLAGS = ("noise", "compensation", "time_varying_plant", "rate_noise")
+"""`LoopConfig`'s boolean fields."""
+
+
 @dataclass(frozen=True)
 class LoopConfig:
     r"""Everything structural about a closed-loop run (static under `jit`).
@@ -86,8 +90,16 @@ class LoopConfig:
     rate_noise: bool = False
     flicker_sections: int = 9
 
+    # jaxtyping's check of `__init__` (on in the test suite) would refuse a wrongly typed
+    # argument before `__post_init__` raises the `ConfigError` that names the field and its
+    # domain (as `gyrojax.sweep.SweepConfig`); `__post_init__` checks every field itself.
+    __no_type_check__ = True
+
     def __post_init__(self):
         # One rule per fact, shared with the sidecar readers (`gyrojax.validation`).
+        for name in _FLAGS:
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
         fs = check_sample_rate_hz(self.sample_rate_hz)
         check_decimation(self.decimation)
         check_decimation(self.control_decimation, "control_decimation")
