@@ -44,9 +44,8 @@ def test_drive_is_its_tones_and_nothing_else():
     """The DFT of one second of drive: a line of amplitude $a/\\sqrt M$ and sine phase
     $\\phi_m$ at each tone, nothing elsewhere (rounding: ~1e-12 of a line)."""
     u = _drive(TONES, 1.0)
-    spec = (
-        np.fft.rfft(u) * 2.0 / u.size
-    )  # bin k at k Hz; a sine of amplitude A -> A e^{j(phi - pi/2)}
+    # Bin k is k Hz; a sine of amplitude A and phase phi gives A e^{j(phi - pi/2)}.
+    spec = np.fft.rfft(u) * 2.0 / u.size
     lines = spec[TONES.tone_hz.astype(int)]
     np.testing.assert_allclose(np.abs(lines), TONES.tone_amplitude, rtol=1e-10)
     np.testing.assert_allclose(
