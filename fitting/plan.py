@@ -394,6 +394,7 @@ def search(
     bank: JacobianBank | None = None,
     progress: Callable[[int], None] | None = None,
     cache: dict | None = None,
+    whole_class: bool = False,
 ) -> list[Evaluation]:
     """Evaluate `candidates` for the nominal device, then the class for those that pass.
 
@@ -401,7 +402,8 @@ def search(
     and Q identified: relative std <= `MAX_RELATIVE_STD_Q` for every device) and every
     target is met for the worst device; the class (`DeviceClass.devices`) is evaluated
     only for candidates that meet the targets nominally, shortest first, until one per
-    family is feasible. `cache` (key -> `Evaluation`-like dict) skips work already done.
+    family is feasible (with `whole_class`: every one that meets them nominally). `cache`
+    (key -> `Evaluation`-like dict) skips work already done.
 
     **Returns:** the `Evaluation` of every candidate.
     """
@@ -440,7 +442,7 @@ def search(
             for (label, d), p in zip(class_devices, preds, strict=True):
                 if not _q_identified(p.stds(), float(d.Q)):
                     ev.violations.append(f"Q not identified for device {label}")
-            if not ev.violations and targets.met(ev.worst):
+            if not whole_class and not ev.violations and targets.met(ev.worst):
                 break
     return evals
 
@@ -461,3 +463,5 @@ class PlanResult:
     recommended: Evaluation | None
     reference: Evaluation | None = None
     reference_equal_duration_s: float | None = None
+    refinement: object | None = None
+    """The `fitting.plan_refine.RefineResult` of the recommendation's band, if refined."""

@@ -50,6 +50,10 @@ QUICK_SPREAD = {"f_hz": 0.2, "Q": 0.05, "loop_delay_s": 0.0, "gain": 0.05}
 
 QUICK_TARGET_DEG = 0.01
 
+OBJECTIVES = ("least-duration", "best-std")
+"""Least duration meeting every target for the worst device; or the least worst target
+ratio (best σ) with every design at one given duration."""
+
 
 @dataclass(frozen=True)
 class PlanStudy:
@@ -61,6 +65,28 @@ class PlanStudy:
     families: dict
     reference: SweepConfig | None = None
     source: str = "<memory>"
+    objective: str = "least-duration"
+    duration_s: float | None = None
+    """With `objective = "best-std"`: the one duration every design is given."""
+    refine: bool = True
+
+    def __post_init__(self):
+        if self.objective not in OBJECTIVES:
+            raise ConfigError(
+                f"{self.source}: key 'objective.kind' must be one of {', '.join(OBJECTIVES)}, "
+                f"got {self.objective!r}"
+            )
+        if self.objective == "best-std" and not (
+            isinstance(self.duration_s, int | float) and self.duration_s > 0
+        ):
+            raise ConfigError(
+                f"{self.source}: key 'objective.duration_s' must be > 0 for the best-std "
+                f"objective, got {self.duration_s!r}"
+            )
+
+    def at_duration(self, duration_s: float) -> PlanStudy:
+        """The same study with the objective "best σ at `duration_s`"."""
+        return dataclasses.replace(self, objective="best-std", duration_s=float(duration_s))
 
     @classmethod
     def quick(cls) -> PlanStudy:
@@ -143,6 +169,13 @@ class PlanStudy:
                 v = need(spec, k, f"families.{name}.")
                 if not isinstance(v, list) or not v:
                     raise ConfigError(f"{path}: key 'families.{name}.{k}' must be a non-empty list")
+        objective = doc.get("objective", {})
+        for k in objective:
+            if k not in ("kind", "duration_s", "refine"):
+                raise ConfigError(f"{path}: unknown key 'objective.{k}' (kind, duration_s, refine)")
+        refine = objective.get("refine", True)
+        if not isinstance(refine, bool):
+            raise ConfigError(f"{path}: key 'objective.refine' must be true or false")
         return cls(
             base,
             DeviceClass(**vals),
@@ -150,11 +183,31 @@ class PlanStudy:
             fams,
             reference=base,
             source=str(path),
+            objective=objective.get("kind", "least-duration"),
+            duration_s=objective.get("duration_s"),
+            refine=refine,
         )
+
+    def grids(self) -> list[tuple[str, dict]]:
+        """The families' grids; for "best-std" every duration set to `duration_s` (a
+        stepped design's dwell: `duration_s` over its number of levels, per span and step)."""
+        if self.objective != "best-std":
+            return list(self.families.items())
+        out = []
+        for name, spec in self.families.items():
+            if name != "stepped":
+                out.append((name, {**spec, "duration_s": [self.duration_s]}))
+                continue
+            for h in spec["half_span_hz"]:
+                for step in spec["step_hz"]:
+                    levels = round(2.0 * h / step) + 1
+                    one = {"half_span_hz": [h], "step_hz": [step]}
+                    out.append((name, {**spec, **one, "dwell_s": [self.duration_s / levels]}))
+        return out
 
     def candidates(self) -> list[Candidate]:
         out = []
-        for name, spec in self.families.items():
+        for name, spec in self.grids():
             try:
                 out.extend(family_candidates(name, spec, self.base, self.devices.f_hz))
             except (ValueError, ConfigError) as e:
@@ -235,20 +288,76 @@ def _refined(study: PlanStudy, best, evals, bank, cache):
     return ev if feasible(ev, study.targets) else None
 
 
+def _shortened(study: PlanStudy, best, bank, cache):
+    """The refined design at the duration its worst ratio $r$ allows, $T r^2$ (σ² ∝ 1/T),
+    rounded up to 0.1 s, or if that misses, half-way back to $T$; kept if feasible."""
+    t = best.candidate.duration_s
+    t_new = math.ceil(t * study.targets.worst_ratio(best.worst) ** 2 * 10.0) / 10.0
+    for _ in range(2):
+        if not 0 < t_new < t:
+            return None
+        st = dataclasses.replace(best.candidate.config.stimulus, duration_s=t_new)
+        params = {**best.candidate.params, "duration_s": t_new}
+        cfg = dataclasses.replace(best.candidate.config, stimulus=st)
+        ev = search(
+            [Candidate(best.candidate.family, params, cfg)],
+            study.devices,
+            study.targets,
+            bank=bank,
+            cache=cache,
+        )[0]
+        if feasible(ev, study.targets):
+            return ev
+        t_new = math.ceil(0.5 * (t_new + t) * 10.0) / 10.0
+    return None
+
+
 def run_plan(study: PlanStudy, out: Path | None = None, progress=None) -> PlanResult:
-    """Search `study`; with `out`, write plan.json, plan.md, front.png there (module docstring)."""
+    """Search `study`; with `out`, write plan.json, plan.md, front.png there (module docstring).
+
+    Least duration: the shortest feasible grid design, its duration interpolated, its band
+    refined by gradient (`fitting.plan_refine.refine_band`) and its duration cut to what
+    the refined σ allows. Best σ at a duration: the design with the least worst-device
+    target ratio among those within the constraints, its band refined.
+    """
+    from .plan_refine import refine_band
+
     cache_path = None if out is None else Path(out) / "plan_cache.json"
     cache = _load_cache(cache_path) if cache_path is not None else {}
     bank = JacobianBank()
     cands = study.candidates()
-    evals = search(cands, study.devices, study.targets, bank=bank, progress=progress, cache=cache)
-    ok = [e for e in evals if feasible(e, study.targets)]
-    best = min(ok, key=lambda e: e.candidate.duration_s) if ok else None
-    if best is not None:
-        better = _refined(study, best, evals, bank, cache)
-        if better is not None:
-            evals.append(better)
-            best = better
+    best_std = study.objective == "best-std"
+    evals = search(
+        cands,
+        study.devices,
+        Targets({}) if best_std else study.targets,
+        bank=bank,
+        progress=progress,
+        cache=cache,
+        whole_class=best_std,
+    )
+    if best_std:
+        ok = [e for e in evals if e.checked_class and not e.violations]
+        best = min(ok, key=lambda e: study.targets.worst_ratio(e.worst)) if ok else None
+    else:
+        ok = [e for e in evals if feasible(e, study.targets)]
+        best = min(ok, key=lambda e: e.candidate.duration_s) if ok else None
+        if best is not None:
+            better = _refined(study, best, evals, bank, cache)
+            if better is not None:
+                evals.append(better)
+                best = better
+    refinement = None
+    if best is not None and study.refine and best.candidate.family in ("chirp", "multisine"):
+        refinement = refine_band(best, study.devices, study.targets, bank=bank, cache=cache)
+        if refinement.evaluation is not best:
+            best = refinement.evaluation
+            evals.append(best)
+            if not best_std:
+                shorter = _shortened(study, best, bank, cache)
+                if shorter is not None:
+                    evals.append(shorter)
+                    best = shorter
     reference = None
     if study.reference is not None:
         ref_c = Candidate(
@@ -257,7 +366,7 @@ def run_plan(study: PlanStudy, out: Path | None = None, progress=None) -> PlanRe
         reference = search([ref_c], study.devices, Targets({}), bank=bank, cache=cache)[0]
     if cache_path is not None:
         _save_cache(cache_path, cache)
-    result = PlanResult(evals, best, reference)
+    result = PlanResult(evals, best, reference, refinement=refinement)
     if out is not None:
         write_plan(study, result, Path(out))
     return result
