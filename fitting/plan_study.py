@@ -382,6 +382,7 @@ def plan_json(study: PlanStudy, result: PlanResult) -> dict:
             k: getattr(study.devices, f"spread_{k}") for k in ("f_hz", "Q", "loop_delay_s", "gain")
         },
         "targets": study.targets.std,
+        "objective": {"kind": study.objective, "duration_s": study.duration_s},
         "recommended": None,
         "reference": None,
         "candidates": [e.to_json() for e in result.evaluations],
@@ -396,6 +397,8 @@ def plan_json(study: PlanStudy, result: PlanResult) -> dict:
             "predicted_std": best.nominal.stds(),
             "worst_std": best.worst,
             "worst_device": best.worst_device,
+            "targets_met": study.targets.met(best.worst),
+            "refinement": None if result.refinement is None else result.refinement.to_json(),
         }
     if result.reference is not None:
         doc["reference"] = {
@@ -410,6 +413,31 @@ def _fmt(v: float) -> str:
     return f"{v:.3g}"
 
 
+def _fmt_param(v) -> str:
+    if isinstance(v, list | tuple):  # a refined band
+        return "–".join(f"{x:.7g}" for x in v)
+    return f"{v:g}"
+
+
+def _refinement_lines(study: PlanStudy, result: PlanResult) -> list[str]:
+    ref = result.refinement
+    best = result.recommended
+    lines = []
+    if not study.targets.met(best.worst):
+        lines += ["**The targets are not met at this duration** (the best σ it allows).", ""]
+    if ref is None:
+        return lines
+    first, last = ref.history[0], ref.history[-1]
+    band = best.candidate.config.stimulus
+    lines.append(
+        f"Band refined by gradient through the Fisher information: worst target ratio "
+        f"{first[1]:.4g} → {last[1]:.4g} in {len(ref.history) - 1} accepted steps "
+        f"(band {band.start_hz:.6g}–{band.stop_hz:.6g} Hz; stopped: {ref.stopped})."
+    )
+    lines += [f"Active constraint: {a}." for a in ref.active]
+    return [*lines, ""]
+
+
 def plan_markdown(study: PlanStudy, result: PlanResult) -> str:
     d = study.devices
     lines = [
@@ -421,6 +449,12 @@ def plan_markdown(study: PlanStudy, result: PlanResult) -> str:
         f"ADC noise {d.noise_lsb:.4g} LSB per controller sample "
         f"({study.base.adc_bits or 'ideal'} bits).",
         "Targets: " + ", ".join(f"σ({k}) ≤ {v:g}" for k, v in study.targets.std.items()) + ".",
+        "Objective: "
+        + (
+            f"the best σ (least worst-device target ratio) at {study.duration_s:g} s."
+            if study.objective == "best-std"
+            else "the least duration meeting every target for the worst device."
+        ),
         "",
     ]
     best = result.recommended
@@ -439,6 +473,7 @@ def plan_markdown(study: PlanStudy, result: PlanResult) -> str:
         json.dumps(st, indent=2),
         "```",
         "",
+        *_refinement_lines(study, result),
         "| parameter | σ nominal | σ worst device | worst device |",
         "|---|---|---|---|",
     ]
@@ -468,7 +503,7 @@ def plan_markdown(study: PlanStudy, result: PlanResult) -> str:
     ]
     for e in sorted(result.evaluations, key=lambda e: (e.candidate.family, e.candidate.duration_s)):
         why = "yes" if feasible(e, study.targets) else ("; ".join(e.violations) or "misses target")
-        p = ", ".join(f"{k}={v:g}" for k, v in e.candidate.params.items())
+        p = ", ".join(f"{k}={_fmt_param(v)}" for k, v in e.candidate.params.items())
         lines.append(
             f"| {e.candidate.family} | {p} | {e.candidate.duration_s:g} | "
             f"{_fmt(e.nominal.std('phase_delay_deg'))} | {why} |"

@@ -3,7 +3,9 @@
 Predicts, for each candidate sweep (chirp: band and duration; stepped: step, dwell,
 span; multisine: tones and band), the Cramér–Rao covariance a time-domain fit of its
 recording reports (`fitting.plan`), enforces the hardware's constraints, and recommends
-the least duration that meets every target for the worst device of the class. Writes
+the least duration that meets every target for the worst device of the class, or
+with `--at-duration-s` the best σ at that duration; the best design's band is refined
+by gradient through the Fisher information. Writes
 `plan.json`, `plan.md` and `front.png` into `--out` (resumable from its
 `plan_cache.json`). docs/design.md §17.
 """
@@ -16,7 +18,7 @@ from pathlib import Path
 
 from .design import output_folder
 from .exit_codes import exit_code_help
-from .options import add_progress, show_progress
+from .options import UsageError, add_progress, show_progress
 
 EPILOG = textwrap.fill(exit_code_help(), 88) + textwrap.dedent(
     """
@@ -57,6 +59,14 @@ def register(subparsers) -> None:
         action="store_true",
         help="the paper's gyro, target σ(φe) = 0.01°, a small search (about two minutes)",
     )
+    p.add_argument(
+        "--at-duration-s",
+        type=float,
+        default=None,
+        metavar="T",
+        help="objective: the best σ at this duration (default: the plan's objective, "
+        "least duration meeting every target)",
+    )
     p.add_argument("--out", required=True, metavar="DIR", type=output_folder, help="output folder")
     add_progress(p)
     p.set_defaults(func=run)
@@ -68,6 +78,10 @@ def run(args) -> int:
     from fitting.plan_study import PlanStudy, run_plan
 
     study = PlanStudy.quick() if args.quick else PlanStudy.from_toml(args.config)
+    if args.at_duration_s is not None:
+        if not args.at_duration_s > 0:
+            raise UsageError(f"--at-duration-s must be > 0, got {args.at_duration_s!r}")
+        study = study.at_duration(args.at_duration_s)
     n = len(study.candidates())
     with tqdm(total=n, desc="plan", unit="design", disable=not show_progress(args)) as bar:
         result = run_plan(study, args.out, progress=bar.update)
