@@ -147,3 +147,37 @@ def test_recommended_design_meets_the_target_in_simulation():
         assert fit.std("phase_delay_deg") == pytest.approx(p, rel=0.10)
         assert fit.std("phase_delay_deg") <= 1.10 * target
         assert abs(fit.value("phase_delay_deg") - pred.values[j]) < 4 * p
+
+
+def test_plan_toml_reads_the_example_and_names_bad_keys(tmp_path):
+    from pathlib import Path
+
+    from gyrojax.errors import ConfigError
+
+    example = Path(__file__).resolve().parents[1] / "data" / "plan_example.toml"
+    study = PlanStudy.from_toml(example)
+    assert study.objective == "least-duration" and study.refine is True
+    assert study.targets.std == {"phase_delay_deg": 0.005}
+    at = study.at_duration(4.0)
+    assert {c.duration_s for c in at.candidates()} == {4.0}
+    text = example.read_text().replace(
+        'like = "chirp_20s.json"', f'like = "{example.parent / "chirp_20s.json"}"'
+    )
+    for old, new, fragment in [
+        ('kind = "least-duration"', 'kind = "fastest"', "objective.kind"),
+        ('kind = "least-duration"', 'kind = "best-std"', "objective.duration_s"),
+        ("refine = true", "refine = 1", "objective.refine"),
+        ("phase_delay_deg = 0.005", "phi = 0.005", "targets.phi"),
+    ]:
+        bad = tmp_path / "bad.toml"
+        bad.write_text(text.replace(old, new))
+        with pytest.raises(ConfigError, match=fragment.replace(".", r"\.")):
+            PlanStudy.from_toml(bad)
+
+
+def test_plan_cli_refuses_a_non_positive_duration(tmp_path, capsys):
+    from gyrojax.cli import main
+
+    code = main(["plan", "--quick", "--at-duration-s", "0", "--out", str(tmp_path / "p")])
+    assert code == 2
+    assert "--at-duration-s" in capsys.readouterr().err

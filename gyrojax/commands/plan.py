@@ -77,10 +77,10 @@ def run(args) -> int:
 
     from fitting.plan_study import PlanStudy, run_plan
 
+    if args.at_duration_s is not None and not args.at_duration_s > 0:
+        raise UsageError(f"--at-duration-s must be > 0, got {args.at_duration_s!r}")
     study = PlanStudy.quick() if args.quick else PlanStudy.from_toml(args.config)
     if args.at_duration_s is not None:
-        if not args.at_duration_s > 0:
-            raise UsageError(f"--at-duration-s must be > 0, got {args.at_duration_s!r}")
         study = study.at_duration(args.at_duration_s)
     n = len(study.candidates())
     with tqdm(total=n, desc="plan", unit="design", disable=not show_progress(args)) as bar:
