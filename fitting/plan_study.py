@@ -502,7 +502,14 @@ def plan_markdown(study: PlanStudy, result: PlanResult) -> str:
         "|---|---|---|---|---|",
     ]
     for e in sorted(result.evaluations, key=lambda e: (e.candidate.family, e.candidate.duration_s)):
-        why = "yes" if feasible(e, study.targets) else ("; ".join(e.violations) or "misses target")
+        if feasible(e, study.targets):
+            why = "yes"
+        elif e.violations:
+            why = "; ".join(e.violations)
+        elif not e.checked_class and study.targets.met(e.nominal.stds()):
+            why = "meets the targets nominally; class not evaluated (a shorter design is feasible)"
+        else:
+            why = "misses target"
         p = ", ".join(f"{k}={_fmt_param(v)}" for k, v in e.candidate.params.items())
         lines.append(
             f"| {e.candidate.family} | {p} | {e.candidate.duration_s:g} | "
