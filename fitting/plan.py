@@ -7,8 +7,8 @@ $\sigma^2$ the ADC noise plus quantisation's 1/12 LSB², mapped to the reported 
 (`fitting.result.FitResult.from_theta`). `JacobianBank` evaluates many designs of one
 shape with one compilation (the stimulus enters as arrays), vmapped over candidates.
 `DeviceClass`, `Targets`, `Candidate`, `family_candidates`, `check_constraints` and
-`search` find the least duration meeting every target for the worst device of the
-class; `PlanResult` holds the answer. docs/design.md §17.
+`search` evaluate candidates for the worst device of the class (the objectives are in
+`fitting.plan_study`); `PlanResult` holds the answer. docs/design.md §17.
 """
 
 from __future__ import annotations

@@ -1,8 +1,9 @@
 """A planning study from PLAN.toml (or `--quick`), run and written as plan.md, plan.json, a figure.
 
 `PlanStudy` (`from_toml`, `quick`) holds the controller (a sidecar to copy it from), the
-`fitting.plan.DeviceClass`, the `Targets` and the families' grids; `run_plan` searches,
-refines the duration of each family's shortest feasible design, and writes
+`fitting.plan.DeviceClass`, the `Targets`, the families' grids and the objective (least
+duration, or best σ at a duration); `run_plan` searches, refines the best design's
+duration and band (`fitting.plan_refine`), and writes
 `DIR/plan.json`, `DIR/plan.md`, `DIR/front.png` (resumable from `DIR/plan_cache.json`).
 docs/design.md §17; every key is in data/plan_example.toml.
 """
