@@ -106,17 +106,27 @@ def _unit_jacobians(problems):
     return eqx.filter_vmap(one)(problems)
 
 
+def _sharded(tree):
+    """Every array of a stacked batch split along its first axis over the host's devices."""
+    mesh = jax.sharding.Mesh(np.asarray(jax.devices()), ("batch",))
+    spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+    return jax.tree_util.tree_map(lambda x: jax.device_put(x, spec) if eqx.is_array(x) else x, tree)
+
+
 class JacobianBank:
     """Whitened Jacobians of the exact chain, one compilation per sweep shape.
 
     Designs that differ only in their stimulus (same rows, decimation, LPF, rate, ADC)
     share a `TimeDomainFitter` built for the first of them: the drive code and the mixer
     references are arrays, swapped in per design, so a search over bands, tones and
-    steps of one duration compiles once. Candidates are evaluated vmapped in batches.
+    steps of one duration compiles once. Candidates are evaluated vmapped in batches;
+    with several devices (e.g. `--xla_force_host_platform_device_count`) and `shard`,
+    each batch is padded to a multiple of the devices and split over them.
     """
 
-    def __init__(self, batch: int = 4):
+    def __init__(self, batch: int = 4, shard: bool = True):
         self.batch = batch
+        self.shard = shard and jax.device_count() > 1
         self._fitters: dict = {}
 
     def fitter(self, config: SweepConfig) -> TimeDomainFitter:
@@ -148,11 +158,16 @@ class JacobianBank:
         for config, device in config_devices:
             problems.extend(self.problems(config, [device]))
         out = []
-        for i in range(0, len(problems), self.batch):
-            chunk = problems[i : i + self.batch]
+        n_dev = jax.device_count() if self.shard else 1
+        size = -(-max(self.batch, n_dev) // n_dev) * n_dev  # a multiple of the devices
+        for i in range(0, len(problems), size):
+            chunk = problems[i : i + size]
+            padded = chunk + [chunk[-1]] * ((-len(chunk)) % n_dev)
             stacked = jax.tree_util.tree_map(
-                lambda *xs: jnp.stack(xs) if eqx.is_array(xs[0]) else xs[0], *chunk
+                lambda *xs: jnp.stack(xs) if eqx.is_array(xs[0]) else xs[0], *padded
             )
+            if n_dev > 1:
+                stacked = _sharded(stacked)
             jac = np.asarray(jax.device_get(_unit_jacobians(stacked)))
             out.extend(jac[j] for j in range(len(chunk)))
         self._last_problems = problems

@@ -181,3 +181,53 @@ def test_plan_cli_refuses_a_non_positive_duration(tmp_path, capsys):
     code = main(["plan", "--quick", "--at-duration-s", "0", "--out", str(tmp_path / "p")])
     assert code == 2
     assert "--at-duration-s" in capsys.readouterr().err
+
+
+SHARDED_SCRIPT = """
+import json, sys
+import jax
+import numpy as np
+import gyrojax  # x64
+from fitting.plan import JacobianBank
+from gyrojax.params import DriveMode
+from gyrojax.stimulus import Chirp
+from gyrojax.sweep import SweepConfig
+base = dict(sample_rate_hz=20_000.0, decimation=20, lpf_order=2, lpf_cutoff_hz=20.0, adc_bits=20)
+device = DriveMode(1000.0, 500.0, 20e-6, 1e7)
+pairs = [(SweepConfig(Chirp(1000.0 - h, 1000.0 + h, 0.5), **base), device) for h in (4, 6, 8)]
+sharded = JacobianBank(batch=2).predict_many(pairs, 2.0)
+single = JacobianBank(batch=2, shard=False).predict_many(pairs, 2.0)
+diff = max(float(np.max(np.abs(a.covariance / b.covariance - 1))) for a, b in zip(sharded, single))
+ja = JacobianBank(batch=2).jacobians(pairs)
+jb = JacobianBank(batch=2, shard=False).jacobians(pairs)
+jdiff = max(float(np.max(np.abs(a - b)) / np.max(np.abs(b))) for a, b in zip(ja, jb))
+print(json.dumps({"devices": jax.device_count(), "max_rel_diff": diff, "jac_diff": jdiff}))
+"""
+
+
+@pytest.mark.slow
+def test_bank_sharded_over_host_devices_gives_the_same_covariances():
+    """Three designs in batches of two over two forced host devices (the last padded):
+    the same Jacobians as one device computes within the chain's round-off budget of 1e-9
+    of max|J| (tests/test_sweep.py; XLA fuses and reassociates per partition: measured
+    7.9e-12), so the same covariances to that times the Jacobian's conditioning
+    (measured 1.2e-10 relative; bounded at 1e-8)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    proc = subprocess.run(
+        [sys.executable, "-c", SHARDED_SCRIPT],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=Path(__file__).resolve().parents[1],
+    )
+    assert proc.returncode == 0, proc.stderr
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert got["devices"] == 2
+    assert got["jac_diff"] < 1e-9
+    assert got["max_rel_diff"] < 1e-8
