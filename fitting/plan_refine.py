@@ -44,7 +44,7 @@ def _frac(x):
 
 
 def stimulus_arrays(config: SweepConfig, band):
-    """`(drive_code, ref_sin, ref_cos)` of `fitting.model.TimeDomainModel` for `config`'s
+    """`(drive_code, ref_sin, ref_cos)` of `gyrojax.sweep.SweepModel` for `config`'s
     stimulus with its band replaced by `band = (start_hz, stop_hz)` (traceable)."""
     st = config.stimulus
     fs = config.sample_rate_hz
@@ -70,7 +70,7 @@ def stimulus_arrays(config: SweepConfig, band):
         phase = _frac(0.5 * (start + stop) / fs * kf)
     else:
         raise ValueError(f"a {st.kind} sweep has no continuous band to refine (chirp, multisine)")
-    drive = jnp.concatenate([jnp.zeros(nbuf - 1), u])
+    drive = jnp.concatenate([jnp.zeros(nbuf), u])  # u_k for k = -nbuf .. n
     arg = 2.0 * jnp.pi * phase[:n] + math.radians(config.demod_phase_deg)
     return drive, jnp.sin(arg).reshape(rows, dec).T, jnp.cos(arg).reshape(rows, dec).T
 
@@ -84,7 +84,9 @@ def _band_std(problem, config_static, band, names_idx, sigma):
     config = config_static.value
     drive, rs, rc = stimulus_arrays(config, band)
     model = eqx.tree_at(
-        lambda m: (m.drive_code, m.ref_sin, m.ref_cos), problem.model, (drive, rs, rc)
+        lambda m: (m.sweep.drive_code, m.sweep.ref_sin, m.sweep.ref_cos),
+        problem.model,
+        (drive, rs, rc),
     )
     problem = eqx.tree_at(lambda p: p.model, problem, model)
     _, jac = problem.residual_and_jacobian(jnp.zeros_like(problem.theta0))

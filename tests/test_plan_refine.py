@@ -37,10 +37,11 @@ def bank():
 @pytest.mark.parametrize("name", list(DESIGNS))
 def test_traced_stimulus_is_the_models(name):
     cfg = DESIGNS[name]
-    model = TimeDomainModel(cfg)
+    model = TimeDomainModel(cfg).sweep
     st = cfg.stimulus
     traced = stimulus_arrays(cfg, np.array([st.start_hz, st.stop_hz]))
     for got, want in zip(traced, (model.drive_code, model.ref_sin, model.ref_cos), strict=True):
+        assert got.shape == want.shape
         # The same float64 operations in JAX and numpy: a few ulp of sin's argument.
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=0, atol=1e-12)
 
