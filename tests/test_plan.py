@@ -106,11 +106,6 @@ def _scatter(cfg, pred, seeds):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", list(DESIGNS))
 def test_fits_scatter_as_predicted(name, bank):
-    if name == "stepped":
-        pytest.skip(
-            "open (issue 20): in the full suite XLA aborted while compiling the stepped "
-            "design's Jacobian batch; not yet reproduced alone"
-        )
     cfg = DESIGNS[name]
     pred = predict(cfg, DEVICE, NOISE, bank)
     n = 20
@@ -128,15 +123,13 @@ def test_fits_scatter_as_predicted(name, bank):
 
 
 @pytest.mark.slow
-@pytest.mark.skip(
-    reason="open (issue 20): written but not yet passing, the planner recommends no design "
-    "for this device class (run_plan's recommended is None)"
-)
 def test_recommended_design_meets_the_target_in_simulation():
     devices = DeviceClass(
         1000.0, 500.0, 20e-6, 1e7, NOISE, spread_f_hz=0.5, spread_Q=0.05, spread_gain=0.05
     )
-    target = 2e-4  # deg
+    # The grid's nominal sigma(phi_e) runs 0.048 deg (0.5 s) to 0.013 deg (4 s) at 2 LSB:
+    # 0.025 deg is met between 1 s and 2 s, so the duration refinement acts too.
+    target = 0.025  # deg
     study = PlanStudy(
         SweepConfig(Chirp(990.0, 1010.0, 1.0), **BASE),
         devices,
@@ -146,14 +139,102 @@ def test_recommended_design_meets_the_target_in_simulation():
     result = run_plan(study)
     best = result.recommended
     assert best is not None
+    assert best.worst["phase_delay_deg"] <= target
     cfg = best.candidate.config
     fitter = TimeDomainFitter(cfg)
-    for i, (_, dev) in enumerate(devices.devices()):
+    class_devices = [d for _, d in devices.devices()]
+    preds = JacobianBank().predict_many([(cfg, d) for d in class_devices], NOISE)
+    j = FIT_NAMES.index("phase_delay_deg")
+    for i, (dev, pred) in enumerate(zip(class_devices, preds, strict=True)):
         fit = fit_sweep(synthesize_sweep(dev, cfg, noise_lsb=NOISE, seed=200 + i), fitter=fitter)
         # Met at the predicted sigma: the reported std within 10 % of the prediction for
-        # that device, and at most the target with that tolerance; the error within 4 sigma.
-        p = predict(cfg, dev, NOISE).std("phase_delay_deg")
+        # that device (the issue's tolerance), so at most 1.1 x the target; the error
+        # within 4 sigma (seven devices: a 4e-4 family-wise rate for Gaussian errors).
+        p = pred.std("phase_delay_deg")
         assert fit.std("phase_delay_deg") == pytest.approx(p, rel=0.10)
         assert fit.std("phase_delay_deg") <= 1.10 * target
-        err = fit.value("phase_delay_deg") - predict(cfg, dev, NOISE).values[4]
-        assert abs(err) < 4 * p
+        assert abs(fit.value("phase_delay_deg") - pred.values[j]) < 4 * p
+
+
+def test_plan_toml_reads_the_example_and_names_bad_keys(tmp_path):
+    from pathlib import Path
+
+    from gyrojax.errors import ConfigError
+
+    example = Path(__file__).resolve().parents[1] / "data" / "plan_example.toml"
+    study = PlanStudy.from_toml(example)
+    assert study.objective == "least-duration" and study.refine is True
+    assert study.targets.std == {"phase_delay_deg": 0.005}
+    at = study.at_duration(4.0)
+    assert {c.duration_s for c in at.candidates()} == {4.0}
+    text = example.read_text().replace(
+        'like = "chirp_20s.json"', f'like = "{example.parent / "chirp_20s.json"}"'
+    )
+    for old, new, fragment in [
+        ('kind = "least-duration"', 'kind = "fastest"', "objective.kind"),
+        ('kind = "least-duration"', 'kind = "best-std"', "objective.duration_s"),
+        ("refine = true", "refine = 1", "objective.refine"),
+        ("phase_delay_deg = 0.005", "phi = 0.005", "targets.phi"),
+    ]:
+        bad = tmp_path / "bad.toml"
+        bad.write_text(text.replace(old, new))
+        with pytest.raises(ConfigError, match=fragment.replace(".", r"\.")):
+            PlanStudy.from_toml(bad)
+
+
+def test_plan_cli_refuses_a_non_positive_duration(tmp_path, capsys):
+    from gyrojax.cli import main
+
+    code = main(["plan", "--quick", "--at-duration-s", "0", "--out", str(tmp_path / "p")])
+    assert code == 2
+    assert "--at-duration-s" in capsys.readouterr().err
+
+
+SHARDED_SCRIPT = """
+import json, sys
+import jax
+import numpy as np
+import gyrojax  # x64
+from fitting.plan import JacobianBank
+from gyrojax.params import DriveMode
+from gyrojax.stimulus import Chirp
+from gyrojax.sweep import SweepConfig
+base = dict(sample_rate_hz=20_000.0, decimation=20, lpf_order=2, lpf_cutoff_hz=20.0, adc_bits=20)
+device = DriveMode(1000.0, 500.0, 20e-6, 1e7)
+pairs = [(SweepConfig(Chirp(1000.0 - h, 1000.0 + h, 0.5), **base), device) for h in (4, 6, 8)]
+sharded = JacobianBank(batch=2).predict_many(pairs, 2.0)
+single = JacobianBank(batch=2, shard=False).predict_many(pairs, 2.0)
+diff = max(float(np.max(np.abs(a.covariance / b.covariance - 1))) for a, b in zip(sharded, single))
+ja = JacobianBank(batch=2).jacobians(pairs)
+jb = JacobianBank(batch=2, shard=False).jacobians(pairs)
+jdiff = max(float(np.max(np.abs(a - b)) / np.max(np.abs(b))) for a, b in zip(ja, jb))
+print(json.dumps({"devices": jax.device_count(), "max_rel_diff": diff, "jac_diff": jdiff}))
+"""
+
+
+@pytest.mark.slow
+def test_bank_sharded_over_host_devices_gives_the_same_covariances():
+    """Three designs in batches of two over two forced host devices (the last padded):
+    the same Jacobians as one device computes within the chain's round-off budget of 1e-9
+    of max|J| (tests/test_sweep.py; XLA fuses and reassociates per partition: measured
+    7.9e-12), so the same covariances to that times the Jacobian's conditioning
+    (measured 1.2e-10 relative; bounded at 1e-8)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    proc = subprocess.run(
+        [sys.executable, "-c", SHARDED_SCRIPT],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=Path(__file__).resolve().parents[1],
+    )
+    assert proc.returncode == 0, proc.stderr
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert got["devices"] == 2
+    assert got["jac_diff"] < 1e-9
+    assert got["max_rel_diff"] < 1e-8

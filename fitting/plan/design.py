@@ -7,8 +7,8 @@ $\sigma^2$ the ADC noise plus quantisation's 1/12 LSB², mapped to the reported 
 (`fitting.result.FitResult.from_theta`). `JacobianBank` evaluates many designs of one
 shape with one compilation (the stimulus enters as arrays), vmapped over candidates.
 `DeviceClass`, `Targets`, `Candidate`, `family_candidates`, `check_constraints` and
-`search` find the least duration meeting every target for the worst device of the
-class; `PlanResult` holds the answer. docs/design.md §17.
+`search` evaluate candidates for the worst device of the class (the objectives are in
+`fitting.plan_study`); `PlanResult` holds the answer. docs/design.md §17.
 """
 
 from __future__ import annotations
@@ -106,17 +106,27 @@ def _unit_jacobians(problems):
     return eqx.filter_vmap(one)(problems)
 
 
+def _sharded(tree):
+    """Every array of a stacked batch split along its first axis over the host's devices."""
+    mesh = jax.sharding.Mesh(np.asarray(jax.devices()), ("batch",))
+    spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+    return jax.tree_util.tree_map(lambda x: jax.device_put(x, spec) if eqx.is_array(x) else x, tree)
+
+
 class JacobianBank:
     """Whitened Jacobians of the exact chain, one compilation per sweep shape.
 
     Designs that differ only in their stimulus (same rows, decimation, LPF, rate, ADC)
     share a `TimeDomainFitter` built for the first of them: the drive code and the mixer
     references are arrays, swapped in per design, so a search over bands, tones and
-    steps of one duration compiles once. Candidates are evaluated vmapped in batches.
+    steps of one duration compiles once. Candidates are evaluated vmapped in batches;
+    with several devices (e.g. `--xla_force_host_platform_device_count`) and `shard`,
+    each batch is padded to a multiple of the devices and split over them.
     """
 
-    def __init__(self, batch: int = 4):
+    def __init__(self, batch: int = 4, shard: bool = True):
         self.batch = batch
+        self.shard = shard and jax.device_count() > 1
         self._fitters: dict = {}
 
     def fitter(self, config: SweepConfig) -> TimeDomainFitter:
@@ -148,11 +158,16 @@ class JacobianBank:
         for config, device in config_devices:
             problems.extend(self.problems(config, [device]))
         out = []
-        for i in range(0, len(problems), self.batch):
-            chunk = problems[i : i + self.batch]
+        n_dev = jax.device_count() if self.shard else 1
+        size = -(-max(self.batch, n_dev) // n_dev) * n_dev  # a multiple of the devices
+        for i in range(0, len(problems), size):
+            chunk = problems[i : i + size]
+            padded = chunk + [chunk[-1]] * ((-len(chunk)) % n_dev)
             stacked = jax.tree_util.tree_map(
-                lambda *xs: jnp.stack(xs) if eqx.is_array(xs[0]) else xs[0], *chunk
+                lambda *xs: jnp.stack(xs) if eqx.is_array(xs[0]) else xs[0], *padded
             )
+            if n_dev > 1:
+                stacked = _sharded(stacked)
             jac = np.asarray(jax.device_get(_unit_jacobians(stacked)))
             out.extend(jac[j] for j in range(len(chunk)))
         self._last_problems = problems
@@ -394,6 +409,7 @@ def search(
     bank: JacobianBank | None = None,
     progress: Callable[[int], None] | None = None,
     cache: dict | None = None,
+    whole_class: bool = False,
 ) -> list[Evaluation]:
     """Evaluate `candidates` for the nominal device, then the class for those that pass.
 
@@ -401,7 +417,8 @@ def search(
     and Q identified: relative std <= `MAX_RELATIVE_STD_Q` for every device) and every
     target is met for the worst device; the class (`DeviceClass.devices`) is evaluated
     only for candidates that meet the targets nominally, shortest first, until one per
-    family is feasible. `cache` (key -> `Evaluation`-like dict) skips work already done.
+    family is feasible (with `whole_class`: every one that meets them nominally). `cache`
+    (key -> `Evaluation`-like dict) skips work already done.
 
     **Returns:** the `Evaluation` of every candidate.
     """
@@ -440,7 +457,7 @@ def search(
             for (label, d), p in zip(class_devices, preds, strict=True):
                 if not _q_identified(p.stds(), float(d.Q)):
                     ev.violations.append(f"Q not identified for device {label}")
-            if not ev.violations and targets.met(ev.worst):
+            if not whole_class and not ev.violations and targets.met(ev.worst):
                 break
     return evals
 
@@ -461,3 +478,5 @@ class PlanResult:
     recommended: Evaluation | None
     reference: Evaluation | None = None
     reference_equal_duration_s: float | None = None
+    refinement: object | None = None
+    """The `fitting.plan_refine.RefineResult` of the recommendation's band, if refined."""
