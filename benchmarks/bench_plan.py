@@ -1,6 +1,6 @@
 """`gyrojax plan --quick`: what it recommends for the paper's gyro, and its wall time.
 
-Runs `fitting.plan_study.run_plan(PlanStudy.quick())` in this process (the command's
+Runs `fitting.plan.study.run_plan(PlanStudy.quick())` in this process (the command's
 work, without the CLI's progress bar) into a temporary folder and writes
 `benchmarks/results/plan.md`: the recommendation (family, band, duration), its
 predicted σ for the nominal and the worst device, the bundled 20 s ±2 Hz chirp's σ(φe)
@@ -41,8 +41,8 @@ def main(argv=None) -> int:
 
     import jax
 
-    from fitting.plan import feasible
-    from fitting.plan_study import PlanStudy, run_plan
+    from fitting.plan.design import feasible
+    from fitting.plan.study import PlanStudy, run_plan
 
     load0 = os.getloadavg()
     t0 = time.perf_counter()

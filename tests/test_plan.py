@@ -195,7 +195,7 @@ import json, sys
 import jax
 import numpy as np
 import gyrojax  # x64
-from fitting.plan import JacobianBank
+from fitting.plan.design import JacobianBank
 from gyrojax.params import DriveMode
 from gyrojax.stimulus import Chirp
 from gyrojax.sweep import SweepConfig

@@ -1,7 +1,8 @@
-"""Gradient refinement of a design's band (`fitting.plan_refine`) and the best-σ objective.
+"""Gradient refinement of a design's band (`fitting.plan.refine`) and the best-σ objective.
 
-Oracles: the numpy stimulus arrays of `fitting.model.TimeDomainModel`, `fitting.plan.predict`
-(an independent path: numpy arrays, no band tracing), central finite differences of it,
+Oracles: the numpy stimulus arrays of `fitting.sweep.model.TimeDomainModel`,
+`fitting.plan.design.predict` (an independent path: numpy arrays, no band tracing),
+central finite differences of it,
 and the grid's own evaluations. The small chain of tests/test_plan.py.
 """
 
@@ -12,10 +13,17 @@ import dataclasses
 import numpy as np
 import pytest
 
-from fitting.model import TimeDomainModel
-from fitting.plan import FIT_NAMES, DeviceClass, JacobianBank, Targets, check_constraints, predict
-from fitting.plan_refine import band_std, stimulus_arrays
-from fitting.plan_study import PlanStudy, run_plan
+from fitting.plan.design import (
+    FIT_NAMES,
+    DeviceClass,
+    JacobianBank,
+    Targets,
+    check_constraints,
+    predict,
+)
+from fitting.plan.refine import band_std, stimulus_arrays
+from fitting.plan.study import PlanStudy, run_plan
+from fitting.sweep.model import TimeDomainModel
 from gyrojax.params import DriveMode
 from gyrojax.stimulus import Chirp, Multisine
 from gyrojax.sweep import SweepConfig

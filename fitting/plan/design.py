@@ -8,7 +8,7 @@ $\sigma^2$ the ADC noise plus quantisation's 1/12 LSB², mapped to the reported 
 shape with one compilation (the stimulus enters as arrays), vmapped over candidates.
 `DeviceClass`, `Targets`, `Candidate`, `family_candidates`, `check_constraints` and
 `search` evaluate candidates for the worst device of the class (the objectives are in
-`fitting.plan_study`); `PlanResult` holds the answer. docs/design.md §17.
+`fitting.plan.study`); `PlanResult` holds the answer. docs/design.md §17.
 """
 
 from __future__ import annotations
@@ -479,4 +479,4 @@ class PlanResult:
     reference: Evaluation | None = None
     reference_equal_duration_s: float | None = None
     refinement: object | None = None
-    """The `fitting.plan_refine.RefineResult` of the recommendation's band, if refined."""
+    """The `fitting.plan.refine.RefineResult` of the recommendation's band, if refined."""

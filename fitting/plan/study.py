@@ -1,9 +1,9 @@
 """A planning study from PLAN.toml (or `--quick`), run and written as plan.md, plan.json, a figure.
 
 `PlanStudy` (`from_toml`, `quick`) holds the controller (a sidecar to copy it from), the
-`fitting.plan.DeviceClass`, the `Targets`, the families' grids and the objective (least
+`fitting.plan.design.DeviceClass`, the `Targets`, the families' grids and the objective (least
 duration, or best σ at a duration); `run_plan` searches, refines the best design's
-duration and band (`fitting.plan_refine`), and writes
+duration and band (`fitting.plan.refine`), and writes
 `DIR/plan.json`, `DIR/plan.md`, `DIR/front.png` (resumable from `DIR/plan_cache.json`).
 docs/design.md §17; every key is in data/plan_example.toml.
 """
@@ -317,11 +317,11 @@ def run_plan(study: PlanStudy, out: Path | None = None, progress=None) -> PlanRe
     """Search `study`; with `out`, write plan.json, plan.md, front.png there (module docstring).
 
     Least duration: the shortest feasible grid design, its duration interpolated, its band
-    refined by gradient (`fitting.plan_refine.refine_band`) and its duration cut to what
+    refined by gradient (`fitting.plan.refine.refine_band`) and its duration cut to what
     the refined σ allows. Best σ at a duration: the design with the least worst-device
     target ratio among those within the constraints, its band refined.
     """
-    from .plan_refine import refine_band
+    from .refine import refine_band
 
     cache_path = None if out is None else Path(out) / "plan_cache.json"
     cache = _load_cache(cache_path) if cache_path is not None else {}

@@ -2,7 +2,7 @@
 
 Predicts, for each candidate sweep (chirp: band and duration; stepped: step, dwell,
 span; multisine: tones and band), the Cramér–Rao covariance a time-domain fit of its
-recording reports (`fitting.plan`), enforces the hardware's constraints, and recommends
+recording reports (`fitting.plan.design`), enforces the hardware's constraints, and recommends
 the least duration that meets every target for the worst device of the class, or
 with `--at-duration-s` the best σ at that duration; the best design's band is refined
 by gradient through the Fisher information. Writes

@@ -6,7 +6,7 @@ multisine in JAX as functions of its band $(f_0, f_1)$ (duration fixed: the shap
 (J^\top J)^{-1} G_n^\top$, differentiable in the band by forward mode through the chain's
 own Jacobian; `refine_band` takes projected gradient steps on the worst device's worst
 target ratio, the band kept covering every device's resonance and below Nyquist, each step
-checked on the whole class (`fitting.plan.search`). docs/design.md §17.
+checked on the whole class (`fitting.plan.design.search`). docs/design.md §17.
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ from gyrojax.params import DriveMode
 from gyrojax.stimulus import Chirp, Multisine
 from gyrojax.sweep import SweepConfig
 
-from .parameters import _reported_and_jacobian
-from .plan import (
+from ..parameters import _reported_and_jacobian
+from .design import (
     FIT_NAMES,
     Candidate,
     DeviceClass,
