@@ -323,15 +323,15 @@ def _check_rows(path: str | Path, cols, config: SweepConfig):
     if bad.size:
         i = int(bad[0]) + 1
         raise RecordingError(
-            f"{path}: row {i + 2}, column 'time_s': {t[i]!r} does not increase "
-            f"(previous row has {t[i - 1]!r})"
+            f"{path}: row {i + 2}, column 'time_s': {float(t[i])!r} does not increase "
+            f"(previous row has {float(t[i - 1])!r})"
         )
     expected = config.time_s
     i = first_mistimed_row(t, expected, config.sample_period_s)
     if i is not None:
         raise RecordingError(
-            f"{path}: row {i + 2}, column 'time_s': {t[i]!r} does not match sample "
-            f"k = {config.row_steps[i]} of the sidecar's timing (expected {expected[i]!r})"
+            f"{path}: row {i + 2}, column 'time_s': {float(t[i])!r} does not match sample "
+            f"k = {config.row_steps[i]} of the sidecar's timing (expected {float(expected[i])!r})"
         )
     f = cols["freq_hz"]
     f_expected = config.freq_hz
@@ -339,8 +339,8 @@ def _check_rows(path: str | Path, cols, config: SweepConfig):
     if off.size:
         i = int(off[0])
         raise RecordingError(
-            f"{path}: row {i + 2}, column 'freq_hz': {f[i]!r} is not the sidecar's stimulus "
-            f"frequency at sample k = {config.row_steps[i]} (expected {f_expected[i]!r})"
+            f"{path}: row {i + 2}, column 'freq_hz': {float(f[i])!r} is not the sidecar's stimulus "
+            f"frequency at sample k = {config.row_steps[i]} (expected {float(f_expected[i])!r})"
         )
 
 

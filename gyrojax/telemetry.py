@@ -476,8 +476,8 @@ def read_telemetry(path, sidecar: dict | None = None) -> TelemetryRecording:
     i = first_mistimed_row(cols["time_s"], expected, config.sample_period_s)
     if i is not None:
         raise RecordingError(
-            f"{csv_file}: row {i + 2}, column 'time_s': {cols['time_s'][i]!r} does not match "
-            f"the sidecar's timing (expected {expected[i]!r})"
+            f"{csv_file}: row {i + 2}, column 'time_s': {float(cols['time_s'][i])!r} does not "
+            f"match the sidecar's timing (expected {float(expected[i])!r})"
         )
     return TelemetryRecording(cols, meta, config, params, csv_file, sidecar_seed(meta, side))
 

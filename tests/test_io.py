@@ -626,3 +626,11 @@ def test_make_data_help(capsys):
         _make_data().main(["--help"])
     assert info.value.code == 0
     assert "bit for bit" in capsys.readouterr().out
+
+
+def test_row_messages_show_plain_numbers(tiny):
+    # numpy 2's repr of a scalar is `np.float64(…)`: a message shows the number itself.
+    _edit_csv(tiny, lambda lines: [*lines[:2], "0.5," + lines[2].split(",", 1)[1], *lines[3:]])
+    with pytest.raises(RecordingError) as err:
+        read_sweep(tiny)
+    assert "np.float64" not in str(err.value) and "column 'time_s'" in str(err.value)
