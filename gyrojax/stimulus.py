@@ -87,6 +87,13 @@ class AbstractStimulus(eqx.Module):
     def peak_reading_bound(self, f_hz: float, q: float, gain: float) -> float:
         r"""Bound on the steady-state $|x_m|$ of a resonator ($f$, $Q$, gain) this drives."""
 
+    def band_drive(self, k, sample_rate_hz: float, start_hz, stop_hz):
+        """`(u, phase)`: the drive code and reference phase (cycles) at the integer samples `k`
+        (numpy) of this stimulus with its band replaced by `(start_hz, stop_hz)`, traceable in the
+        band (the planner's gradient, `fitting.plan.refine`). Only stimuli with a
+        continuous band have it."""
+        raise ValueError(f"a {self.kind} sweep has no continuous band to refine")
+
     @abc.abstractmethod
     def describe(self) -> str:
         """The stimulus in a few words, for messages."""
@@ -153,6 +160,16 @@ class Chirp(AbstractSweptSine):
         a = _frac(self.start_hz * ts * k.astype(np.float64))
         b = _frac((self.stop_hz - self.start_hz) * ts / n * tri)
         return _frac(a + b)
+
+    def band_drive(self, kf, sample_rate_hz: float, start_hz, stop_hz):
+        fs = sample_rate_hz
+        k = np.asarray(kf, dtype=np.int64)
+        tri = jnp.asarray((k * (k - 1) // 2).astype(np.float64))
+        steps = self.n_steps(fs)
+        phase = _jfrac(
+            _jfrac(start_hz / fs * kf) + _jfrac((stop_hz - start_hz) / (fs * steps) * tri)
+        )
+        return self.amplitude * jnp.sin(2.0 * jnp.pi * phase), phase
 
     def check_sample_rate(self, sample_rate_hz: float) -> None:
         pass
@@ -346,6 +363,16 @@ class Multisine(AbstractStimulus):
         h = 1.0 / np.abs(w0 * w0 - w * w + 1j * w * w0 / q)
         return float(self.tone_amplitude * gain * np.sum(h))
 
+    def band_drive(self, k, sample_rate_hz: float, start_hz, stop_hz):
+        fs, m = sample_rate_hz, self.n_tones
+        kf = jnp.asarray(np.asarray(k, dtype=np.int64), jnp.float64)
+        tones = start_hz + (stop_hz - start_hz) * jnp.arange(m) / (m - 1)
+        phis = jnp.asarray(self.tone_phase_rad)
+        u = jnp.zeros(kf.shape)
+        for i in range(m):  # one tone at a time: an (m, n) array would not fit a long sweep
+            u = u + jnp.sin(2.0 * jnp.pi * _jfrac(tones[i] / fs * kf) + phis[i])
+        return self.tone_amplitude * u, _jfrac(0.5 * (start_hz + stop_hz) / fs * kf)
+
     def describe(self) -> str:
         return (
             f"{self.n_tones} tones {self.start_hz:g}–{self.stop_hz:g} Hz for {self.duration_s:g} s"
@@ -384,3 +411,7 @@ def stimulus_kind_names() -> str:
 
 def _frac(x):
     return x - np.floor(x)
+
+
+def _jfrac(x):
+    return x - jnp.floor(x)

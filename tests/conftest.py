@@ -92,12 +92,29 @@ def pytest_terminal_summary(terminalreporter):
     if not folder:
         return
     dumps = [p for p in sorted(Path(folder).glob("*.txt")) if p.stat().st_size]
-    for dump in dumps[:3]:  # the head of each: the crashing thread's innermost frames
-        lines = dump.read_text(errors="replace").splitlines()
-        lines = [line for line in lines if line and not line.startswith("Extension modules")]
+    for dump in dumps[:3]:  # the crashing thread's innermost frames first
         terminalreporter.section(f"fatal signal in worker {dump.stem}", sep="-")
-        for line in lines[:25]:
+        for line in _crash_head(dump.read_text(errors="replace"))[:45]:
             terminalreporter.write_line(line)
+
+
+def _crash_head(text: str) -> list[str]:
+    """The dump's first line, then its threads: the current one, then those in JAX or the
+    tests (not the tqdm monitor or execnet's reader), each innermost frame first."""
+    lines = [line for line in text.splitlines() if line and not line.startswith("Extension")]
+    blocks: list[list[str]] = []
+    for line in lines[1:]:
+        if line.startswith(("Thread 0x", "Current thread")) or not blocks:
+            blocks.append([])
+        blocks[-1].append(line)
+
+    def rank(block):
+        body = "\n".join(block)
+        return (
+            0 if block[0].startswith("Current") else 1 if "/jax/" in body or "tests/" in body else 2
+        )
+
+    return lines[:1] + [line for block in sorted(blocks, key=rank) for line in block]
 
 
 @pytest.fixture

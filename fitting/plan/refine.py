@@ -20,7 +20,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from gyrojax.params import DriveMode
-from gyrojax.stimulus import Chirp, Multisine
 from gyrojax.sweep import SweepConfig
 
 from ..parameters import _reported_and_jacobian
@@ -53,23 +52,7 @@ def stimulus_arrays(config: SweepConfig, band):
     nbuf = config.delay_line_length
     start, stop = band[0], band[1]
     k = np.arange(n + 1)
-    kf = jnp.asarray(k, jnp.float64)
-    if isinstance(st, Chirp):
-        tri = jnp.asarray((k * (k - 1) // 2).astype(np.float64))
-        steps = st.n_steps(fs)
-        phase = _frac(_frac(start / fs * kf) + _frac((stop - start) / (fs * steps) * tri))
-        u = st.amplitude * jnp.sin(2.0 * jnp.pi * phase)
-    elif isinstance(st, Multisine):
-        m = st.n_tones
-        tones = start + (stop - start) * jnp.arange(m) / (m - 1)
-        phis = jnp.asarray(st.tone_phase_rad)
-        u = jnp.zeros(n + 1)
-        for i in range(m):  # one tone at a time: an (m, n) array would not fit a long sweep
-            u = u + jnp.sin(2.0 * jnp.pi * _frac(tones[i] / fs * kf) + phis[i])
-        u = st.tone_amplitude * u
-        phase = _frac(0.5 * (start + stop) / fs * kf)
-    else:
-        raise ValueError(f"a {st.kind} sweep has no continuous band to refine (chirp, multisine)")
+    u, phase = st.band_drive(k, fs, start, stop)  # ValueError: no continuous band
     drive = jnp.concatenate([jnp.zeros(nbuf), u])  # u_k for k = -nbuf .. n
     arg = 2.0 * jnp.pi * phase[:n] + math.radians(config.demod_phase_deg)
     return drive, jnp.sin(arg).reshape(rows, dec).T, jnp.cos(arg).reshape(rows, dec).T
