@@ -54,6 +54,7 @@ def _record_crashes(config):
 _CRASHED: list[str] = []
 
 
+@pytest.hookimpl(optionalhook=True)  # an xdist hook: absent with -p no:xdist
 def pytest_handlecrashitem(crashitem, report, sched):
     if crashitem in _CRASHED:  # the second crash of the same test is a failure
         return
