@@ -1,6 +1,7 @@
 """Strict test setup: float64 on, deterministic keys, shared problems in `helpers.py`."""
 
 import faulthandler
+import gc
 import os
 import tempfile
 from pathlib import Path
@@ -116,6 +117,19 @@ def _crash_head(text: str) -> list[str]:
         )
 
     return lines[:1] + [line for block in sorted(blocks, key=rank) for line in block]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _release_compiled_programs():
+    """After each test file, drop JAX's compiled programs (and their memory mappings).
+
+    A worker that keeps every program it compiled grows by thousands of memory mappings per
+    minute; near the kernel's `vm.max_map_count` (65 530 by default) XLA's compiler then
+    fails to map memory and the worker dies (the crashes this suite's dumps showed, always
+    late in a worker's life, never on rerun). Files share no compiled work across files."""
+    yield
+    jax.clear_caches()
+    gc.collect()
 
 
 @pytest.fixture
