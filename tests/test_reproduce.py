@@ -1,7 +1,8 @@
 """`gyrojax reproduce`: the experiments at tiny sizes, the table, the command, resume.
 
 Tiny sizes test the plumbing (finite values, units, files, resume), not the physics:
-their runs are seconds long. The quick and full runs' tables are docs/reproduction_*/reproduction.md.
+their runs are seconds long. The quick and full runs' tables are
+docs/reproduction_*/reproduction.md.
 """
 
 import json
