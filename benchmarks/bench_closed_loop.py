@@ -366,6 +366,11 @@ def main(argv=None) -> int:
     for g in noisy:
         t = float(np.median(times[g]))
         rows.append((f"jax, 1 trajectory, noise on ({g})", steps / t, steps / t))
+    # The plant re-discretised every `plant_update_rows` rows (temperature, delay drift).
+    varying = noisy["splitmix"].with_(time_varying_plant=True)
+    jax.block_until_ready(single(params, varying, key))
+    t = _best(lambda: jax.block_until_ready(single(params, varying, key)), args.repeat)
+    rows.append(("jax, 1 trajectory, noise on, time-varying plant", steps / t, steps / t))
     if numba is not None:
         t = _best(lambda: run_reference(params, noisy["splitmix"]), args.repeat)
         rows.append(("numba, 1 trajectory, noise on", steps / t, steps / t))

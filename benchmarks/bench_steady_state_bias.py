@@ -6,7 +6,7 @@ the bundled recording's design (±2 Hz around f, 200 kHz, 2nd-order 20 Hz LPF, 2
 at one duration, noise-free so that only the model's bias remains, and fits it with
 `fitting.fit_steady_state` and with the time-domain fit.
 
-Usage: `python benchmarks/bench_steady_state_bias.py [--durations 20 60 200 600]
+Usage: `python benchmarks/bench_steady_state_bias.py [--durations 20 60 200]
 [--out benchmarks/results/steady_state_bias.md]`.
 """
 
@@ -60,7 +60,7 @@ def row(device, base: SweepConfig, duration_s: float) -> str:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--durations", type=float, nargs="+", default=[20, 60, 200, 600])
+    parser.add_argument("--durations", type=float, nargs="+", default=[20, 60, 200])
     out = ROOT / "benchmarks/results/steady_state_bias.md"
     parser.add_argument("--out", type=Path, default=out)
     args = parser.parse_args(argv)

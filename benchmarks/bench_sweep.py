@@ -3,8 +3,9 @@
 Controller steps/s of the open-loop sweep chain of `gyrojax.sweep` as `SweepModel`,
 `simulate_sweep_reference`, `jax.jacfwd` of `SweepModel`, and a `numba.njit` loop of the
 same recurrence, checked against `SweepModel` to 1e-9 of max|D| before it is timed
-(exit 1, no table, otherwise). The method is in `benchmarks/README.md` ("How each script
-measures"). Writes `benchmarks/results/sweep.md`.
+(exit 1, no table, otherwise), and the peak memory per controller step that
+`gyrojax.sweep.BYTES_PER_STEP` bounds. The method is in `benchmarks/README.md` ("How each
+script measures"). Writes `benchmarks/results/sweep.md`.
 
 Usage: `python benchmarks/bench_sweep.py [--quick] [--repeats N] [--output PATH]`.
 """
@@ -33,6 +34,38 @@ def _cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or "unknown"
+
+
+_PEAK_RSS = """
+import resource, sys
+import gyrojax
+from gyrojax.params import DriveMode
+from gyrojax.stimulus import Chirp
+from gyrojax.sweep import SweepConfig
+from gyrojax.synthetic import synthesize_sweep
+seconds = float(sys.argv[1])
+config = SweepConfig(Chirp(3434.88, 3438.88, seconds, 1.0), adc_bits=20)
+synthesize_sweep(DriveMode(3436.88, 8129.82, 2e-6, 1e10), config, noise_lsb=3.0)
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
+"""
+
+
+def peak_bytes_per_step(short_s: float, long_s: float) -> tuple[float, float, float]:
+    """Peak resident memory of `synthesize_sweep` (the CLI's simulation, noise on) in fresh
+    processes for two chirp lengths: `(peak short, peak long, slope bytes per step)`."""
+    import subprocess
+
+    peaks = []
+    for seconds in (short_s, long_s):
+        out = subprocess.run(
+            [sys.executable, "-c", _PEAK_RSS, str(seconds)],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        peaks.append(float(out.stdout.split()[-1]))
+    slope = (peaks[1] - peaks[0]) / ((long_s - short_s) * 200_000.0)
+    return peaks[0], peaks[1], slope
 
 
 def _timed(fn, repeats):
@@ -200,6 +233,10 @@ def main(argv=None) -> int:
         print(f"FAIL: numba and SweepModel differ by {rel:.2e} > 1e-9", file=sys.stderr)
         return 1
     t_numba = results[-1][2]
+    short_s, long_s = (2.0, 8.0) if args.quick else (5.0, 40.0)
+    print(f"peak memory of {short_s:g} s and {long_s:g} s chirps ...", flush=True)
+    peak_short, peak_long, per_step = peak_bytes_per_step(short_s, long_s)
+    from gyrojax.sweep import BYTES_PER_STEP
 
     lines = [
         "# Sweep simulation benchmark",
@@ -234,6 +271,12 @@ def main(argv=None) -> int:
     lines += [
         "",
         "jacfwd rate counts each controller step once (it carries the value and 4 tangents).",
+        "",
+        f"Peak resident memory of `synthesize_sweep` (noise on) in a fresh process: "
+        f"{peak_short / 2**20:.0f} MiB for a {short_s:g} s chirp, {peak_long / 2**20:.0f} MiB "
+        f"for {long_s:g} s: {per_step:.0f} bytes per controller step "
+        f"(`gyrojax.sweep.BYTES_PER_STEP` = {BYTES_PER_STEP}, the bound the simulators "
+        "check against physical memory).",
         "",
     ]
     args.output.parent.mkdir(parents=True, exist_ok=True)

@@ -164,7 +164,8 @@ def paper_chirp_config(duration_s: float = 20.0, span_hz: float = 2.0, **kw) -> 
 
 BYTES_PER_STEP = 80
 """Memory a `SweepModel` and its simulation hold per controller step, rounded up from the
-figure measured in `benchmarks/README.md` (peak resident memory of two chirp lengths)."""
+figure `benchmarks/bench_sweep.py` measures (peak resident memory of two chirp lengths,
+`benchmarks/results/sweep.md`)."""
 
 
 def physical_memory_bytes() -> int | None:

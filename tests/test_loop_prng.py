@@ -1,7 +1,7 @@
 """The closed loop's noise generator (`LoopConfig.noise_generator`, `gyrojax.loop.run`).
 
-The default "splitmix" generator replaced threefry float64 normals on 2026-12-15 for
-speed (benchmarks/README.md). These tests check that it is the published SplitMix64,
+The default "splitmix" generator replaced threefry float64 normals for speed
+(benchmarks/results/closed_loop.md). These tests check that it is the published SplitMix64,
 that its normals are standard normal to the precision a long draw can see, that a
 noisy closed loop's noise floor is the threefry one within its statistical
 uncertainty, and that "threefry" still reproduces the earlier runs bit for bit.

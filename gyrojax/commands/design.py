@@ -103,7 +103,8 @@ def register(subparsers) -> None:
         type=cpu_devices,
         help="on a CPU, lay the batch out over N host devices (XLA's "
         "--xla_force_host_platform_device_count; results do not depend on it): one XLA "
-        "CPU device keeps ~1.2 cores busy, one per core all of them (benchmarks/README.md). "
+        "CPU device keeps little more than one core busy, one per core all of them "
+        "(benchmarks/results/design.md). "
         "Default auto: one per core this process may use (its CPU affinity: under srun, "
         "the task's cores), unless XLA_FLAGS already sets a count",
     )

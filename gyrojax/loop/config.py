@@ -53,7 +53,7 @@ class LoopConfig:
     - `compensation`: inject the reference tone and run the $\varphi_0$ integrator;
       `False` holds $\varphi_0$ at `demod_phase_deg` and injects nothing.
     - `time_varying_plant`: re-discretise the plant every row from $T(t)$ and the delay
-      drift, every `plant_update_rows` rows (its cost: `benchmarks/README.md`).
+      drift, every `plant_update_rows` rows (its cost: `benchmarks/results/closed_loop.md`).
     - `rate_interpolation`: "hold" or "linear" (see `Environment`).
     - `max_loop_delay_s`: longest $\tau$ the delay line holds (sets its length).
     - `noise_generator`: how the per-sample Gaussians are drawn (`NOISE_GENERATORS`):

@@ -203,8 +203,8 @@ def row_normals(config: LoopConfig, key_rows, n) -> Array:
     - "splitmix": `key_rows` is the run's uint64 seed. One SplitMix64 stream serves the
       whole run, indexed by the global sample: entry `[k, c]` of row $n$ is word
       $4(Dn + k) + c$ (`splitmix64`), its high 32 bits through `normals_from_bits`,
-      then float64: on a CPU several times cheaper than threefry normals (measured in
-      `benchmarks/README.md`).
+      then float64: on a CPU cheaper than threefry normals
+      (`benchmarks/results/closed_loop.md` times both).
     - "threefry": `jax.random.normal(fold_in(key_rows, n), (decimation, 4))` in float64,
       the earlier generator (bit for bit).
     """
