@@ -59,20 +59,45 @@ class RecordingKind:
     plot: Callable
 
 
+# --- which fit options apply to which kind ----------------------------------------------
+
+_TABLE_ONLY = ("table",)
+FIT_OPTIONS = (
+    # flag, whether `args` gives it, the kinds it applies to, what to call those kinds
+    ("--model", lambda a: a.model != "time-domain", ("sweep",), "sweep recordings"),
+    ("--offsets", lambda a: a.offsets, ("sweep",), "sweep recordings"),
+    ("--noise-lsb", lambda a: a.noise_lsb is not None, ("sweep",), "sweep recordings"),
+    ("--robust", lambda a: a.robust, ("sweep", "table"), "sweeps and tables"),
+    ("--table", lambda a: a.table, ("sweep", "table"), "sweeps and tables"),
+    ("--columns", lambda a: a.columns is not None, _TABLE_ONLY, "frequency-response tables"),
+    ("--phase-unit", lambda a: a.phase_unit is not None, _TABLE_ONLY, "frequency-response tables"),
+    ("--no-background", lambda a: not a.background, _TABLE_ONLY, "frequency-response tables"),
+    ("--s-param", lambda a: a.s_param is not None, _TABLE_ONLY, "frequency-response tables"),
+    ("--conjugate", lambda a: a.conjugate is not None, _TABLE_ONLY, "frequency-response tables"),
+    ("--modes", lambda a: a.modes is not None, _TABLE_ONLY, "frequency-response tables"),
+)
+"""`gyrojax fit`'s kind-specific options, declared once: a kind's `check_options` refuses
+every option given that does not list it (`--table` and `--columns` on a sweep are
+settled before, by `kind_for`, which reads the sweep's CSV as a table)."""
+
+
+def options_check(kind: str) -> Callable:
+    """The `check_options` of kind `kind`, from `FIT_OPTIONS`."""
+
+    def check(args) -> None:
+        for flag, given, kinds, which in FIT_OPTIONS:
+            if kind not in kinds and given(args):
+                if kind == "telemetry":
+                    raise UsageError(f"{flag} does not apply to closed-loop telemetry recordings")
+                raise UsageError(
+                    f"{flag} applies to {which}"
+                    + (" (see --table)" if kinds == _TABLE_ONLY else "")
+                )
+
+    return check
+
+
 # --- sweeps -------------------------------------------------------------------------
-
-
-def _sweep_options(args) -> None:
-    for flag, given in (
-        ("--columns", args.columns is not None),
-        ("--phase-unit", args.phase_unit is not None),
-        ("--no-background", not args.background),
-        ("--s-param", args.s_param is not None),
-        ("--conjugate", args.conjugate is not None),
-        ("--modes", args.modes is not None),
-    ):
-        if given:
-            raise UsageError(f"{flag} applies to frequency-response tables (see --table)")
 
 
 def _read_sweep(args, path, sidecar=None):
@@ -121,24 +146,6 @@ def _plot_sweep(recording, result, out) -> None:
 
 
 # --- closed-loop telemetry ------------------------------------------------------------
-
-
-def _telemetry_options(args) -> None:
-    for flag, given in (
-        ("--model", args.model != "time-domain"),
-        ("--offsets", args.offsets),
-        ("--robust", args.robust),
-        ("--noise-lsb", args.noise_lsb is not None),
-        ("--table", args.table),
-        ("--columns", args.columns is not None),
-        ("--phase-unit", args.phase_unit is not None),
-        ("--no-background", not args.background),
-        ("--s-param", args.s_param is not None),
-        ("--conjugate", args.conjugate is not None),
-        ("--modes", args.modes is not None),
-    ):
-        if given:
-            raise UsageError(f"{flag} does not apply to closed-loop telemetry recordings")
 
 
 def _read_telemetry(args, path, sidecar=None):
@@ -200,13 +207,6 @@ def _detect_table(path: Path, has_sidecar: bool) -> bool:
     return looks_like_response_table(path) or (not has_sidecar and not has_sweep_header(path))
 
 
-def _table_options(args) -> None:
-    if args.noise_lsb is not None:
-        raise UsageError("--noise-lsb applies to sweep recordings")
-    if args.model != "time-domain":
-        raise UsageError("--model applies to sweep recordings (a table has one model)")
-
-
 def _read_table(args, path, sidecar=None):  # a table has no sidecar
     from ..table_io import read_response_table
 
@@ -245,7 +245,7 @@ SWEEP = RecordingKind(
     "gyrojax-sweep/1",
     None,
     True,
-    _sweep_options,
+    options_check("sweep"),
     _read_sweep,
     _fit_sweep,
     _report_sweep,
@@ -256,7 +256,7 @@ TELEMETRY = RecordingKind(
     "gyrojax-telemetry/1",
     None,
     False,
-    _telemetry_options,
+    options_check("telemetry"),
     _read_telemetry,
     _fit_telemetry,
     _report_telemetry,
@@ -267,7 +267,7 @@ TABLE = RecordingKind(
     None,
     _detect_table,
     True,
-    _table_options,
+    options_check("table"),
     _read_table,
     _fit_table,
     _report_table,
