@@ -166,3 +166,21 @@ def test_a_new_kind_is_one_entry(tmp_path, monkeypatch, capsys):
     )
     assert (row["loop_delay_s"], row["chi2_dof"], row["quality_flags"]) == ("", "1.5", "made-up")
     assert (row["std_inflation"], row["notes"]) == ("2", "from a .lines file")
+
+
+def test_every_kind_specific_option_is_refused_where_it_does_not_apply():
+    """Each row of `FIT_OPTIONS`, given alone, passes the kinds it lists and is refused,
+    naming the flag, by every other kind."""
+    from gyrojax.commands.kinds import FIT_OPTIONS
+    from gyrojax.commands.options import UsageError
+
+    values = {"--model": "steady-state", "--noise-lsb": "3", "--phase-unit": "rad"}
+    values |= {"--columns": "f=freq", "--s-param": "S21", "--modes": "2"}
+    for flag, _, applies_to, _ in FIT_OPTIONS:
+        args = _fit_args(flag, *([values[flag]] if flag in values else []))
+        for kind in KINDS:
+            if kind.name in applies_to:
+                kind.check_options(args)
+            else:
+                with pytest.raises(UsageError, match=flag):
+                    kind.check_options(args)
