@@ -223,7 +223,7 @@ def closed_loop_estimate(
         "predicted_online_deg": float(predicted_online),
         "online_minus_predicted_deg": float(d_on),
         "online_minus_predicted_z": float(d_on / s_on) if s_on > 0 else float("inf"),
-        "mismatch": bool(result.quality.mismatch),
+        "mismatch": bool(result.quality.widened),
         "std_inflation": float(result.quality.std_inflation),
         "fit": result.to_json(),
     }
