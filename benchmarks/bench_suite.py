@@ -53,7 +53,7 @@ def header(title: str, command: str) -> list[str]:
         "",
         f"- machine: {platform.machine()}, {os.cpu_count()} CPUs; Python "
         f"{platform.python_version()}",
-        f"- load average (1 min) at the start: {os.getloadavg()[0]:.1f}",
+        f"- load average (1 min) when the table was written: {os.getloadavg()[0]:.1f}",
         "",
     ]
 
