@@ -233,7 +233,8 @@ def main(argv=None) -> int:
         print(f"FAIL: numba and SweepModel differ by {rel:.2e} > 1e-9", file=sys.stderr)
         return 1
     t_numba = results[-1][2]
-    short_s, long_s = (2.0, 8.0) if args.quick else (5.0, 40.0)
+    # Long enough that the recording, not the compilation, sets the peak.
+    short_s, long_s = (20.0, 80.0) if args.quick else (40.0, 200.0)
     print(f"peak memory of {short_s:g} s and {long_s:g} s chirps ...", flush=True)
     peak_short, peak_long, per_step = peak_bytes_per_step(short_s, long_s)
     from gyrojax.sweep import BYTES_PER_STEP
