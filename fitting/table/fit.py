@@ -40,6 +40,7 @@ from ..covariance import normal_inverse, robust_sigma
 from ..parameters import wrap_degrees
 from ..solver import ResidualProblem, solve
 from .model import response_model as response_model
+from .quality import CHI2_ALPHA
 from .result import FORMATS
 from .result import IDENTIFIES as IDENTIFIES
 from .result import MODEL_NAME as MODEL_NAME
@@ -162,7 +163,7 @@ def fit_response_table(
         raise ConfigError(f"fit_delay must be True, False or None, got {fit_delay!r}")
     if conjugate not in (None, True, False):
         raise ConfigError(f"conjugate must be True, False or None, got {conjugate!r}")
-    table = _with_convention(table, conjugate)
+    table = _with_convention(_without_copies(table), conjugate)
     if reference_freq_hz is not None and not (
         isinstance(reference_freq_hz, int | float)
         and math.isfinite(reference_freq_hz)
@@ -400,6 +401,34 @@ def _accept_mode(fewer: ResponseFit, more: ResponseFit, test: dict) -> dict:
     }
 
 
+def _without_copies(table: ResponseTable) -> ResponseTable:
+    """The table without the rows that repeat an earlier row exactly (frequency and
+    response to the last bit), with a note: a copy is no new measurement (a repeated
+    measurement has its own noise), and counted again it would shrink every std."""
+    f = np.asarray(table.freq_hz, dtype=np.float64)
+    z = np.asarray(table.response, dtype=np.complex128)
+    _, first = np.unique(np.stack([f, z.real, z.imag], axis=1), axis=0, return_index=True)
+    keep = np.zeros(f.size, dtype=bool)
+    keep[first] = True
+    if keep.all():
+        return table
+    rows = np.asarray(table.rows)
+    copies = rows[~keep]
+    shown = ", ".join(str(int(x)) for x in copies[:10]) + (" ..." if copies.size > 10 else "")
+    return replace(
+        table,
+        freq_hz=f[keep],
+        response=z[keep],
+        rows=rows[keep],
+        notes=(
+            *table.notes,
+            f"{copies.size} of {f.size} rows ({shown}) repeat an earlier row exactly, "
+            f"frequency and response: copies (a table given twice?), not repeated "
+            f"measurements, which would differ by their noise; each is counted once",
+        ),
+    )
+
+
 def circle_sense(freq_hz, response) -> float:
     """The signed area (shoelace) of the response's path in frequency order, closed,
     in units of the largest $|z - \bar z|^2$: negative for this model's convention
@@ -556,7 +585,7 @@ def _fit_once(
     from .quality import assess
 
     clip_at = OUTLIER_SIGMA * max(robust_sigma(r), PRECISION_FLOOR)
-    cov_widened, quality, _ = assess(f_fit, J, r, cov_theta, p, clip_at)
+    cov_theta, cov_widened, quality, _ = assess(f_fit, J, r, cov_theta, p, clip_at)
     _, cov_unwidened, _ = _reported(theta, cov_theta, lay, st)
     values, cov, names = _reported(theta, cov_widened, lay, st)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -594,7 +623,8 @@ def _fit_once(
     fitted[order] = ~gross
     if s_mad > PRECISION_FLOOR:
         rho_rows = _lag1(_clip(residual[fitted], clip))
-        rho_freq = _lag1(_clip(res_sorted[~gross], clip))
+        # In frequency order: the quality's, over the means of repeated frequencies.
+        rho_freq = quality.lag1_correlation
     else:  # a table without noise: the residual is rounding, its correlation means nothing
         rho_rows = rho_freq = 0.0
     rho_limit = 4.0 / math.sqrt(n)
@@ -616,6 +646,7 @@ def _fit_once(
                 f"residual σ and every std: check {it}, or fit with robust=True (CLI --robust)"
             )
     notes += _drift_notes(rho_rows, rho_freq, rho_limit, monotone, quality)
+    notes += _level_notes(quality)
     if fit_delay:
         i_tau = names.index("delay_slope_s")
         tau, tau_s = get["delay_slope_s"], math.sqrt(max(cov[i_tau, i_tau], 0.0))
@@ -1026,6 +1057,25 @@ def _drift_notes(rho_rows, rho_freq, limit, monotone, quality) -> list[str]:
         notes.append(
             f"the residuals are correlated in frequency order ({stat(rho_freq, 'frequency')})"
             f": the model does not describe the table (a second mode nearby, a background "
-            f"that is not constant, repeated frequencies that are copies?); {widened}"
+            f"that is not constant, a peak bent by a nonlinearity?); {widened}"
         )
     return notes
+
+
+def _level_notes(quality) -> list[str]:
+    """The note of a residual above its noise reference (`residual-exceeds-noise`)."""
+    if "residual-exceeds-noise" not in quality.flags:
+        return []
+    q = quality
+    what = (
+        "the means of the repeated frequencies scatter about the model by more than the "
+        "repeats scatter about their means (lack of fit)"
+        if q.reference == "repeated frequencies"
+        else "the residual exceeds the point-to-point scatter of the table (second "
+        "differences in frequency order, which a smooth misfit does not reach)"
+    )
+    return [
+        f"{what}: chi2/dof = {q.chi2_dof:.4g} above its {100 * (1 - CHI2_ALPHA):g} % point "
+        f"{q.chi2_limit:.3g}; every std is widened ×{q.std_inflation:.3g} (f, Q, gain: the "
+        f"largest; Newey–West in frequency order, the unwidened std kept as std_unwidened)"
+    ]

@@ -113,15 +113,23 @@ class TableQuality(AbstractQuality):
         return out
 
 
+def _groups(f: np.ndarray):
+    """`(inv, counts)` of the distinct frequencies of `f` (sorted: groups are contiguous)."""
+    _, inv, counts = np.unique(f, return_inverse=True, return_counts=True)
+    return inv, counts
+
+
+def _has_repeats(counts: np.ndarray) -> bool:
+    return int(np.sum(counts - 1)) >= 3
+
+
 def point_noise(f: np.ndarray, res: np.ndarray):
     """`(sigma, dof, how)`: the per-component noise from repeated frequencies (their
-    pooled spread) or, without repeats, from second differences of the residual in
-    frequency order ($\\mathrm{Var}\\,\\Delta^2 r = 6\\sigma^2$ for white noise)."""
-    fu, inv, counts = np.unique(f, return_inverse=True, return_counts=True)
-    if np.sum(counts - 1) >= 3:
-        mean = np.zeros(fu.size, dtype=np.complex128)
-        np.add.at(mean, inv, res)
-        mean /= counts
+    pooled spread, the pure error) or, without repeats, from second differences of the
+    residual in frequency order ($\\mathrm{Var}\\,\\Delta^2 r = 6\\sigma^2$ for white noise)."""
+    inv, counts = _groups(f)
+    if _has_repeats(counts):
+        mean = _group_mean(res, inv, counts)
         dev = res - mean[inv]
         dof = 2 * int(np.sum(counts - 1))
         return math.sqrt(float(np.sum(np.abs(dev) ** 2)) / dof), dof, "repeated frequencies"
@@ -132,6 +140,12 @@ def point_noise(f: np.ndarray, res: np.ndarray):
     return math.sqrt(float(np.sum(np.abs(d2) ** 2)) / (6.0 * dof)), dof, "second differences"
 
 
+def _group_mean(res: np.ndarray, inv: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    mean = np.zeros(counts.size, dtype=np.complex128)
+    np.add.at(mean, inv, res)
+    return mean / counts
+
+
 def _lag1(r: np.ndarray) -> float:
     den = float(np.sum(np.abs(r) ** 2))
     if r.size < 2 or not den > 0:
@@ -139,49 +153,79 @@ def _lag1(r: np.ndarray) -> float:
     return float(np.sum((np.conj(r[:-1]) * r[1:]).real)) / den
 
 
-def hac_covariance(J: np.ndarray, r: np.ndarray, n_points: int, bandwidth: int) -> np.ndarray:
-    """Newey–West $(J^\\top J)^{-1} S (J^\\top J)^{-1}$, scores per frequency point
-    (real and imaginary rows together), Bartlett weights $1 - l/(L+1)$."""
+def hac_covariance(
+    J: np.ndarray, r: np.ndarray, n_points: int, bandwidth: int, groups=None
+) -> np.ndarray:
+    """Newey–West $(J^\\top J)^{-1} S (J^\\top J)^{-1}$, scores per frequency (real and
+    imaginary rows together, repeats of a frequency summed: one cluster), Bartlett weights
+    $1 - l/(L+1)$; `groups` is `np.unique(f, return_inverse=True)[1]` (None: no repeats)."""
     g = J[:n_points] * r[:n_points, None] + J[n_points:] * r[n_points:, None]
+    if groups is not None:
+        gc = np.zeros((int(groups.max()) + 1, g.shape[1]))
+        np.add.at(gc, groups, g)
+        g = gc
     S = g.T @ g
     for lag in range(1, bandwidth + 1):
         w = 1.0 - lag / (bandwidth + 1.0)
         G = g[lag:].T @ g[:-lag]
         S += w * (G + G.T)
     inv = np.linalg.pinv(J.T @ J)
-    return inv @ S @ inv * (J.shape[0] / (J.shape[0] - J.shape[1]))
+    m = 2 * g.shape[0]  # entries: two per cluster
+    return inv @ S @ inv * (m / max(m - J.shape[1], 1))
 
 
 def assess(f, J, r, cov_theta, n_params: int, clip: float = float("inf")):
     """`(cov_widened_theta, quality, inflation)` for the fit in frequency order (`f` sorted, `r` the
     $2N$ real residuals, `J` their Jacobian, `cov_theta` the iid covariance; residuals
-    beyond `clip` are shortened to it for the correlation, as outliers)."""
+    beyond `clip` are shortened to it for the correlation, as outliers).
+
+    Repeated frequencies are repeated measurements, not new points: their spread is the
+    noise (pure error), the fit's residual variance is that of the frequency means
+    (lack of fit, $\\sum_i n_i |\\bar r_i|^2/(2M - p)$ over the $M$ distinct frequencies;
+    it sets the iid std), and the correlation and HAC run over the means in frequency order."""
     n = f.size
     res = r[:n] + 1j * r[n:]
     sigma = math.sqrt(float(r @ r) / max(2 * n - n_params, 1))
     noise, noise_dof, how = point_noise(f, res)
-    chi2 = (sigma / noise) ** 2 if noise > 0 else float("nan")
+    inv, counts = _groups(f)
+    repeats = _has_repeats(counts)
+    m = counts.size
+    mag = np.abs(res)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        clipped = res * np.where(mag > clip, clip / mag, 1.0)
+    if repeats:
+        lof_dof = max(2 * m - n_params, 1)
+        sigma_means = math.sqrt(
+            float(np.sum(counts * np.abs(_group_mean(res, inv, counts)) ** 2)) / lof_dof
+        )
+        # The iid covariance with the variance of the means (unbiased for independent
+        # repeats; for repeats that share an error, the one that error leaves).
+        if sigma > 0:
+            cov_theta = cov_theta * (sigma_means / sigma) ** 2
+        chi2 = (sigma_means / noise) ** 2 if noise > 0 else float("inf")
+        rho = _lag1(np.sqrt(counts) * _group_mean(clipped, inv, counts))
+    else:
+        lof_dof = max(2 * n - n_params, 1)
+        chi2 = (sigma / noise) ** 2 if noise > 0 else float("nan")
+        rho = _lag1(clipped)
     chi2_limit = (
-        float(scipy.stats.f.ppf(1.0 - CHI2_ALPHA, max(2 * n - n_params, 1), noise_dof))
+        float(scipy.stats.f.ppf(1.0 - CHI2_ALPHA, lof_dof, noise_dof))
         if noise_dof > 0
         else float("inf")
     )
-    mag = np.abs(res)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        rho = _lag1(res * np.where(mag > clip, clip / mag, 1.0))
-    rho_limit = 4.0 / math.sqrt(2 * n)
+    rho_limit = 4.0 / math.sqrt(2 * m)
     flags = []
     if rho > rho_limit:
         flags.append("correlated-residual")
-    if math.isfinite(chi2) and chi2 > chi2_limit:
+    if (math.isfinite(chi2) or repeats) and chi2 > chi2_limit:
         flags.append("residual-exceeds-noise")
     rho_c = min(max(rho, 0.0), 0.97)
     alpha = 4.0 * rho_c**2 / (1.0 - rho_c) ** 4
-    bandwidth = int(min(max(math.ceil(1.1447 * (alpha * n) ** (1.0 / 3.0)), 1), n // 2))
+    bandwidth = int(min(max(math.ceil(1.1447 * (alpha * m) ** (1.0 / 3.0)), 1), m // 2))
     inflation = {}
     cov_w = cov_theta
     if flags:
-        hac = hac_covariance(J, r, n, bandwidth)
+        hac = hac_covariance(J, r, n, bandwidth, inv if repeats else None)
         d_iid = np.sqrt(np.clip(np.diag(cov_theta), 0.0, None))
         d_hac = np.sqrt(np.clip(np.diag(hac), 0.0, None))
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -206,4 +250,4 @@ def assess(f, J, r, cov_theta, n_params: int, clip: float = float("inf")):
         lag1_limit=rho_limit,
         bandwidth=bandwidth,
     )
-    return cov_w, quality, inflation
+    return cov_theta, cov_w, quality, inflation
