@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import replace
 
 import equinox as eqx
@@ -610,14 +611,22 @@ def _fit_once(
                 f"{f[0]:.6f}–{f[-1]:.6f} Hz: a table must hold both half-power points"
             )
     span = float(f[-1] - f[0])
-    _check_identified(name, names, values, cov)
+    # What the table identifies is its information, not its misfit: the iid covariance.
+    _check_identified(name, names, values, cov_unwidened)
 
     r_all = _Problem(f, z, lay, st).residual(theta) if np.any(gross) else r
     res_sorted = -(r_all[: f.size] + 1j * r_all[f.size :])  # data - model, peak units
     residual = np.empty_like(res_sorted)
     residual[order] = res_sorted
-    mag = np.abs(res_sorted) / s_floor
-    outliers = tuple(sorted(int(x) for x in rows[mag > OUTLIER_SIGMA]))
+    # An outlier departs from its neighbours' residual, against the scale of such
+    # departures nearby: a smooth systematic residual (a bent peak, a background ripple)
+    # departs from the model, not from its neighbours.
+    local = _local_departure(res_sorted)
+    s_local = np.maximum(_local_scale(local), robust_sigma(np.r_[local.real, local.imag]))
+    spiky = np.abs(local) > OUTLIER_SIGMA * s_local
+    if np.any(spiky):  # again with the spikes out of their neighbours' medians
+        spiky = np.abs(_local_departure(res_sorted, spiky)) > OUTLIER_SIGMA * s_local
+    outliers = tuple(sorted(int(x) for x in rows[spiky]))
     clip = OUTLIER_SIGMA * s_floor
     fitted = np.empty_like(gross)
     fitted[order] = ~gross
@@ -637,12 +646,13 @@ def _fit_once(
         it, they = ("it", "it inflates") if one else ("them", "they inflate")
         if robust:
             notes.append(
-                f"{which} more than {OUTLIER_SIGMA:g} robust σ from the model; the {loss} "
-                f"loss down-weights {it}"
+                f"{which} more than {OUTLIER_SIGMA:g} robust σ from the model and its "
+                f"neighbours; the {loss} loss down-weights {it}"
             )
         else:
             notes.append(
-                f"{which} more than {OUTLIER_SIGMA:g} robust σ from the model; {they} the "
+                f"{which} more than {OUTLIER_SIGMA:g} robust σ from the model and its "
+                f"neighbours; {they} the "
                 f"residual σ and every std: check {it}, or fit with robust=True (CLI --robust)"
             )
     notes += _drift_notes(rho_rows, rho_freq, rho_limit, monotone, quality)
@@ -1010,6 +1020,41 @@ def _check_identified(name, names, values, cov):
             )
 
 
+def _local_departure(res: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Each residual (in frequency order) less the median of its four neighbours, per
+    real component, mirrored at the ends, the points `out` left out of the medians: near 0
+    where the residual is smooth (a line or a gentle curve across five points), the spike
+    itself at an isolated spike."""
+    n = res.size
+    if n < 5:
+        return res
+    j = np.abs(np.arange(n)[:, None] + np.array([-2, -1, 1, 2]))
+    j = np.where(j > n - 1, 2 * (n - 1) - j, j)
+    re, im = res.real.copy(), res.imag.copy()
+    if out is not None:
+        re[out], im[out] = np.nan, np.nan
+    with warnings.catch_warnings():  # all four neighbours out: no median, no flag
+        warnings.simplefilter("ignore", RuntimeWarning)
+        d = (res.real - np.nanmedian(re[j], axis=1)) + 1j * (res.imag - np.nanmedian(im[j], axis=1))
+    return np.where(np.isfinite(d), d, 0.0)
+
+
+LOCAL_WINDOW = 8
+"""The departures from the neighbours' median are read against their robust scale over
+this many points either side (as well as the whole table's): a steep smooth residual
+leaves departures of its own curvature all along it, a spike stands out of them."""
+
+
+def _local_scale(d: np.ndarray) -> np.ndarray:
+    """`robust_sigma` of the real components of `d` within `LOCAL_WINDOW` points of each."""
+    n, w = d.size, LOCAL_WINDOW
+    if n < 2 * w + 1:
+        return np.full(n, robust_sigma(np.r_[d.real, d.imag]))
+    j = np.abs(np.arange(n)[:, None] + np.arange(-w, w + 1))
+    j = np.where(j > n - 1, 2 * (n - 1) - j, j)
+    return robust_sigma(np.concatenate([d.real[j], d.imag[j]], axis=1), axis=1)
+
+
 def _clip(r: np.ndarray, limit: float) -> np.ndarray:
     if not limit > 0:
         return r
@@ -1029,8 +1074,8 @@ def _lag1(r: np.ndarray) -> float:
 def _drift_notes(rho_rows, rho_freq, limit, monotone, quality) -> list[str]:
     k = quality.std_inflation
     widened = (
-        f"every std is widened ×{k:.3g} (f, Q, gain: the largest; Newey–West in frequency "
-        f"order, the unwidened std kept as std_unwidened)"
+        f"every std is widened ×{k:.3g} (f, Q, gain: the largest; {_widening_method(quality)}, "
+        f"the unwidened std kept as std_unwidened)"
         if quality.widened
         else "the std are not widened"
     )
@@ -1077,5 +1122,14 @@ def _level_notes(quality) -> list[str]:
     return [
         f"{what}: chi2/dof = {q.chi2_dof:.4g} above its {100 * (1 - CHI2_ALPHA):g} % point "
         f"{q.chi2_limit:.3g}; every std is widened ×{q.std_inflation:.3g} (f, Q, gain: the "
-        f"largest; Newey–West in frequency order, the unwidened std kept as std_unwidened)"
+        f"largest; {_widening_method(q)}, the unwidened std kept as std_unwidened)"
     ]
+
+
+def _widening_method(quality) -> str:
+    if quality.bias_bound > 1.0:
+        return (
+            f"the larger of Newey–West in frequency order and the bias bound of a misfit above "
+            f"the noise, ×{quality.bias_bound:.3g} on the iid std"
+        )
+    return "Newey–West in frequency order"

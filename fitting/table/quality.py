@@ -1,14 +1,14 @@
 r"""The quality verdict of a table fit, and the std widened when the residual is not white.
 
-`assess(f, J, r, cov, n_params)` returns the widened covariance and a `TableQuality`
-(an `AbstractQuality`; docs/design.md, "Lab tables: quality"). The noise reference is the spread of
-repeated frequencies where the table has them, else the residual's point-to-point
-scatter (second differences in frequency order, which a smooth misfit does not reach);
-`chi2_dof` is the residual's variance over it. The std are widened by a Newey–West
-(HAC) covariance in frequency order, Bartlett kernel, bandwidth by Andrews' AR(1) rule,
-$L = 1.1447\,(\alpha N)^{1/3}$, $\alpha = 4\rho^2/(1-\rho)^4$, whenever the lag-1
-correlation exceeds $4/\sqrt{2N}$ or `chi2_dof` exceeds its 0.1 % point; each std is the
-larger of the iid and the HAC one, without a cap.
+`assess(f, J, r, cov, n_params)` returns the iid and widened covariances and a
+`TableQuality` (an `AbstractQuality`; docs/design.md, "Lab tables: quality"). Repeated
+frequencies are repeated measurements: their spread is the noise reference (else the
+residual's second differences in frequency order, which a smooth misfit does not reach),
+the residual of their means the fit's. Widened, when the lag-1 correlation (over the
+means, frequency order) exceeds $4/\sqrt{2M}$ or `chi2_dof` its 0.1 % point: a Newey–West
+(HAC) covariance, Bartlett kernel, Andrews' AR(1) bandwidth, and for a residual above the
+noise (a deterministic misfit) the bias bound $\sqrt{1 + pE/\hat\sigma^2}$ of
+`fitting.quality.discrepancy_inflation` on the iid std; each std the largest, no cap.
 """
 
 from __future__ import annotations
@@ -42,6 +42,8 @@ class TableQuality(AbstractQuality):
     - `std_inflation`: the largest widening of f, Q and gain; `std_inflation_by_parameter`
       each reported quantity's.
     - `modes_test`: the record of the test for one more mode, when one was run.
+    - `bias_bound`: the factor $\\sqrt{1 + pE/\\hat\\sigma^2}$ on the iid std of a residual
+      above the noise (1 when not applied).
     """
 
     flags: tuple[str, ...]
@@ -57,6 +59,7 @@ class TableQuality(AbstractQuality):
     std_inflation: float = 1.0
     std_inflation_by_parameter: dict = field(default_factory=dict)
     modes_test: dict | None = None
+    bias_bound: float = 1.0
 
     @property
     def widened(self) -> bool:
@@ -100,10 +103,12 @@ class TableQuality(AbstractQuality):
             "lag1_limit": self.lag1_limit,
             "widening": {
                 "method": "Newey-West (HAC) in frequency order, Bartlett kernel, Andrews AR(1) "
-                "bandwidth; each std the larger of the iid and the HAC one"
+                "bandwidth; above the noise also the bias bound sqrt(1 + p E / sigma^2) on the "
+                "iid std (E the residual's lag-1 autocovariance sum); each std the largest"
                 if flags
                 else "none",
                 "bandwidth": self.bandwidth if flags else 0,
+                "bias_bound": self.bias_bound,
             },
             "std_inflation": self.std_inflation,
             "std_inflation_by_parameter": dict(self.std_inflation_by_parameter),
@@ -203,11 +208,17 @@ def assess(f, J, r, cov_theta, n_params: int, clip: float = float("inf")):
         if sigma > 0:
             cov_theta = cov_theta * (sigma_means / sigma) ** 2
         chi2 = (sigma_means / noise) ** 2 if noise > 0 else float("inf")
-        rho = _lag1(np.sqrt(counts) * _group_mean(clipped, inv, counts))
+        ordered = np.sqrt(counts) * _group_mean(clipped, inv, counts)
+        sigma_fit = sigma_means
     else:
         lof_dof = max(2 * n - n_params, 1)
         chi2 = (sigma / noise) ** 2 if noise > 0 else float("nan")
-        rho = _lag1(clipped)
+        ordered = clipped
+        sigma_fit = sigma
+    rho = _lag1(ordered)
+    # The misfit's energy left in the residual: its lag-1 autocovariance sum (white noise
+    # gives 0 on average), as `fitting.quality.coloured_energy` reads a sweep's.
+    energy = max(0.0, float(np.sum((np.conj(ordered[:-1]) * ordered[1:]).real)))
     chi2_limit = (
         float(scipy.stats.f.ppf(1.0 - CHI2_ALPHA, lof_dof, noise_dof))
         if noise_dof > 0
@@ -224,16 +235,23 @@ def assess(f, J, r, cov_theta, n_params: int, clip: float = float("inf")):
     bandwidth = int(min(max(math.ceil(1.1447 * (alpha * m) ** (1.0 / 3.0)), 1), m // 2))
     inflation = {}
     cov_w = cov_theta
+    bound = 1.0
     if flags:
         hac = hac_covariance(J, r, n, bandwidth, inv if repeats else None)
         d_iid = np.sqrt(np.clip(np.diag(cov_theta), 0.0, None))
-        d_hac = np.sqrt(np.clip(np.diag(hac), 0.0, None))
+        # Above the noise, the misfit is deterministic: the bias bound of
+        # `fitting.quality.discrepancy_inflation` (kappa = p) on the iid std, or the HAC
+        # std (correlated noise of short memory): the larger.
+        if "residual-exceeds-noise" in flags and sigma_fit > 0:
+            bound = math.sqrt(1.0 + n_params * energy / sigma_fit**2)
+        d_sandwich = np.sqrt(np.clip(np.diag(hac), 0.0, None))
+        d_hac = np.maximum(d_sandwich, bound * d_iid)
         with np.errstate(invalid="ignore", divide="ignore"):
             k = np.where(d_hac > d_iid, d_hac / d_iid, 1.0)
         k = np.where(np.isfinite(k), k, 1.0)
         # Correlations from the HAC covariance, each std the larger of the two.
         with np.errstate(invalid="ignore", divide="ignore"):
-            corr = hac / np.outer(d_hac, d_hac)
+            corr = hac / np.outer(d_sandwich, d_sandwich)
         s = d_iid * k
         cov_w = corr * np.outer(s, s)
         cov_w = np.where(np.isfinite(cov_w), cov_w, cov_theta)
@@ -249,5 +267,6 @@ def assess(f, J, r, cov_theta, n_params: int, clip: float = float("inf")):
         lag1_correlation=rho,
         lag1_limit=rho_limit,
         bandwidth=bandwidth,
+        bias_bound=bound,
     )
     return cov_theta, cov_w, quality, inflation
