@@ -352,7 +352,7 @@ def _accept_mode(fewer: ResponseFit, more: ResponseFit, test: dict) -> dict:
     misfit that a resonance only partly mimics is no mode)."""
     q0, q1 = fewer.quality, more.quality
     dof0, dof1 = fewer.diagnostics["dof"], more.diagnostics["dof"]
-    rss0, rss1 = q0.sigma_residual**2 * dof0, q1.sigma_residual**2 * dof1  # peak units
+    rss0, rss1 = q0.sigma_residual**2 * dof0, q1.sigma_residual**2 * dof1
     f_stat = ((rss0 - rss1) / 4.0) / (rss1 / dof1) if rss1 > 0 else math.inf
     f_limit = float(scipy.stats.f.isf(MODES_ALPHA / (MODES_GRID[0] * MODES_GRID[1]), 4, dof1))
     # What is left above the noise reference, against its own spread (chi2 and the
@@ -596,6 +596,8 @@ def _fit_once(
     }
     quality = replace(
         quality,
+        sigma_residual=quality.sigma_residual * st.scale,  # in the table's unit
+        sigma_reference=quality.sigma_reference * st.scale,
         std_inflation=max(v for k, v in inflation.items() if _base(k) in ("f_hz", "Q", "gain")),
         std_inflation_by_parameter=inflation,
     )

@@ -34,7 +34,7 @@ class TableQuality(AbstractQuality):
     **Arguments:**
 
     - `flags`: `"correlated-residual"`, `"residual-exceeds-noise"` (empty: not widened).
-    - `sigma_residual`: the residual's σ per real component; `sigma_reference`,
+    - `sigma_residual`: the residual's σ per real component (the table's unit); `sigma_reference`,
       `reference` (how it was found), `reference_dof`: the noise reference.
     - `chi2_dof`, `chi2_limit`: their variance ratio and its 0.1 % point.
     - `lag1_correlation`, `lag1_limit`: the residual's lag-1 correlation in frequency order.
