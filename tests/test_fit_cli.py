@@ -49,12 +49,19 @@ def test_fit_default_recording_json_and_plot(tmp_path, capsys):
 def test_fit_steady_state_model_shows_its_bias(tmp_path, capsys):
     out_json = tmp_path / "ss.json"
     assert main(["fit", "--model", "steady-state", "--json", str(out_json)]) == 0
-    capsys.readouterr()
+    text = capsys.readouterr().out
     result = json.loads(out_json.read_text())
     assert result["model"] == "steady-state"
     truth = read_sweep(bundled_path(DEFAULT_SWEEP)).truth
     bias = result["parameters"]["phase_delay_deg"]["value"] - truth["phase_delay_deg"]
     assert 9.0 <= abs(bias) <= 10.0
+    # The same verdict as the time-domain fit's (`fitting.quality.FitQuality`): its
+    # residual, ~5e4 times the sidecar's ADC noise, is neither white nor at that noise.
+    q = result["quality"]
+    assert q is not None and q["whiteness_tested"] and not q["white"]
+    assert q["noise"]["exceeds"] and q["noise"]["chi2_dof"] > 1e8
+    assert "quality: residual NOT white" in text
+    assert "exceeds the stated ADC noise" in text
 
 
 def _write(tmp_path, stimulus, name):

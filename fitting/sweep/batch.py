@@ -216,7 +216,12 @@ def fit_many(
         def steady(rec):
             check_recording_values(rec)
             start = estimate_start(_despiked(rec) if robust else rec)
-            result = fit_steady_state(rec, fit_offsets=fit_offsets, start=start)
+            result = fit_steady_state(
+                rec,
+                fit_offsets=fit_offsets,
+                start=start,
+                stated_noise_lsb=stated_noise_lsb(rec, noise_lsb),
+            )
             return check_result(result, rec) if check else result
 
         return [outcome(steady, rec) for rec in recordings]

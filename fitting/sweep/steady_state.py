@@ -217,6 +217,7 @@ def fit_steady_state(
     *,
     fit_offsets: bool = False,
     start: StartEstimate | None = None,
+    stated_noise_lsb: float | None = None,
 ) -> FitResult:
     """The steady-state (Lorentzian with delay) baseline fit of every row.
 
@@ -230,10 +231,14 @@ def fit_steady_state(
     - `recording`: a `SweepRecording` (`gyrojax.io.read_sweep` or synthetic).
     - `fit_offsets`: also fit DC offsets of $D_I$, $D_Q$.
     - `start`: a precomputed `estimate_start(recording)`.
+    - `stated_noise_lsb`: the ADC noise to test the residual's level against
+      (`fitting.sweep.fit.stated_noise_lsb`), or None.
 
-    **Returns:** a `FitResult` (`model="steady-state"`); its standard deviations assume
-    independent rows with the residual's RMS as their noise, which the model's bias and
-    the LPF-correlated noise both violate.
+    **Returns:** a `FitResult` (`model="steady-state"`) with the time-domain fit's
+    verdict (`fitting.quality.assess` on the residual whitened for the LPF-correlated
+    noise: whiteness, level, spikes); its std assume independent rows with the
+    residual's RMS as their noise, widened by the verdict's `std_inflation` (the bias
+    bound of the misfit) when the whitened residual is not white.
 
     **Raises:** the errors of `estimate_start`; `FitNotConverged`.
     """
@@ -268,6 +273,14 @@ def fit_steady_state(
         )
     residual = np.asarray(out.residual)
     cov, _ = covariance_from_jacobian(out.jacobian, residual)
+    quality = _quality(recording, residual.reshape(-1, 2), theta0.size, stated_noise_lsb)
+    notes = (
+        "steady-state model: ignores the sweep transient and the LPF dynamics; "
+        "std assumes independent rows",
+    )
+    if quality is not None:
+        cov = cov * quality.std_inflation**2
+        notes = (*notes, *quality.notes())
     return FitResult.from_theta(
         model="steady-state",
         theta=out.theta,
@@ -284,8 +297,36 @@ def fit_steady_state(
         wall_s=time.perf_counter() - t0,
         residual_rows=residual.reshape(-1, 2),
         final_step_sigma=float(out.final_step_sigma),
-        notes=(
-            "steady-state model: ignores the sweep transient and the LPF dynamics; "
-            "std assumes independent rows",
-        ),
+        notes=notes,
+        quality=quality,
+    )
+
+
+def _quality(recording: SweepRecording, residual_rows, n_params: int, stated_noise_lsb):
+    """The `FitQuality` of a steady-state residual (rows, 2), as the time-domain fit's:
+    whitened for the row noise of the recording's chain (`fit_whitener`), or None when
+    the residual is not finite or zero."""
+    from ..quality import assess, find_outliers, outlier_threshold
+    from .fit import fit_whitener
+
+    if not np.all(np.isfinite(residual_rows)):
+        return None
+    whitener = fit_whitener(recording.config)
+    white = np.asarray(whitener.whiten(jnp.asarray(residual_rows)), dtype=np.float64)
+    effective = float(whitener.degrees_of_freedom(2, 0))
+    dof = effective - n_params
+    sigma = math.sqrt(float(np.sum(white**2)) / dof) if dof > 0 else 0.0
+    if not sigma > 0:
+        return None
+    found, _, more = find_outliers(whitener, white)
+    return assess(
+        white,
+        sigma=sigma,
+        dof=dof,
+        n_params=n_params,
+        stated_noise_lsb=stated_noise_lsb,
+        outliers=found,
+        more_outliers=more,
+        outlier_z=outlier_threshold(white.size),
+        reference_deficit=white.size - effective,
     )
