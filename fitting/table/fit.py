@@ -6,7 +6,7 @@ slope and a reference phase, not a sweep's absolute $\varphi_e$; a delay not ide
 across a narrow band is held at 0 with a note. The fit is `fitting.solver.solve` on the
 real and imaginary residuals, iid or robust (Huber, `soft_l1`, with Huber's sandwich
 covariance); outliers are reported by file row, drift by lag-1 correlations. Several
-modes: as many as the residual's peak test, confirmed by an F test, finds, or `modes=N`.
+modes: as many as `fitting.table.modes.choose_modes` finds, or `modes=N`.
 
 Public names: `fit_response_table`, `circle_sense`, `HUBER_C`, `LOSSES`, `GROSS_FACTOR`,
 `IDENTIFICATION_LIMITS`, `OUTLIER_SIGMA`, `MAX_MODES`, `MODES_ALPHA`, `MODES_CRITERION`.
@@ -25,7 +25,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.stats
 from jaxtyping import Array, Float
 
 from gyrojax.errors import (
@@ -41,14 +40,19 @@ from ..covariance import normal_inverse, robust_sigma
 from ..parameters import wrap_degrees
 from ..solver import ResidualProblem, solve
 from .model import response_model as response_model
+from .modes import MAX_MODES as MAX_MODES
+from .modes import MODES_ALPHA as MODES_ALPHA
+from .modes import MODES_CRITERION as MODES_CRITERION
+from .modes import choose_modes
 from .quality import CHI2_ALPHA
 from .result import FORMATS
+from .result import HUBER_C as HUBER_C
 from .result import IDENTIFIES as IDENTIFIES
 from .result import MODEL_NAME as MODEL_NAME
 from .result import OUTLIER_SIGMA as OUTLIER_SIGMA
 from .result import PARAMETER_UNITS as PARAMETER_UNITS
 from .result import ResponseFit as ResponseFit
-from .start import Layout, ModeCandidate, Start, mode_candidate, starting_point
+from .start import Layout, ModeCandidate, Start, starting_point
 
 __all__ = [
     "GROSS_FACTOR",
@@ -64,8 +68,6 @@ __all__ = [
     "response_model",
 ]
 
-HUBER_C = 1.345
-"""Huber's threshold in units of the scale: 95 % efficiency for Gaussian noise."""
 LOSSES = ("huber", "soft_l1")
 GROSS_FACTOR = 100.0
 """A row with $|z|$ above this many times the resonance's peak is no measurement of it: the
@@ -76,24 +78,6 @@ PRECISION_FLOOR = 1e-12
 is rounding: a table computed from the model)."""
 ROBUST_PASSES = 6
 """At most this many robust solves, re-estimating the scale between them."""
-MAX_MODES = 4
-"""The most modes `fit_response_table` chooses by itself (`modes=N` fits any number)."""
-MODES_ALPHA = 1e-3
-"""The false-alarm probability of the modes test over its whole grid of trials."""
-MODES_GRID = (400, 40)
-"""Trial frequencies × linewidths of the residual's peak test (`mode_candidate`)."""
-MODES_EXPLAINED = 0.9
-"""A further mode must leave a residual at the noise reference (repeats or second
-differences, `fitting.table.quality.point_noise`) within `MODES_LEFT_SD` of its spread,
-or remove at least this fraction of the residual's excess over it: a misfit of the peak's
-shape (a nonlinear or drifting resonance) that a second resonance only partly mimics is
-not taken for one."""
-MODES_LEFT_SD = 3.0
-MODES_CRITERION = (
-    "the residual's peak test (the best resonator in the residual, chi2 with 2 dof against "
-    "the noise, Bonferroni over its grid at 1e-3), confirmed by an F test of the fit with "
-    "the mode, which must leave a residual at the noise or remove 90 % of its excess"
-)
 IDENTIFICATION_LIMITS = {
     "f_hz": "the linewidth f/Q",
     "Q": "Q/2",
@@ -183,67 +167,15 @@ def fit_response_table(
         max_evaluations=max_evaluations,
     )
     result = _fit_delay_or_not(table, fit_delay, kw)
-    # A robust fit's down-weighted residual is not the white noise the peak test assumes
-    # (a spike left a 12σ "mode" in a one-mode test table): it chooses no modes itself.
-    want = (1 if robust else MAX_MODES) if modes is None else modes
-    while result.n_modes < want:
-        test = _another_mode(table, result)
-        if modes is None and not test["found"]:
-            break
-        cand = test["candidate"]
-        try:
-            more = _fit_delay_or_not(
-                table, fit_delay, {**kw, "previous": result, "candidate": cand}
-            )
-        except (NotIdentified, FitNotConverged, ResonanceNotInSweep, RecordingError) as e:
-            n = result.n_modes
-            raise NotIdentified(
-                f"{table.name}: the residual of the {n}-mode fit holds another resonance "
-                f"near {cand.f_hz:.6g} Hz (Q ~ {cand.Q:.3g}, "
-                f"{math.sqrt(test['statistic']):.3g}σ), but a {n + 1}-mode fit does not "
-                f"identify it: {str(e).split(': ', 1)[-1]}"
-                + (f"; modes={n} (CLI --modes {n}) fits {n} anyway" if modes is None else "")
-            ) from e
-        if modes is None:
-            verdict = _accept_mode(result, more, test)
-            if not verdict["accepted"] and verdict["f_passed"] and more.n_modes < want:
-                # Several modes: one more may explain only part; two more a white residual.
-                ahead = _look_ahead(table, fit_delay, kw, result, more)
-                if ahead is not None:
-                    more, verdict = ahead
-            if not verdict["accepted"]:
-                result = replace(
-                    result,
-                    notes=(*result.notes, verdict["note"]),
-                    quality=replace(result.quality, modes_test=verdict["record"]),
-                )
-                break
-            more = replace(more, quality=replace(more.quality, modes_test=verdict["record"]))
-        result = more
-    if modes is not None:
-        test = _another_mode(table, result)
-        if test["found"]:
-            c = test["candidate"]
-            result = replace(
-                result,
-                notes=(
-                    *result.notes,
-                    f"the residual of this {result.n_modes}-mode fit holds another resonance "
-                    f"near {c.f_hz:.6g} Hz (Q ~ {c.Q:.3g}; the residual's peak test "
-                    f"{test['statistic']:.3g} > {test['threshold']:.3g}): modes=None (CLI "
-                    f"--modes auto) decides whether to fit it",
-                ),
-            )
-    if modes is None and result.n_modes > 1:
-        result = replace(
-            result,
-            notes=(
-                *result.notes,
-                f"{result.n_modes} modes are fitted: the residual of the "
-                f"{result.n_modes - 1}-mode fit held another resonance "
-                f"(chosen by {MODES_CRITERION}); modes=1 (CLI --modes 1) fits one",
-            ),
-        )
+    result = choose_modes(
+        table,
+        result,
+        lambda previous, candidate: _fit_delay_or_not(
+            table, fit_delay, {**kw, "previous": previous, "candidate": candidate}
+        ),
+        modes=modes,
+        robust=robust,
+    )
     return replace(result, wall_s=time.perf_counter() - t0)
 
 
@@ -300,106 +232,6 @@ def _start_from(previous: ResponseFit, st: Start, cand: ModeCandidate | None, fi
         reference_freq_hz=previous.reference_freq_hz,
         extra=extra,
     )
-
-
-def _look_ahead(table, fit_delay, kw, fewer: ResponseFit, more: ResponseFit):
-    """`(fit, verdict)` with two modes more than `fewer` when the second of them is found
-    by the peak test and leaves a residual at the noise (`_accept_mode`'s `white`), else
-    None."""
-    test = _another_mode(table, more)
-    if not test["found"]:
-        return None
-    try:
-        two = _fit_delay_or_not(
-            table, fit_delay, {**kw, "previous": more, "candidate": test["candidate"]}
-        )
-    except (NotIdentified, FitNotConverged, ResonanceNotInSweep, RecordingError, OverflowError):
-        return None
-    verdict = _accept_mode(more, two, test)
-    if not (verdict["f_passed"] and verdict["white"]):
-        return None
-    return two, verdict
-
-
-def _another_mode(table: ResponseTable, result: ResponseFit) -> dict:
-    r"""The residual's peak test: the resonator closest to the residual (`mode_candidate`)
-    and its $T = \Delta\mathrm{RSS}/\sigma^2$ ($\chi^2_2$ for one trial under white noise,
-    σ the fit's noise) against $2\ln(M/\alpha)$, α = `MODES_ALPHA` over the M trials of
-    the grid (Bonferroni)."""
-    order = np.argsort(table.freq_hz, kind="stable")
-    f = np.asarray(table.freq_hz, dtype=np.float64)[order]
-    res = np.asarray(result.residual)[order]
-    keep = ~np.isin(np.asarray(table.rows)[order], np.asarray(result.outlier_rows, int))
-    sigma = float(result.noise)
-    if result.loss != "linear" and sigma > 0:
-        # A robust fit's residual enters as its loss sees it: each component clipped at the
-        # Huber threshold, so a spike it down-weights cannot pose as a resonance.
-        c = HUBER_C * sigma
-        res = np.clip(res.real, -c, c) + 1j * np.clip(res.imag, -c, c)
-    cand = mode_candidate(f[keep], res[keep], n_freq=MODES_GRID[0], n_q=MODES_GRID[1])
-    if cand is None or not sigma > 0:
-        return {"found": False, "candidate": cand, "statistic": 0.0, "threshold": math.inf}
-    stat = cand.delta_rss / sigma**2
-    threshold = 2.0 * math.log(MODES_GRID[0] * MODES_GRID[1] / MODES_ALPHA)
-    return {"found": stat > threshold, "candidate": cand, "statistic": stat, "threshold": threshold}
-
-
-def _accept_mode(fewer: ResponseFit, more: ResponseFit, test: dict) -> dict:
-    r"""Whether the fit with one mode more is the table's description (`MODES_CRITERION`):
-    an F test of the residual sums, $F = (\Delta\mathrm{RSS}/4)/(\mathrm{RSS}'/\nu')$
-    against the same Bonferroni level as the peak test, and the new mode explaining at
-    least `MODES_EXPLAINED` of the residual's excess over the noise reference (a smooth
-    misfit that a resonance only partly mimics is no mode)."""
-    q0, q1 = fewer.quality, more.quality
-    dof0, dof1 = fewer.diagnostics["dof"], more.diagnostics["dof"]
-    rss0, rss1 = q0.sigma_residual**2 * dof0, q1.sigma_residual**2 * dof1
-    f_stat = ((rss0 - rss1) / 4.0) / (rss1 / dof1) if rss1 > 0 else math.inf
-    f_limit = float(scipy.stats.f.isf(MODES_ALPHA / (MODES_GRID[0] * MODES_GRID[1]), 4, dof1))
-    # What is left above the noise reference, against its own spread (chi2 and the
-    # reference's uncertainty): white noise leaves 0 ± sd.
-    ref, ref_dof = q1.sigma_reference, q1.reference_dof
-    if math.isfinite(ref) and ref > 0 and ref_dof > 0:
-        left = rss1 - dof1 * ref**2
-        sd = ref**2 * math.sqrt(2.0 * dof1 + 2.0 * dof1**2 / ref_dof)
-        excess = rss0 - dof0 * ref**2
-        explained = (rss0 - rss1) / excess if excess > 0 else 1.0
-        white = left <= MODES_LEFT_SD * sd
-    else:
-        explained, white = 1.0, True
-    accepted = f_stat > f_limit and (white or explained >= MODES_EXPLAINED)
-    cand = test["candidate"]
-    k = more.n_modes
-    record = {
-        "criterion": MODES_CRITERION,
-        "candidate_f_hz": cand.f_hz,
-        "candidate_Q": cand.Q,
-        "peak_statistic": test["statistic"],
-        "peak_threshold": test["threshold"],
-        "f_statistic": f_stat,
-        "f_limit": f_limit,
-        "explained_fraction": explained,
-        "explained_limit": MODES_EXPLAINED,
-        "accepted": bool(accepted),
-    }
-    note = (
-        f"the residual has structure near {cand.f_hz:.6g} Hz that one more resonance "
-        + (
-            f"would describe only in part ({100 * explained:.0f} % of the residual's excess "
-            f"over the noise)"
-            if f_stat > f_limit
-            else f"does not describe (F = {f_stat:.3g} ≤ {f_limit:.3g})"
-        )
-        + f": no further mode is fitted (a peak whose shape is not a resonator's: a "
-        f"nonlinear or drifting resonance?), the misfit widens the std; modes={k} "
-        f"(CLI --modes {k}) fits {k} modes anyway"
-    )
-    return {
-        "accepted": bool(accepted),
-        "f_passed": bool(f_stat > f_limit),
-        "white": bool(white),
-        "record": record,
-        "note": note,
-    }
 
 
 def _without_copies(table: ResponseTable) -> ResponseTable:

@@ -30,6 +30,8 @@ __all__ = [
 ]
 
 MODEL_NAME = "response-table"
+HUBER_C = 1.345
+"""Huber's threshold in units of the scale: 95 % efficiency for Gaussian noise."""
 OUTLIER_SIGMA = 5.0
 """Rows whose complex residual exceeds this many robust σ are reported as outliers."""
 IDENTIFIES = (
