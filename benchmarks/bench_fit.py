@@ -341,7 +341,7 @@ def main(argv=None):
         print("4. scipy least_squares + lfilter/sosfilt ...", flush=True)
 
         def careful_scipy_user():
-            start = fitting.fit_steady_state(rec).device
+            start = fitting.fit_steady_state(rec, quality=False).device
             return scipy_fit(rec, start)
 
         runs = [timed(careful_scipy_user) for _ in range(repeats)]
@@ -440,7 +440,7 @@ def startup_main(args):
 
     def careful_scipy_user():
         t0 = time.perf_counter()
-        start = fitting.fit_steady_state(rec).device
+        start = fitting.fit_steady_state(rec, quality=False).device
         scipy_fit(rec, start)
         return time.perf_counter() - t0
 

@@ -62,6 +62,12 @@ def test_fit_steady_state_model_shows_its_bias(tmp_path, capsys):
     assert q["noise"]["exceeds"] and q["noise"]["chi2_dof"] > 1e8
     assert "quality: residual NOT white" in text
     assert "exceeds the stated ADC noise" in text
+    # Wanted only as a start, the fit skips the verdict (same values).
+    import fitting
+
+    bare = fitting.fit_steady_state(read_sweep(bundled_path(DEFAULT_SWEEP)), quality=False)
+    assert bare.quality is None
+    assert bare.value("f_hz") == pytest.approx(result["parameters"]["f_hz"]["value"], rel=1e-12)
 
 
 def _write(tmp_path, stimulus, name):

@@ -218,6 +218,7 @@ def fit_steady_state(
     fit_offsets: bool = False,
     start: StartEstimate | None = None,
     stated_noise_lsb: float | None = None,
+    quality: bool = True,
 ) -> FitResult:
     """The steady-state (Lorentzian with delay) baseline fit of every row.
 
@@ -233,6 +234,8 @@ def fit_steady_state(
     - `start`: a precomputed `estimate_start(recording)`.
     - `stated_noise_lsb`: the ADC noise to test the residual's level against
       (`fitting.sweep.fit.stated_noise_lsb`), or None.
+    - `quality`: assess the residual (below; about a second on a 20 000-row chirp);
+      `False` for a fit wanted only as a start.
 
     **Returns:** a `FitResult` (`model="steady-state"`) with the time-domain fit's
     verdict (`fitting.quality.assess` on the residual whitened for the LPF-correlated
@@ -273,14 +276,18 @@ def fit_steady_state(
         )
     residual = np.asarray(out.residual)
     cov, _ = covariance_from_jacobian(out.jacobian, residual)
-    quality = _quality(recording, residual.reshape(-1, 2), theta0.size, stated_noise_lsb)
+    verdict = (
+        _quality(recording, residual.reshape(-1, 2), theta0.size, stated_noise_lsb)
+        if quality
+        else None
+    )
     notes = (
         "steady-state model: ignores the sweep transient and the LPF dynamics; "
         "std assumes independent rows",
     )
-    if quality is not None:
-        cov = cov * quality.std_inflation**2
-        notes = (*notes, *quality.notes())
+    if verdict is not None:
+        cov = cov * verdict.std_inflation**2
+        notes = (*notes, *verdict.notes())
     return FitResult.from_theta(
         model="steady-state",
         theta=out.theta,
@@ -298,7 +305,7 @@ def fit_steady_state(
         residual_rows=residual.reshape(-1, 2),
         final_step_sigma=float(out.final_step_sigma),
         notes=notes,
-        quality=quality,
+        quality=verdict,
     )
 
 
