@@ -111,6 +111,10 @@ def test_a_table_given_twice_keeps_the_single_tables_std():
     assert any("repeat an earlier row exactly" in s and "counted once" in s for s in twice.notes)
     assert not any("second mode" in s for s in twice.notes)
     assert twice.quality.flags == once.quality.flags == ()
+    # In another order (a down sweep after the up sweep): the same rows once more.
+    back = fit(np.r_[z, z[::-1]], np.r_[FREQ, FREQ[::-1]])
+    assert back.diagnostics["points"] == N
+    assert back.std("Q") == pytest.approx(once.std("Q"), rel=1e-9)
 
 
 def test_independent_repeats_give_the_noise_from_their_spread():
@@ -135,6 +139,25 @@ def test_independent_repeats_give_the_noise_from_their_spread():
     for n in ("f_hz", "Q", "gain", "reference_phase_deg"):
         assert res.value(n) == pytest.approx(means.value(n), abs=2e-3 * means.std(n)), n
         assert res.std(n) == pytest.approx(means.std(n), rel=1e-3), n
+
+
+def test_repeats_that_share_a_misfit_are_a_lack_of_fit():
+    """Three passes over a bent peak: the repeats agree to their noise, their means miss
+    the Lorentzian by far more, so the verdict is a lack of fit and every std is widened
+    beyond the means' own iid std."""
+    passes = [duffing(s, 0.1) for s in (4, 5, 6)]
+    res = fit(np.concatenate(passes), np.tile(FREQ, 3), modes=1)
+    q = res.quality
+    assert q.reference == "repeated frequencies" and "residual-exceeds-noise" in q.flags
+    dof = 2 * 2 * N  # the repeats' spread is still the noise (chi2 bounds as above)
+    lo, hi = scipy.stats.chi2.ppf([1e-4, 1 - 1e-4], dof) / dof
+    assert lo <= (q.sigma_reference / NOISE) ** 2 <= hi
+    assert any("means of the repeated frequencies scatter" in s for s in res.notes)
+    means = fit(np.mean(passes, axis=0), modes=1)
+    for n in ("f_hz", "Q", "gain"):
+        assert res.std_unwidened(n) == pytest.approx(means.std_unwidened(n), rel=1e-3), n
+        assert res.std(n) > 2.0 * res.std_unwidened(n), n
+    assert res.outlier_rows == ()
 
 
 # --- outliers -------------------------------------------------------------------------
