@@ -53,6 +53,7 @@ __all__ = [
     "TRUTH_KEYS",
     "RecordingError",
     "SweepRecording",
+    "assumed_from_sidecar",
     "atomic_write_bytes",
     "atomic_write_files",
     "atomic_write_text",
@@ -208,6 +209,19 @@ def truth_from_sidecar(meta: dict, file: str | Path) -> dict:
     rules = {"f_hz": check_positive, "Q": check_positive, "gain": check_positive}
     return {
         k: number(truth, k, "truth", file, check=rules.get(k, check_nonnegative))
+        for k in TRUTH_KEYS
+    }
+
+
+def assumed_from_sidecar(meta: dict, file: str | Path) -> dict | None:
+    """The sidecar's `assumed` block (the device `gyrojax plan` planned for, keys of
+    `TRUTH_KEYS`) validated as floats, or None where absent."""
+    if "assumed" not in meta:
+        return None
+    assumed = section(meta, "assumed", "", file)
+    rules = {"f_hz": check_positive, "Q": check_positive, "gain": check_positive}
+    return {
+        k: number(assumed, k, "assumed", file, check=rules.get(k, check_nonnegative))
         for k in TRUTH_KEYS
     }
 

@@ -134,15 +134,22 @@ def test_stepped_sweep(tmp_path, capsys):
     assert rec.config.n_rows == 3 * 40
 
 
-def test_like_needs_truth(short_sweep, tmp_path, capsys):
+def test_like_without_truth_simulates_the_default_device(short_sweep, tmp_path, capsys):
+    """A sidecar without `truth` or `assumed` (a measured recording's): the sweep from it,
+    the device from the documented defaults, the noise from its controller.adc_noise_lsb,
+    and a printed line that says so."""
     meta = json.loads(short_sweep.with_suffix(".json").read_text())
     del meta["truth"]
     (tmp_path / "measured.json").write_text(json.dumps(meta))
-    code, out, err = _run(capsys, "--like", str(tmp_path / "measured.json"),
-                          "--out", str(tmp_path / "x"))  # fmt: skip
-    assert code != 0
-    assert "measured.json" in err and "missing key 'truth'" in err
-    assert not list(tmp_path.glob("x.*"))
+    code, out, _ = _run(capsys, "--like", str(tmp_path / "measured.json"),
+                        "--out", str(tmp_path / "x"))  # fmt: skip
+    assert code == 0
+    assert "measured.json has no 'truth'" in out and "f_hz from default" in out, out
+    rec = read_sweep(tmp_path / "x.csv")
+    want = read_sweep(short_sweep)
+    assert rec.config == want.config
+    for k in ("f_hz", "Q", "loop_delay_s", "gain", "noise_lsb"):
+        assert rec.truth[k] == pytest.approx(want.truth[k], rel=1e-12), k
 
 
 @pytest.mark.parametrize(

@@ -134,7 +134,13 @@ def test_recommended_design_meets_the_target_in_simulation():
         SweepConfig(Chirp(990.0, 1010.0, 1.0), **BASE),
         devices,
         Targets({"phase_delay_deg": target}),
-        {"chirp": {"half_span_hz": [5.0, 10.0], "duration_s": [0.5, 1.0, 2.0, 4.0]}},
+        {
+            "chirp": {
+                "half_span_hz": [5.0, 10.0],
+                "duration_s": [0.5, 1.0, 2.0, 4.0],
+                "amplitude": 1.0,
+            }
+        },
     )
     result = run_plan(study)
     best = result.recommended

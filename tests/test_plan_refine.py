@@ -99,7 +99,7 @@ def test_best_std_at_a_duration_and_its_refinement():
         SweepConfig(Chirp(990.0, 1010.0, 1.0), **BASE),
         devices,
         Targets({"phase_delay_deg": target}),
-        {"chirp": {"half_span_hz": [5.0, 10.0], "duration_s": [0.5, 2.0]}},
+        {"chirp": {"half_span_hz": [5.0, 10.0], "duration_s": [0.5, 2.0], "amplitude": 1.0}},
     ).at_duration(1.0)
     result = run_plan(study)
     grid = [e for e in result.evaluations if "band_hz" not in e.candidate.params]

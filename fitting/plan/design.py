@@ -39,12 +39,15 @@ __all__ = [
     "JacobianBank",
     "PlanResult",
     "Prediction",
+    "AmplitudeLimit",
     "Targets",
+    "amplitude_limit",
     "check_constraints",
     "effective_noise_lsb",
     "family_candidates",
     "predict",
     "search",
+    "worst_peak_reading",
 ]
 
 FIT_NAMES = ("f_hz", "Q", "loop_delay_s", "gain", "phase_delay_deg")
@@ -310,16 +313,31 @@ class Candidate:
         return self.config.n_steps / self.config.sample_rate_hz
 
 
-def family_candidates(family: str, spec: dict, base: SweepConfig, centre_hz: float):
+def family_candidates(
+    family: str,
+    spec: dict,
+    base: SweepConfig,
+    centre_hz: float,
+    devices: DeviceClass | None = None,
+    max_amplitude: float | None = None,
+):
     """The candidates of one design family from its grid `spec` (docs/design.md §17).
 
     chirp: `half_span_hz`, `duration_s`; stepped: `half_span_hz`, `step_hz`, `dwell_s`;
-    multisine: `half_span_hz`, `n_tones`, `duration_s` (lists); `amplitude` (one value).
+    multisine: `half_span_hz`, `n_tones`, `duration_s` (lists). `amplitude`: one value, or
+    `"max"` (the default with `devices`): per candidate the largest that does not clip
+    (`amplitude_limit`, σ ∝ 1/a); without `devices` the default is `base`'s amplitude.
     """
     if family not in STIMULUS_KINDS:
         raise ValueError(f"unknown design family {family!r} ({', '.join(STIMULUS_KINDS)})")
     cls = STIMULUS_KINDS[family]
-    amp = float(spec.get("amplitude", base.stimulus.amplitude))
+    amp = spec.get("amplitude", "max" if devices is not None else base.stimulus.amplitude)
+    if amp == "max" and devices is None:
+        raise ValueError("amplitude 'max' needs the device class")
+    if amp != "max" and not (
+        isinstance(amp, int | float) and not isinstance(amp, bool) and amp > 0
+    ):
+        raise ValueError(f"amplitude must be a number > 0 or 'max', got {amp!r}")
     # The grid's keys: the stimulus's own constructor fields, in their order.
     keys = [f.name for f in dataclasses.fields(cls) if f.name not in _COMMON_FIELDS]
     out = []
@@ -328,8 +346,16 @@ def family_candidates(family: str, spec: dict, base: SweepConfig, centre_hz: flo
             given = dict(zip(keys, values, strict=True))
             own = {k: int(v) if k in cls.integer_keys else float(v) for k, v in given.items()}
             p = {"half_span_hz": h, **given, **{k: own[k] for k in cls.integer_keys}}
-            st = cls(start_hz=centre_hz - h, stop_hz=centre_hz + h, amplitude=amp, **own)
-            out.append(Candidate(family, p, dataclasses.replace(base, stimulus=st)))
+            a = 1.0 if amp == "max" else float(amp)
+            st = cls(start_hz=centre_hz - h, stop_hz=centre_hz + h, amplitude=a, **own)
+            cfg = dataclasses.replace(base, stimulus=st)
+            if amp == "max":
+                limit = amplitude_limit(cfg, devices, max_amplitude)
+                cfg = dataclasses.replace(
+                    cfg, stimulus=dataclasses.replace(st, amplitude=limit.amplitude)
+                )
+                p["amplitude"] = limit.amplitude
+            out.append(Candidate(family, p, cfg))
     return out
 
 
@@ -344,6 +370,92 @@ def peak_reading_lsb(config: SweepConfig, device: DriveMode) -> float:
     )
 
 
+PEAK_SCAN_POINTS = 201
+"""Frequencies across the class's f range at which the worst peak reading is sought (a
+multisine's bound peaks where f meets a tone; 201 points resolve the half-power width
+$f/Q$ of the small test chain 250-fold)."""
+
+
+def worst_peak_reading(config: SweepConfig, devices: DeviceClass) -> tuple[float, DriveMode]:
+    r"""The largest `peak_reading_lsb` over the spread and the device giving it.
+
+    $|H|$ grows with Q and the reading with the gain, so the worst device has Q and gain
+    at the top of their spreads; its f is scanned across the f range (`PEAK_SCAN_POINTS`,
+    endpoints included: a single sine's $Q/\omega^2$ is largest at the lowest f).
+    """
+    q_hi = devices.Q * (1.0 + devices.spread_Q)
+    g_hi = devices.gain * (1.0 + devices.spread_gain)
+    lo, hi = devices.f_range()
+    fs = np.linspace(lo, hi, PEAK_SCAN_POINTS) if hi > lo else np.array([lo])
+    peaks = [config.stimulus.peak_reading_bound(float(f), q_hi, g_hi) for f in fs]
+    i = int(np.argmax(peaks))
+    return float(peaks[i]), DriveMode(float(fs[i]), q_hi, devices.loop_delay_s, g_hi)
+
+
+def adc_headroom_lsb(config: SweepConfig, devices: DeviceClass) -> float | None:
+    """Full scale $2^{b-1}$ less 4σ of noise: the largest peak reading that does not clip."""
+    if config.adc_bits is None:
+        return None
+    return 2.0 ** (config.adc_bits - 1) - 4.0 * devices.noise_lsb
+
+
+@dataclass(frozen=True)
+class AmplitudeLimit:
+    """The largest drive amplitude of a design, and the constraint that sets it."""
+
+    amplitude: float
+    constraint: str
+    worst_device: DriveMode | None = None
+
+    def to_json(self) -> dict:
+        d = self.worst_device
+        return {
+            "amplitude": self.amplitude,
+            "active_constraint": self.constraint,
+            "worst_device": None
+            if d is None
+            else {"f_hz": float(d.f_hz), "Q": float(d.Q), "gain": float(d.gain)},
+        }
+
+
+def _round_down(x: float, digits: int = 4) -> float:
+    e = math.floor(math.log10(x)) - (digits - 1)
+    return math.floor(x / 10.0**e) * 10.0**e
+
+
+def amplitude_limit(
+    config: SweepConfig, devices: DeviceClass, max_amplitude: float | None = None
+) -> AmplitudeLimit:
+    r"""The largest amplitude of `config`'s stimulus (rounded down to 4 digits) that does not
+    clip the ADC at the resonance peak of the worst device (`worst_peak_reading`), nor
+    exceed `max_amplitude` (the DAC's full-scale code, if given).
+
+    Every σ of a design scales as $1/a$ at a fixed noise (the chain is linear in the drive,
+    so $J \propto a$), so the best amplitude is always this limit: a constraint, named.
+    """
+    headroom = adc_headroom_lsb(config, devices)
+    if headroom is None and max_amplitude is None:
+        raise ValueError("amplitude 'max' needs an ADC word length or a DAC limit (max_amplitude)")
+    a0 = config.stimulus.amplitude
+    adc = None
+    if headroom is not None:
+        peak, worst = worst_peak_reading(config, devices)
+        adc = headroom / (peak / a0)
+    if max_amplitude is not None and (adc is None or max_amplitude <= adc):
+        return AmplitudeLimit(
+            float(max_amplitude), f"the DAC's full-scale code {max_amplitude:g}", None
+        )
+    if adc <= 0:
+        raise ValueError("the ADC noise alone fills the ADC's range: no amplitude fits")
+    a = _round_down(adc)
+    why = (
+        f"no ADC clipping at the resonance peak of the worst device (f = {worst.f_hz:.6g} Hz, "
+        f"Q = {worst.Q:.6g}, gain = {worst.gain:.4g}): peak reading plus 4σ of noise "
+        f"below 2^{config.adc_bits - 1} LSB"
+    )
+    return AmplitudeLimit(a, why, worst)
+
+
 def check_constraints(candidate: Candidate, devices: DeviceClass) -> list[str]:
     """The hardware constraints a candidate violates, named (empty: feasible)."""
     cfg = candidate.config
@@ -354,12 +466,14 @@ def check_constraints(candidate: Candidate, devices: DeviceClass) -> list[str]:
     lo, hi = devices.required_band()
     if not (st.start_hz <= lo and st.stop_hz >= hi):
         bad.append(f"resonance not inside the band for every device (needs {lo:.4f}–{hi:.4f} Hz)")
-    if cfg.adc_bits is not None:
+    headroom = adc_headroom_lsb(cfg, devices)
+    if headroom is not None:
+        peak, _ = worst_peak_reading(cfg, devices)
         full = 2.0 ** (cfg.adc_bits - 1)
-        worst = max(peak_reading_lsb(cfg, d) for _, d in devices.devices())
-        worst += 4.0 * devices.noise_lsb
-        if worst >= full:
-            bad.append(f"ADC clips at the resonance peak ({worst:.3g} >= {full:.0f} LSB)")
+        if peak >= headroom:
+            bad.append(
+                f"ADC clips at the resonance peak ({peak + full - headroom:.3g} >= {full:.0f} LSB)"
+            )
     return bad
 
 

@@ -32,6 +32,7 @@ from .design import (
     PlanResult,
     Prediction,
     Targets,
+    amplitude_limit,
     family_candidates,
     feasible,
     search,
@@ -70,6 +71,8 @@ class PlanStudy:
     duration_s: float | None = None
     """With `objective = "best-std"`: the one duration every design is given."""
     refine: bool = True
+    max_amplitude: float | None = None
+    """The DAC's full-scale drive code (`[controller] max_amplitude`), if it limits."""
 
     def __post_init__(self):
         if self.objective not in OBJECTIVES:
@@ -133,6 +136,19 @@ class PlanStudy:
             like = Path(path).parent / like
         meta, file = read_sidecar(like)
         base = config_from_sidecar(meta, file)
+        for k in ctl:
+            if k not in ("like", "max_amplitude"):
+                raise ConfigError(f"{path}: unknown key 'controller.{k}' (like, max_amplitude)")
+        max_amplitude = ctl.get("max_amplitude")
+        if max_amplitude is not None and not (
+            isinstance(max_amplitude, int | float)
+            and not isinstance(max_amplitude, bool)
+            and max_amplitude > 0
+        ):
+            raise ConfigError(
+                f"{path}: key 'controller.max_amplitude' must be a number > 0, "
+                f"got {max_amplitude!r}"
+            )
         dev = need(doc, "device", "")
         vals = {}
         for k in ("f_hz", "Q", "loop_delay_s", "gain", "noise_lsb"):
@@ -187,6 +203,7 @@ class PlanStudy:
             objective=objective.get("kind", "least-duration"),
             duration_s=objective.get("duration_s"),
             refine=refine,
+            max_amplitude=None if max_amplitude is None else float(max_amplitude),
         )
 
     def grids(self) -> list[tuple[str, dict]]:
@@ -210,7 +227,11 @@ class PlanStudy:
         out = []
         for name, spec in self.grids():
             try:
-                out.extend(family_candidates(name, spec, self.base, self.devices.f_hz))
+                out.extend(
+                    family_candidates(
+                        name, spec, self.base, self.devices.f_hz, self.devices, self.max_amplitude
+                    )
+                )
             except (ValueError, ConfigError) as e:
                 raise ConfigError(f"{self.source}: families.{name}: {e}") from None
         return out
@@ -389,12 +410,13 @@ def plan_json(study: PlanStudy, result: PlanResult) -> dict:
         "candidates": [e.to_json() for e in result.evaluations],
     }
     if best is not None:
-        cfg = best.candidate.config
+        limit = chosen_amplitude(study, result)
         doc["recommended"] = {
             "family": best.candidate.family,
             "params": best.candidate.params,
             "duration_s": best.candidate.duration_s,
-            "sidecar": sidecar_from_config(cfg, adc_noise_lsb=study.devices.noise_lsb),
+            "sidecar": recommended_sidecar(study, result),
+            "amplitude": None if limit is None else limit.to_json(),
             "predicted_std": best.nominal.stds(),
             "worst_std": best.worst,
             "worst_device": best.worst_device,
@@ -408,6 +430,23 @@ def plan_json(study: PlanStudy, result: PlanResult) -> dict:
             "predicted_std": result.reference.nominal.stds(),
         }
     return doc
+
+
+def recommended_sidecar(study: PlanStudy, result: PlanResult) -> dict:
+    """The recommended design's `gyrojax-sweep/1` sidecar, without `truth`, with the device
+    planned for as `assumed` (what `gyrojax simulate sweep --like` simulates)."""
+    cfg = result.recommended.candidate.config
+    return sidecar_from_config(
+        cfg, adc_noise_lsb=study.devices.noise_lsb, extra={"assumed": study.devices.assumed()}
+    )
+
+
+def chosen_amplitude(study: PlanStudy, result: PlanResult):
+    """The `AmplitudeLimit` of the recommendation when the planner chose its amplitude."""
+    best = result.recommended
+    if best is None or "amplitude" not in best.candidate.params:
+        return None
+    return amplitude_limit(best.candidate.config, study.devices, study.max_amplitude)
 
 
 def _fmt(v: float) -> str:
@@ -439,6 +478,18 @@ def _refinement_lines(study: PlanStudy, result: PlanResult) -> list[str]:
     return [*lines, ""]
 
 
+def _amplitude_lines(study: PlanStudy, result: PlanResult) -> list[str]:
+    limit = chosen_amplitude(study, result)
+    if limit is None:
+        return []
+    return [
+        f"Active constraint: amplitude {limit.amplitude:g}, the largest with {limit.constraint}. "
+        "Every σ scales as 1/amplitude (the chain is linear in the drive), so the planner "
+        "drives each design at this limit.",
+        "",
+    ]
+
+
 def plan_markdown(study: PlanStudy, result: PlanResult) -> str:
     d = study.devices
     lines = [
@@ -468,12 +519,21 @@ def plan_markdown(study: PlanStudy, result: PlanResult) -> str:
     lines += [
         f"## Recommended: {best.candidate.family}, {best.candidate.duration_s:g} s",
         "",
-        "Sidecar stimulus block (`gyrojax simulate sweep --like` the plan.json sidecar):",
+        "Sidecar stimulus block (the whole sidecar, without `truth`, is `recommended.json` "
+        "here and `recommended.sidecar` in plan.json):",
         "",
         "```json",
         json.dumps(st, indent=2),
         "```",
         "",
+        "Simulate it for the device planned for (its `assumed` block; the device options "
+        "`--f-hz`, `--q`, `--gain`, `--loop-delay-s` replace its values), from this folder:",
+        "",
+        "```",
+        "gyrojax simulate sweep --like recommended.json --out sweep",
+        "```",
+        "",
+        *_amplitude_lines(study, result),
         *_refinement_lines(study, result),
         "| parameter | σ nominal | σ worst device | worst device |",
         "|---|---|---|---|",
@@ -497,6 +557,16 @@ def plan_markdown(study: PlanStudy, result: PlanResult) -> str:
             f"the reference would need about {t_eq:.3g} s for that (σ² ∝ 1/T): "
             f"{t_eq / best.candidate.duration_s:.3g}× as long.",
         ]
+        a_rec = best.candidate.config.stimulus.amplitude
+        a_ref = ref.candidate.config.stimulus.amplitude
+        if a_rec != a_ref:
+            # sigma proportional to 1/a: the reference driven at the recommendation's amplitude.
+            t_same = t_eq * (a_ref / a_rec) ** 2
+            lines.append(
+                f"Driven at the same amplitude {a_rec:g} (the reference's is {a_ref:g}; σ ∝ 1/a), "
+                f"the reference would need about {t_same:.3g} s: "
+                f"{t_same / best.candidate.duration_s:.3g}× as long."
+            )
     lines += ["", "## Front", "", "![σ(φe) against duration](front.png)", ""]
     lines += [
         "| family | parameters | duration s | σ(φe) nominal ° | feasible |",
@@ -573,4 +643,7 @@ def write_plan(study: PlanStudy, result: PlanResult, out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "plan.json", json.dumps(plan_json(study, result), indent=2) + "\n")
     atomic_write_text(out / "plan.md", plan_markdown(study, result))
+    if result.recommended is not None:
+        sidecar = json.dumps(recommended_sidecar(study, result), indent=2) + "\n"
+        atomic_write_text(out / "recommended.json", sidecar)
     plot_front(study, result, out / "front.png")

@@ -115,8 +115,14 @@ def _register_sweep(sub) -> None:
     p.add_argument(
         "--like",
         metavar="SIDECAR",
-        help="re-simulate the recording this sidecar (STEM.json) describes, its 'truth' "
-        "block as the device; combines only with --seed, --noise/--no-noise, --noise-lsb",
+        help="re-simulate the sweep this sidecar (STEM.json) describes. With a 'truth' block "
+        "(a synthetic recording) that device, combined only with --seed, --noise/--no-noise, "
+        "--noise-lsb. Without one (a plan's recommended.json, a measured recording) the "
+        "device is its 'assumed' block (written by gyrojax plan) where present, each value "
+        "replaceable by the device options (--f-hz, --q, --gain, --loop-delay-s or "
+        "--phase-delay-deg), else those options or their defaults; the noise is "
+        "--noise-lsb, else assumed.noise_lsb, else controller.adc_noise_lsb, else the "
+        "default. A printed line says which device was simulated and from where",
     )
     add_noise(
         p,
@@ -128,7 +134,8 @@ def _register_sweep(sub) -> None:
         type=float,
         default=None,
         help=f"ADC noise, LSB rms per controller sample (default: {DEFAULT_NOISE_LSB:g}, "
-        "or the sidecar's truth.noise_lsb with --like)",
+        "or with --like the sidecar's truth.noise_lsb, assumed.noise_lsb or "
+        "controller.adc_noise_lsb)",
     )
     add_seed(p, default=None, what="the noise (default: 0, or the seed the --like sidecar records)")
     group = p.add_argument_group("new sweep (not with --like)")
@@ -206,25 +213,93 @@ def _seed(args, default: int) -> int:
     return seed
 
 
+DEVICE_FLAGS = {"--f-hz": "f_hz", "--q": "Q", "--gain": "gain"}
+"""The device options a truth-less `--like` sidecar takes (with `DELAY_OPTIONS`)."""
+
+
 def _like(args):
     from ..io import config_from_sidecar, read_sidecar, truth_from_sidecar
 
+    meta, side = read_sidecar(args.like)
+    has_truth = "truth" in meta
+    allowed = () if has_truth else (*DEVICE_FLAGS, *(flag for flag, *_ in DELAY_OPTIONS))
     given = [
-        flag for flag, *_ in SWEEP_OPTIONS + DELAY_OPTIONS if getattr(args, _dest(flag)) is not None
+        flag
+        for flag, *_ in SWEEP_OPTIONS + DELAY_OPTIONS
+        if getattr(args, _dest(flag)) is not None and flag not in allowed
     ]
     if given:
+        also = "" if has_truth else "; without 'truth' also the device options"
         raise UsageError(
-            f"--like takes the sweep and the device from its sidecar; {given[0]} cannot be "
-            f"combined with it (only --seed, --noise/--no-noise, --noise-lsb)"
+            f"--like takes the sweep{' and the device' if has_truth else ''} from its sidecar; "
+            f"{given[0]} cannot be combined with it (only --seed, --noise/--no-noise, "
+            f"--noise-lsb{also})"
         )
-    meta, side = read_sidecar(args.like)
     config = config_from_sidecar(meta, side)
-    truth = truth_from_sidecar(meta, side)
     recorded = meta.get("simulation", {})
     recorded_seed = recorded.get("seed", 0) if isinstance(recorded, dict) else 0
     if isinstance(recorded_seed, bool) or not isinstance(recorded_seed, int):
         raise UsageError(f"{side}: key 'simulation.seed' must be an integer, got {recorded_seed!r}")
+    if has_truth:
+        truth = truth_from_sidecar(meta, side)
+        print(f"device: {_describe(truth)} (the 'truth' block of {side})")
+        return truth, config, _noise(args, truth["noise_lsb"]), _seed(args, recorded_seed)
+    truth, origin = _untruthful_device(args, meta, side, config)
+    print(f"device: {_describe(truth)} ({origin})")
     return truth, config, _noise(args, truth["noise_lsb"]), _seed(args, recorded_seed)
+
+
+def _describe(truth: dict) -> str:
+    return (
+        f"f {truth['f_hz']:.10g} Hz, Q {truth['Q']:.8g}, tau {truth['loop_delay_s']:.6g} s, "
+        f"gain {truth['gain']:.6g}"
+    )
+
+
+def _untruthful_device(args, meta: dict, side, config):
+    """The device for a sidecar without `truth`: its `assumed` block (gyrojax plan's), each
+    value replaceable by an option; without the block the options or their defaults."""
+    from ..io import adc_noise_key, assumed_from_sidecar
+    from ..params import loop_delay_from_phase
+
+    assumed = assumed_from_sidecar(meta, side)
+    defaults = {flag: default for flag, _, default, _ in SWEEP_OPTIONS + DELAY_OPTIONS}
+    truth, origin = {}, {}
+    for flag, key in DEVICE_FLAGS.items():
+        value = getattr(args, _dest(flag))
+        if value is not None:
+            if not value > 0:
+                raise UsageError(f"{flag} must be > 0, got {value:g}")
+            truth[key], origin[key] = float(value), flag
+        elif assumed is not None:
+            truth[key], origin[key] = assumed[key], "assumed"
+        else:
+            truth[key], origin[key] = float(defaults[flag]), "default"
+    fs = config.sample_rate_hz
+    if args.loop_delay_s is not None:
+        truth["loop_delay_s"], origin["loop_delay_s"] = args.loop_delay_s, "--loop-delay-s"
+    elif args.phase_delay_deg is not None:
+        tau = float(loop_delay_from_phase(args.phase_delay_deg, truth["f_hz"], fs))
+        truth["loop_delay_s"], origin["loop_delay_s"] = tau, "--phase-delay-deg"
+    elif assumed is not None:
+        truth["loop_delay_s"], origin["loop_delay_s"] = assumed["loop_delay_s"], "assumed"
+    else:
+        phi = defaults["--phase-delay-deg"]
+        tau = float(loop_delay_from_phase(phi, truth["f_hz"], fs))
+        truth["loop_delay_s"], origin["loop_delay_s"] = tau, f"default phase delay {phi:g} deg"
+    recorded_noise = adc_noise_key(meta, side)
+    if assumed is not None:
+        truth["noise_lsb"], origin["noise_lsb"] = assumed["noise_lsb"], "assumed"
+    elif recorded_noise is not None:
+        truth["noise_lsb"], origin["noise_lsb"] = recorded_noise, "controller.adc_noise_lsb"
+    else:
+        truth["noise_lsb"], origin["noise_lsb"] = DEFAULT_NOISE_LSB, "default"
+    if args.noise_lsb is not None:
+        origin["noise_lsb"] = "--noise-lsb"
+    if all(v == "assumed" for v in origin.values()):
+        return truth, f"the plan's 'assumed' device in {side}"
+    where = f"{side} has no 'truth'" + ("" if assumed is None else ", its 'assumed' block")
+    return truth, where + "; " + ", ".join(f"{k} from {v}" for k, v in origin.items())
 
 
 def _new(args):
