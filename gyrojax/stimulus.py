@@ -244,6 +244,21 @@ class Stepped(AbstractSweptSine):
         b = _frac(self.step_hz * ts * levels.astype(np.float64))
         return _frac(a + b)
 
+    def band_drive(self, kf, sample_rate_hz: float, start_hz, stop_hz):
+        # The same levels and dwell: the step is the band over the level count less one.
+        k = np.asarray(kf, dtype=np.int64)
+        ts = 1.0 / sample_rate_hz
+        m, s = self.dwell_steps(sample_rate_hz), self.n_levels
+        if s < 2:
+            raise ValueError("a stepped sweep of one level has no band to refine")
+        q = np.minimum(k // m, s - 1)
+        levels = jnp.asarray((m * (q * (q - 1) // 2) + q * (k - q * m)).astype(np.float64))
+        step = (stop_hz - start_hz) / (s - 1)
+        phase = _jfrac(
+            _jfrac(start_hz * ts * jnp.asarray(k.astype(np.float64))) + _jfrac(step * ts * levels)
+        )
+        return self.amplitude * jnp.sin(2.0 * jnp.pi * phase), phase
+
     def check_sample_rate(self, sample_rate_hz: float) -> None:
         if self.dwell_steps(sample_rate_hz) < 1:
             raise ConfigError(

@@ -19,13 +19,15 @@ from fitting.plan.design import (
     JacobianBank,
     Targets,
     check_constraints,
+    family_candidates,
     predict,
+    search,
 )
-from fitting.plan.refine import band_std, stimulus_arrays
+from fitting.plan.refine import band_std, refine_band, stimulus_arrays
 from fitting.plan.study import PlanStudy, run_plan
 from fitting.sweep.model import TimeDomainModel
 from gyrojax.params import DriveMode
-from gyrojax.stimulus import Chirp, Multisine
+from gyrojax.stimulus import Chirp, Multisine, Stepped
 from gyrojax.sweep import SweepConfig
 
 DEVICE = DriveMode(1000.0, 500.0, 20e-6, 1e7)
@@ -34,6 +36,7 @@ BASE = dict(sample_rate_hz=20_000.0, decimation=20, lpf_order=2, lpf_cutoff_hz=2
 DESIGNS = {
     "chirp": SweepConfig(Chirp(990.0, 1010.0, 1.5), **BASE),
     "multisine": SweepConfig(Multisine(997.0, 1003.0, 7, 1.5), **BASE),
+    "stepped": SweepConfig(Stepped(994.0, 1006.0, 1.0, 0.12), **BASE),
 }
 
 
@@ -86,6 +89,9 @@ def test_band_gradient_agrees_with_finite_differences(name, bank):
 
 def _banded(cfg, band):
     st = dataclasses.replace(cfg.stimulus, start_hz=float(band[0]), stop_hz=float(band[1]))
+    if isinstance(st, Stepped):  # the same levels: the step follows the band
+        st = dataclasses.replace(st, step_hz=(band[1] - band[0]) / (cfg.stimulus.n_levels - 1))
+        assert st.n_levels == cfg.stimulus.n_levels
     return dataclasses.replace(cfg, stimulus=st)
 
 
@@ -128,3 +134,37 @@ def test_best_std_at_a_duration_and_its_refinement():
     )
     worst = max(p.std("phase_delay_deg") for p in preds)
     assert best.worst["phase_delay_deg"] == pytest.approx(worst, rel=1e-9)
+
+
+@pytest.mark.slow
+def test_stepped_band_refinement_is_never_worse_than_the_grid(bank):
+    """A stepped design's band refined at its level count and dwell: each accepted step
+    lowers the class's worst ratio, the levels and dwell are kept, the constraints hold,
+    and the refined σ is what `predict` gives for the class."""
+    devices = DeviceClass(
+        1000.0, 500.0, 20e-6, 1e7, NOISE, spread_f_hz=0.5, spread_Q=0.05, spread_gain=0.05
+    )
+    targets = Targets({"phase_delay_deg": 0.025})
+    (cand,) = family_candidates(
+        "stepped",
+        {"half_span_hz": [6.0], "step_hz": [1.0], "dwell_s": [0.12], "amplitude": 1.0},
+        DESIGNS["stepped"],
+        1000.0,
+        devices,
+    )
+    grid = search([cand], devices, Targets({}), bank=bank)[0]
+    res = refine_band(grid, devices, targets, bank=bank)
+    ratios = [r for _, r in res.history]
+    assert ratios[0] == pytest.approx(grid.worst["phase_delay_deg"] / 0.025, rel=1e-12)
+    assert len(ratios) >= 2, res.stopped  # it moved: the test is not vacuous
+    assert all(b < a for a, b in zip(ratios, ratios[1:], strict=False))
+    st = res.evaluation.candidate.config.stimulus
+    assert isinstance(st, Stepped) and st.n_levels == cand.config.stimulus.n_levels
+    assert st.dwell_s == cand.config.stimulus.dwell_s
+    assert check_constraints(res.evaluation.candidate, devices) == []
+    preds = JacobianBank().predict_many(
+        [(res.evaluation.candidate.config, d) for _, d in devices.devices()], NOISE
+    )
+    worst = max(p.std("phase_delay_deg") for p in preds)
+    assert res.evaluation.worst["phase_delay_deg"] == pytest.approx(worst, rel=1e-9)
+    assert worst <= grid.worst["phase_delay_deg"]

@@ -1,7 +1,8 @@
 r"""Gradient refinement of a sweep design's band through the Fisher information.
 
-`stimulus_arrays` rebuilds the drive code and the mixer references of a chirp or a
-multisine in JAX as functions of its band $(f_0, f_1)$ (duration fixed: the shapes stay).
+`stimulus_arrays` rebuilds the drive code and the mixer references of a chirp, a multisine
+or a stepped sweep (its level count and dwell fixed) in JAX as functions of its band
+$(f_0, f_1)$ (duration fixed: the shapes stay).
 `band_std` is the predicted σ of named parameters, $\sigma_n^2 = \sigma^2 G_n
 (J^\top J)^{-1} G_n^\top$, differentiable in the band by forward mode through the chain's
 own Jacobian; `refine_band` takes projected gradient steps on the worst device's worst
@@ -20,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gyrojax.params import DriveMode
+from gyrojax.stimulus import Stepped
 from gyrojax.sweep import SweepConfig
 
 from ..parameters import _reported_and_jacobian
@@ -35,7 +37,7 @@ from .design import (
     search,
 )
 
-__all__ = ["RefineResult", "band_std", "refine_band", "stimulus_arrays"]
+__all__ = ["REFINED_FAMILIES", "RefineResult", "band_std", "refine_band", "stimulus_arrays"]
 
 
 def _frac(x):
@@ -146,10 +148,22 @@ class RefineResult:
         }
 
 
+REFINED_FAMILIES = ("chirp", "multisine", "stepped")
+"""The families with a continuous band: a stepped sweep's at its fixed level count and
+dwell (its step the band over the levels less one)."""
+
+
 def _with_band(c: Candidate, band) -> Candidate:
-    st = dataclasses.replace(c.config.stimulus, start_hz=float(band[0]), stop_hz=float(band[1]))
+    st = c.config.stimulus
+    band = [float(band[0]), float(band[1])]
     params = dict(c.params)
-    params["band_hz"] = [round(float(band[0]), 6), round(float(band[1]), 6)]
+    if isinstance(st, Stepped):
+        step = (band[1] - band[0]) / (st.n_levels - 1)
+        st = dataclasses.replace(st, start_hz=band[0], stop_hz=band[1], step_hz=step)
+        params["step_hz"] = round(step, 9)
+    else:
+        st = dataclasses.replace(st, start_hz=band[0], stop_hz=band[1])
+    params["band_hz"] = [round(band[0], 6), round(band[1], 6)]
     return Candidate(c.family, params, dataclasses.replace(c.config, stimulus=st))
 
 
@@ -173,7 +187,8 @@ def refine_band(
     steps: int = 3,
     first_step: float = 0.25,
 ) -> RefineResult:
-    r"""Projected gradient steps on the band of a chirp or multisine (module docstring).
+    r"""Projected gradient steps on the band of a chirp, multisine or stepped sweep
+    (`REFINED_FAMILIES`; module docstring).
 
     The objective is the worst target ratio $\max_{n,d}\sigma_n(d)/t_n$ over the class;
     each step moves along minus the gradient of the active (device, target) pair, by
@@ -187,7 +202,7 @@ def refine_band(
     bank = JacobianBank() if bank is None else bank
     cache = {} if cache is None else cache
     cand = ev.candidate
-    if cand.family not in ("chirp", "multisine"):
+    if cand.family not in REFINED_FAMILIES:
         return RefineResult(ev, [], f"a {cand.family} design has no continuous band")
     if not ev.checked_class:
         ev = _class_eval(cand, devices, bank, cache)

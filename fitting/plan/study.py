@@ -22,6 +22,7 @@ import numpy as np
 from gyrojax.datasets import bundled_path
 from gyrojax.errors import ConfigError
 from gyrojax.io import atomic_write_text, config_from_sidecar, read_sidecar, sidecar_from_config
+from gyrojax.stimulus import Stepped
 from gyrojax.sweep import SweepConfig
 
 from .design import (
@@ -310,6 +311,16 @@ def _refined(study: PlanStudy, best, evals, bank, cache):
     return ev if feasible(ev, study.targets) else None
 
 
+def _with_duration(c: Candidate, t: float):
+    """The stimulus and report parameters of `c` lasting `t` (a stepped sweep: its dwell
+    `t` over its levels, the levels kept)."""
+    st = c.config.stimulus
+    if isinstance(st, Stepped):
+        dwell = t / st.n_levels
+        return dataclasses.replace(st, dwell_s=dwell), {**c.params, "dwell_s": round(dwell, 9)}
+    return dataclasses.replace(st, duration_s=t), {**c.params, "duration_s": t}
+
+
 def _shortened(study: PlanStudy, best, bank, cache):
     """The refined design at the duration its worst ratio $r$ allows, $T r^2$ (σ² ∝ 1/T),
     rounded up to 0.1 s, or if that misses, half-way back to $T$; kept if feasible."""
@@ -318,8 +329,7 @@ def _shortened(study: PlanStudy, best, bank, cache):
     for _ in range(2):
         if not 0 < t_new < t:
             return None
-        st = dataclasses.replace(best.candidate.config.stimulus, duration_s=t_new)
-        params = {**best.candidate.params, "duration_s": t_new}
+        st, params = _with_duration(best.candidate, t_new)
         cfg = dataclasses.replace(best.candidate.config, stimulus=st)
         ev = search(
             [Candidate(best.candidate.family, params, cfg)],
@@ -342,7 +352,7 @@ def run_plan(study: PlanStudy, out: Path | None = None, progress=None) -> PlanRe
     the refined σ allows. Best σ at a duration: the design with the least worst-device
     target ratio among those within the constraints, its band refined.
     """
-    from .refine import refine_band
+    from .refine import REFINED_FAMILIES, refine_band
 
     cache_path = None if out is None else Path(out) / "plan_cache.json"
     cache = _load_cache(cache_path) if cache_path is not None else {}
@@ -370,7 +380,7 @@ def run_plan(study: PlanStudy, out: Path | None = None, progress=None) -> PlanRe
                 evals.append(better)
                 best = better
     refinement = None
-    if best is not None and study.refine and best.candidate.family in ("chirp", "multisine"):
+    if best is not None and study.refine and best.candidate.family in REFINED_FAMILIES:
         refinement = refine_band(best, study.devices, study.targets, bank=bank, cache=cache)
         if refinement.evaluation is not best:
             best = refinement.evaluation
