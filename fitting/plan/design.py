@@ -122,9 +122,10 @@ class JacobianBank:
     Designs that differ only in their stimulus (same rows, decimation, LPF, rate, ADC)
     share a `TimeDomainFitter` built for the first of them: the drive code and the mixer
     references are arrays, swapped in per design, so a search over bands, tones and
-    steps of one duration compiles once. Candidates are evaluated vmapped in batches;
-    with several devices (e.g. `--xla_force_host_platform_device_count`) and `shard`,
-    each batch is padded to a multiple of the devices and split over them.
+    steps of one duration compiles once. Candidates are evaluated vmapped in batches of
+    `batch` (the last padded, so that a shape compiles once); with several devices (e.g.
+    `--xla_force_host_platform_device_count`) and `shard`, the batch is rounded up to a
+    multiple of the devices and split over them.
     """
 
     def __init__(self, batch: int = 4, shard: bool = True):
@@ -165,7 +166,9 @@ class JacobianBank:
         size = -(-max(self.batch, n_dev) // n_dev) * n_dev  # a multiple of the devices
         for i in range(0, len(problems), size):
             chunk = problems[i : i + size]
-            padded = chunk + [chunk[-1]] * ((-len(chunk)) % n_dev)
+            # Every batch padded to the full size: one compilation per sweep shape, not one
+            # per batch length too (a compilation costs ~20 evaluations of a batch).
+            padded = chunk + [chunk[-1]] * (size - len(chunk))
             stacked = jax.tree_util.tree_map(
                 lambda *xs: jnp.stack(xs) if eqx.is_array(xs[0]) else xs[0], *padded
             )

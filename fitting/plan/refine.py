@@ -87,6 +87,17 @@ def _band_std(problem, config_static, band, names_idx, sigma):
     return sigma * jnp.sqrt(jnp.sum(W * W, axis=0))
 
 
+def _canonical_band(config: SweepConfig) -> SweepConfig:
+    """`config` with its band set to 1–2 Hz (a stepped sweep's step to keep its levels): the
+    band enters `_band_std` as an argument, so every band of one design shares a compile."""
+    st = config.stimulus
+    if isinstance(st, Stepped):
+        st = dataclasses.replace(st, start_hz=1.0, stop_hz=2.0, step_hz=1.0 / (st.n_levels - 1))
+    else:
+        st = dataclasses.replace(st, start_hz=1.0, stop_hz=2.0)
+    return dataclasses.replace(config, stimulus=st)
+
+
 class _Static(eqx.Module):
     value: SweepConfig = eqx.field(static=True)
 
@@ -113,8 +124,10 @@ def band_std(
     idx = tuple(space_names.index(n) for n in names)
     sigma = effective_noise_lsb(noise_lsb, config.adc_bits)
 
+    static = _Static(_canonical_band(config))
+
     def fn(b):
-        return _band_std(problem, _Static(config), b, idx, sigma)
+        return _band_std(problem, static, b, idx, sigma)
 
     if not gradient:
         return np.asarray(fn(band))

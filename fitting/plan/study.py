@@ -29,6 +29,7 @@ from .design import (
     FIT_NAMES,
     Candidate,
     DeviceClass,
+    Evaluation,
     JacobianBank,
     PlanResult,
     Prediction,
@@ -42,11 +43,13 @@ from .design import (
 __all__ = ["PlanStudy", "run_plan"]
 
 QUICK_FAMILIES = {
-    "chirp": {"half_span_hz": [0.75, 1.0], "duration_s": [4.0, 6.0, 9.0, 14.0]},
-    "multisine": {"half_span_hz": [0.75], "n_tones": [12], "duration_s": [6.0, 9.0, 14.0]},
-    "stepped": {"half_span_hz": [0.75], "step_hz": [0.1], "dwell_s": [0.4, 0.7]},
+    "chirp": {"half_span_hz": [0.75, 1.0], "duration_s": [2.0, 3.0, 4.0, 6.0]},
+    "multisine": {"half_span_hz": [0.75], "n_tones": [12], "duration_s": [3.0, 4.0, 6.0]},
+    "stepped": {"half_span_hz": [0.75], "step_hz": [0.1], "dwell_s": [0.1875, 0.25, 0.375]},
 }
-"""The small default search of `--quick` (durations shared across families: one compile each)."""
+"""The small default search of `--quick`, every amplitude at its clipping limit. Every
+family shares the chirps' durations (16 stepped levels of 0.1875, 0.25, 0.375 s: 3, 4,
+6 s), so each duration compiles once."""
 
 QUICK_SPREAD = {"f_hz": 0.2, "Q": 0.05, "loop_delay_s": 0.0, "gain": 0.05}
 """The device spread `--quick` plans for around the paper's gyro: ±0.2 Hz, ±5 % Q and gain."""
@@ -395,7 +398,14 @@ def run_plan(study: PlanStudy, out: Path | None = None, progress=None) -> PlanRe
         ref_c = Candidate(
             "reference", {"stimulus": study.reference.stimulus.to_json()}, study.reference
         )
-        reference = search([ref_c], study.devices, Targets({}), bank=bank, cache=cache)[0]
+        # Only its nominal σ is reported: the class is not evaluated for it.
+        key = f"reference:{sorted(ref_c.params['stimulus'].items())}"
+        if key not in cache:
+            nominal = bank.predict_many(
+                [(study.reference, study.devices.nominal)], study.devices.noise_lsb
+            )
+            cache[key] = {"nominal": nominal[0]}
+        reference = Evaluation(ref_c, cache[key]["nominal"])
     if cache_path is not None:
         _save_cache(cache_path, cache)
     result = PlanResult(evals, best, reference, refinement=refinement)
