@@ -132,8 +132,16 @@ class JacobianBank:
         self.batch = batch
         self.shard = shard and jax.device_count() > 1
         self._fitters: dict = {}
+        self._last = None
 
     def fitter(self, config: SweepConfig) -> TimeDomainFitter:
+        if self._last is not None and self._last[0] == config:
+            return self._last[1]  # the devices of one design: its arrays built once
+        fitter = self._fitter(config)
+        self._last = (config, fitter)
+        return fitter
+
+    def _fitter(self, config: SweepConfig) -> TimeDomainFitter:
         key = _structure_key(config)
         if key not in self._fitters:
             self._fitters[key] = TimeDomainFitter(config)

@@ -107,7 +107,8 @@ class PlanStudy:
         nominal = DeviceClass(t["f_hz"], t["Q"], t["loop_delay_s"], t["gain"], 1.0)
         from .design import predict
 
-        unit = predict(ref, nominal.nominal, 0.0).std("phase_delay_deg") / math.sqrt(1 / 12)
+        unit = predict(ref, nominal.nominal, 0.0, JacobianBank(batch=1))
+        unit = unit.std("phase_delay_deg") / math.sqrt(1 / 12)
         sigma = QUICK_TARGET_DEG / unit
         noise = math.sqrt(max(sigma**2 - (1.0 / 12.0 if ref.adc_bits else 0.0), 0.0))
         spread = {f"spread_{k}": v for k, v in QUICK_SPREAD.items()}
@@ -401,7 +402,8 @@ def run_plan(study: PlanStudy, out: Path | None = None, progress=None) -> PlanRe
         # Only its nominal σ is reported: the class is not evaluated for it.
         key = f"reference:{sorted(ref_c.params['stimulus'].items())}"
         if key not in cache:
-            nominal = bank.predict_many(
+            # A bank of batch 1, as `PlanStudy.quick` calibrates with: one compilation.
+            nominal = JacobianBank(batch=1).predict_many(
                 [(study.reference, study.devices.nominal)], study.devices.noise_lsb
             )
             cache[key] = {"nominal": nominal[0]}
