@@ -3,8 +3,8 @@
 `PlanStudy` (`from_toml`, `quick`) holds the controller (a sidecar to copy it from), the
 `fitting.plan.design.DeviceClass`, the `Targets`, the families' grids and the objective (least
 duration, or best σ at a duration); `run_plan` searches, refines the best design's
-duration and band (`fitting.plan.refine`), and writes
-`DIR/plan.json`, `DIR/plan.md`, `DIR/front.png` (resumable from `DIR/plan_cache.json`).
+duration and band (`fitting.plan.refine`), and writes `DIR/plan.json`, `DIR/plan.md`,
+`DIR/front.png` and `DIR/recommended.json` (resumable from `DIR/plan_cache.json`).
 docs/design.md §17; every key is in data/plan_example.toml.
 """
 

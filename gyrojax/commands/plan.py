@@ -5,9 +5,10 @@ span; multisine: tones and band), the Cramér–Rao covariance a time-domain fit
 recording reports (`fitting.plan.design`), enforces the hardware's constraints, and recommends
 the least duration that meets every target for the worst device of the class, or
 with `--at-duration-s` the best σ at that duration; the best design's band is refined
-by gradient through the Fisher information. Writes
-`plan.json`, `plan.md` and `front.png` into `--out` (resumable from its
-`plan_cache.json`). docs/design.md §17.
+by gradient through the Fisher information, each design driven at the largest amplitude
+that does not clip. Writes `plan.json`, `plan.md`, `front.png` and `recommended.json`
+(the design's sidecar, for `gyrojax simulate sweep --like`) into `--out` (resumable from
+its `plan_cache.json`). docs/design.md §17.
 """
 
 from __future__ import annotations
@@ -26,7 +27,10 @@ EPILOG = textwrap.fill(exit_code_help(), 88) + textwrap.dedent(
     PLAN.toml: tables [controller] (like = a gyrojax-sweep/1 sidecar whose controller,
     LPF, ADC and decimation the designs use), [device] (f_hz, Q, loop_delay_s, gain,
     noise_lsb) and [device.spread], [targets] (σ by gyrojax-fit/1 name), [families.chirp],
-    [families.stepped], [families.multisine]; every key is in data/plan_example.toml.
+    [families.stepped], [families.multisine] (amplitude = "max", the default: the largest
+    that does not clip the worst device, σ ∝ 1/amplitude; or a number); every key is in
+    data/plan_example.toml. DIR/recommended.json is the recommended design's sidecar with
+    the device planned for as 'assumed': gyrojax simulate sweep --like DIR/recommended.json.
     --quick: the paper's gyro on the bundled chirp's controller at the ADC noise where the
     bundled 20 s ±2 Hz chirp gives σ(φe) = 0.01°, target σ(φe) = 0.01°.
     """
