@@ -5,7 +5,8 @@ work, without the CLI's progress bar) into a temporary folder and writes
 `benchmarks/results/plan.md`: the recommendation (family, band, duration), its
 predicted σ for the nominal and the worst device, the bundled 20 s ±2 Hz chirp's σ(φe)
 and the time it would need for the recommendation's σ(φe) (σ² ∝ 1/T on its own design),
-the grid's best before the band refinement, and the wall time with the load average.
+the grid's best before the band refinement, and the wall and CPU time with the load
+average (on a shared machine the CPU time is the steadier measure).
 
 Usage::
 
@@ -45,7 +46,7 @@ def main(argv=None) -> int:
     from fitting.plan.study import PlanStudy, run_plan
 
     load0 = os.getloadavg()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     study = PlanStudy.quick()
     if args.no_refine:
         study = dataclasses.replace(study, refine=False)
@@ -53,6 +54,7 @@ def main(argv=None) -> int:
         result = run_plan(study, Path(out))
         plan_md = (Path(out) / "plan.md").read_text()
     wall = time.perf_counter() - t0
+    cpu = time.process_time() - c0
     load1 = os.getloadavg()
     best, ref = result.recommended, result.reference
     if best is None:
@@ -93,6 +95,17 @@ def main(argv=None) -> int:
         f"| bundled chirp's duration for the recommendation's σ(φe) | {t_eq:.3g} s |",
         f"| time saved per device | {t_eq - t_rec:.3g} s ({t_eq / t_rec:.3g}× shorter) |",
     ]
+    a_rec = best.candidate.config.stimulus.amplitude
+    a_ref = ref.candidate.config.stimulus.amplitude
+    if a_rec != a_ref:
+        # sigma proportional to 1/a: the bundled chirp driven as hard as the recommendation.
+        t_same = t_eq * (a_ref / a_rec) ** 2
+        lines += [
+            f"| amplitude (the largest without clipping the worst device) | {a_rec:g} "
+            f"(bundled chirp: {a_ref:g}) |",
+            f"| bundled chirp at that amplitude: duration for the same σ(φe) | {t_same:.3g} s "
+            f"({t_same / t_rec:.3g}× the recommendation) |",
+        ]
     if grid_best is not None:
         lines.append(
             f"| grid's shortest feasible design (before refinement) | {_fmt_params(grid_best)}, "
@@ -100,6 +113,7 @@ def main(argv=None) -> int:
         )
     lines += [
         f"| wall time (search, refinement, plan.md/json/png) | {wall:.0f} s |",
+        f"| CPU time of this process (all threads) | {cpu:.0f} s |",
         f"| candidates evaluated | {len(result.evaluations)} |",
         "",
         "## The plan.md it wrote",
