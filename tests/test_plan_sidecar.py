@@ -176,3 +176,14 @@ def test_like_device_options_replace_the_assumed_values(plan_dir, tmp_path, caps
     assert code == 2 and "--kind cannot be combined" in err
     assert not list(tmp_path.glob("x.*"))
     np.testing.assert_equal(rec.config.n_rows, 500)
+
+
+def test_a_bad_assumed_block_is_named(plan_dir, tmp_path, capsys):
+    side = json.loads((plan_dir / "recommended.json").read_text())
+    side["assumed"]["Q"] = -1.0
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(side))
+    code = main(["simulate", "sweep", "--like", str(bad), "--out", str(tmp_path / "x")])
+    err = capsys.readouterr().err
+    assert code == 2 and "bad.json" in err and "assumed.Q" in err, err
+    assert not list(tmp_path.glob("x.*"))

@@ -2,8 +2,9 @@
 
 `gyrojax simulate sweep` writes a `gyrojax-sweep/1` recording (docs/design.md §5): either a
 new sweep described by options (defaults: the paper's resonator and a 20 s ±2 Hz chirp),
-or, with `--like SIDECAR.json`, a re-simulation of the sweep and device another
-synthetic recording's sidecar describes. `gyrojax simulate closed-loop` comes from
+or, with `--like SIDECAR.json`, the sweep a sidecar describes, for the device of its
+`truth` block, or without one (a plan's `recommended.json`) of its `assumed` block, the
+device options, or their defaults. `gyrojax simulate closed-loop` comes from
 `gyrojax.commands.closed_loop`.
 
 The sweep is computed on the CPU whatever accelerator is present, so that a seed gives
