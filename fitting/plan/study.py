@@ -3,8 +3,8 @@
 `PlanStudy` (`from_toml`, `quick`) holds the controller (a sidecar to copy it from), the
 `fitting.plan.design.DeviceClass`, the `Targets`, the families' grids and the objective (least
 duration, or best σ at a duration); `run_plan` searches, refines the best design's
-duration and band (`fitting.plan.refine`), and writes
-`DIR/plan.json`, `DIR/plan.md`, `DIR/front.png` (resumable from `DIR/plan_cache.json`).
+duration and band (`fitting.plan.refine`), and writes `DIR/plan.json`, `DIR/plan.md`,
+`DIR/front.png` and `DIR/recommended.json` (resumable from `DIR/plan_cache.json`).
 docs/design.md §17; every key is in data/plan_example.toml.
 """
 
@@ -22,16 +22,19 @@ import numpy as np
 from gyrojax.datasets import bundled_path
 from gyrojax.errors import ConfigError
 from gyrojax.io import atomic_write_text, config_from_sidecar, read_sidecar, sidecar_from_config
+from gyrojax.stimulus import Stepped
 from gyrojax.sweep import SweepConfig
 
 from .design import (
     FIT_NAMES,
     Candidate,
     DeviceClass,
+    Evaluation,
     JacobianBank,
     PlanResult,
     Prediction,
     Targets,
+    amplitude_limit,
     family_candidates,
     feasible,
     search,
@@ -40,11 +43,13 @@ from .design import (
 __all__ = ["PlanStudy", "run_plan"]
 
 QUICK_FAMILIES = {
-    "chirp": {"half_span_hz": [0.75, 1.0], "duration_s": [4.0, 6.0, 9.0, 14.0]},
-    "multisine": {"half_span_hz": [0.75], "n_tones": [12], "duration_s": [6.0, 9.0, 14.0]},
-    "stepped": {"half_span_hz": [0.75], "step_hz": [0.1], "dwell_s": [0.4, 0.7]},
+    "chirp": {"half_span_hz": [0.75, 1.0], "duration_s": [2.0, 3.0, 4.0, 6.0]},
+    "multisine": {"half_span_hz": [0.75], "n_tones": [12], "duration_s": [3.0, 4.0, 6.0]},
+    "stepped": {"half_span_hz": [0.75], "step_hz": [0.1], "dwell_s": [0.1875, 0.25, 0.375]},
 }
-"""The small default search of `--quick` (durations shared across families: one compile each)."""
+"""The small default search of `--quick`, every amplitude at its clipping limit. Every
+family shares the chirps' durations (16 stepped levels of 0.1875, 0.25, 0.375 s: 3, 4,
+6 s), so each duration compiles once."""
 
 QUICK_SPREAD = {"f_hz": 0.2, "Q": 0.05, "loop_delay_s": 0.0, "gain": 0.05}
 """The device spread `--quick` plans for around the paper's gyro: ±0.2 Hz, ±5 % Q and gain."""
@@ -70,6 +75,8 @@ class PlanStudy:
     duration_s: float | None = None
     """With `objective = "best-std"`: the one duration every design is given."""
     refine: bool = True
+    max_amplitude: float | None = None
+    """The DAC's full-scale drive code (`[controller] max_amplitude`), if it limits."""
 
     def __post_init__(self):
         if self.objective not in OBJECTIVES:
@@ -100,7 +107,8 @@ class PlanStudy:
         nominal = DeviceClass(t["f_hz"], t["Q"], t["loop_delay_s"], t["gain"], 1.0)
         from .design import predict
 
-        unit = predict(ref, nominal.nominal, 0.0).std("phase_delay_deg") / math.sqrt(1 / 12)
+        unit = predict(ref, nominal.nominal, 0.0, JacobianBank(batch=1))
+        unit = unit.std("phase_delay_deg") / math.sqrt(1 / 12)
         sigma = QUICK_TARGET_DEG / unit
         noise = math.sqrt(max(sigma**2 - (1.0 / 12.0 if ref.adc_bits else 0.0), 0.0))
         spread = {f"spread_{k}": v for k, v in QUICK_SPREAD.items()}
@@ -133,6 +141,19 @@ class PlanStudy:
             like = Path(path).parent / like
         meta, file = read_sidecar(like)
         base = config_from_sidecar(meta, file)
+        for k in ctl:
+            if k not in ("like", "max_amplitude"):
+                raise ConfigError(f"{path}: unknown key 'controller.{k}' (like, max_amplitude)")
+        max_amplitude = ctl.get("max_amplitude")
+        if max_amplitude is not None and not (
+            isinstance(max_amplitude, int | float)
+            and not isinstance(max_amplitude, bool)
+            and max_amplitude > 0
+        ):
+            raise ConfigError(
+                f"{path}: key 'controller.max_amplitude' must be a number > 0, "
+                f"got {max_amplitude!r}"
+            )
         dev = need(doc, "device", "")
         vals = {}
         for k in ("f_hz", "Q", "loop_delay_s", "gain", "noise_lsb"):
@@ -187,6 +208,7 @@ class PlanStudy:
             objective=objective.get("kind", "least-duration"),
             duration_s=objective.get("duration_s"),
             refine=refine,
+            max_amplitude=None if max_amplitude is None else float(max_amplitude),
         )
 
     def grids(self) -> list[tuple[str, dict]]:
@@ -210,7 +232,11 @@ class PlanStudy:
         out = []
         for name, spec in self.grids():
             try:
-                out.extend(family_candidates(name, spec, self.base, self.devices.f_hz))
+                out.extend(
+                    family_candidates(
+                        name, spec, self.base, self.devices.f_hz, self.devices, self.max_amplitude
+                    )
+                )
             except (ValueError, ConfigError) as e:
                 raise ConfigError(f"{self.source}: families.{name}: {e}") from None
         return out
@@ -289,6 +315,16 @@ def _refined(study: PlanStudy, best, evals, bank, cache):
     return ev if feasible(ev, study.targets) else None
 
 
+def _with_duration(c: Candidate, t: float):
+    """The stimulus and report parameters of `c` lasting `t` (a stepped sweep: its dwell
+    `t` over its levels, the levels kept)."""
+    st = c.config.stimulus
+    if isinstance(st, Stepped):
+        dwell = t / st.n_levels
+        return dataclasses.replace(st, dwell_s=dwell), {**c.params, "dwell_s": round(dwell, 9)}
+    return dataclasses.replace(st, duration_s=t), {**c.params, "duration_s": t}
+
+
 def _shortened(study: PlanStudy, best, bank, cache):
     """The refined design at the duration its worst ratio $r$ allows, $T r^2$ (σ² ∝ 1/T),
     rounded up to 0.1 s, or if that misses, half-way back to $T$; kept if feasible."""
@@ -297,8 +333,7 @@ def _shortened(study: PlanStudy, best, bank, cache):
     for _ in range(2):
         if not 0 < t_new < t:
             return None
-        st = dataclasses.replace(best.candidate.config.stimulus, duration_s=t_new)
-        params = {**best.candidate.params, "duration_s": t_new}
+        st, params = _with_duration(best.candidate, t_new)
         cfg = dataclasses.replace(best.candidate.config, stimulus=st)
         ev = search(
             [Candidate(best.candidate.family, params, cfg)],
@@ -321,7 +356,7 @@ def run_plan(study: PlanStudy, out: Path | None = None, progress=None) -> PlanRe
     the refined σ allows. Best σ at a duration: the design with the least worst-device
     target ratio among those within the constraints, its band refined.
     """
-    from .refine import refine_band
+    from .refine import REFINED_FAMILIES, refine_band
 
     cache_path = None if out is None else Path(out) / "plan_cache.json"
     cache = _load_cache(cache_path) if cache_path is not None else {}
@@ -349,7 +384,7 @@ def run_plan(study: PlanStudy, out: Path | None = None, progress=None) -> PlanRe
                 evals.append(better)
                 best = better
     refinement = None
-    if best is not None and study.refine and best.candidate.family in ("chirp", "multisine"):
+    if best is not None and study.refine and best.candidate.family in REFINED_FAMILIES:
         refinement = refine_band(best, study.devices, study.targets, bank=bank, cache=cache)
         if refinement.evaluation is not best:
             best = refinement.evaluation
@@ -364,7 +399,15 @@ def run_plan(study: PlanStudy, out: Path | None = None, progress=None) -> PlanRe
         ref_c = Candidate(
             "reference", {"stimulus": study.reference.stimulus.to_json()}, study.reference
         )
-        reference = search([ref_c], study.devices, Targets({}), bank=bank, cache=cache)[0]
+        # Only its nominal σ is reported: the class is not evaluated for it.
+        key = f"reference:{sorted(ref_c.params['stimulus'].items())}"
+        if key not in cache:
+            # A bank of batch 1, as `PlanStudy.quick` calibrates with: one compilation.
+            nominal = JacobianBank(batch=1).predict_many(
+                [(study.reference, study.devices.nominal)], study.devices.noise_lsb
+            )
+            cache[key] = {"nominal": nominal[0]}
+        reference = Evaluation(ref_c, cache[key]["nominal"])
     if cache_path is not None:
         _save_cache(cache_path, cache)
     result = PlanResult(evals, best, reference, refinement=refinement)
@@ -389,12 +432,13 @@ def plan_json(study: PlanStudy, result: PlanResult) -> dict:
         "candidates": [e.to_json() for e in result.evaluations],
     }
     if best is not None:
-        cfg = best.candidate.config
+        limit = chosen_amplitude(study, result)
         doc["recommended"] = {
             "family": best.candidate.family,
             "params": best.candidate.params,
             "duration_s": best.candidate.duration_s,
-            "sidecar": sidecar_from_config(cfg, adc_noise_lsb=study.devices.noise_lsb),
+            "sidecar": recommended_sidecar(study, result),
+            "amplitude": None if limit is None else limit.to_json(),
             "predicted_std": best.nominal.stds(),
             "worst_std": best.worst,
             "worst_device": best.worst_device,
@@ -408,6 +452,23 @@ def plan_json(study: PlanStudy, result: PlanResult) -> dict:
             "predicted_std": result.reference.nominal.stds(),
         }
     return doc
+
+
+def recommended_sidecar(study: PlanStudy, result: PlanResult) -> dict:
+    """The recommended design's `gyrojax-sweep/1` sidecar, without `truth`, with the device
+    planned for as `assumed` (what `gyrojax simulate sweep --like` simulates)."""
+    cfg = result.recommended.candidate.config
+    return sidecar_from_config(
+        cfg, adc_noise_lsb=study.devices.noise_lsb, extra={"assumed": study.devices.assumed()}
+    )
+
+
+def chosen_amplitude(study: PlanStudy, result: PlanResult):
+    """The `AmplitudeLimit` of the recommendation when the planner chose its amplitude."""
+    best = result.recommended
+    if best is None or "amplitude" not in best.candidate.params:
+        return None
+    return amplitude_limit(best.candidate.config, study.devices, study.max_amplitude)
 
 
 def _fmt(v: float) -> str:
@@ -439,6 +500,18 @@ def _refinement_lines(study: PlanStudy, result: PlanResult) -> list[str]:
     return [*lines, ""]
 
 
+def _amplitude_lines(study: PlanStudy, result: PlanResult) -> list[str]:
+    limit = chosen_amplitude(study, result)
+    if limit is None:
+        return []
+    return [
+        f"Active constraint: amplitude {limit.amplitude:g}, the largest with {limit.constraint}. "
+        "Every σ scales as 1/amplitude (the chain is linear in the drive), so the planner "
+        "drives each design at this limit.",
+        "",
+    ]
+
+
 def plan_markdown(study: PlanStudy, result: PlanResult) -> str:
     d = study.devices
     lines = [
@@ -468,12 +541,21 @@ def plan_markdown(study: PlanStudy, result: PlanResult) -> str:
     lines += [
         f"## Recommended: {best.candidate.family}, {best.candidate.duration_s:g} s",
         "",
-        "Sidecar stimulus block (`gyrojax simulate sweep --like` the plan.json sidecar):",
+        "Sidecar stimulus block (the whole sidecar, without `truth`, is `recommended.json` "
+        "here and `recommended.sidecar` in plan.json):",
         "",
         "```json",
         json.dumps(st, indent=2),
         "```",
         "",
+        "Simulate it for the device planned for (its `assumed` block; the device options "
+        "`--f-hz`, `--q`, `--gain`, `--loop-delay-s` replace its values), from this folder:",
+        "",
+        "```",
+        "gyrojax simulate sweep --like recommended.json --out sweep",
+        "```",
+        "",
+        *_amplitude_lines(study, result),
         *_refinement_lines(study, result),
         "| parameter | σ nominal | σ worst device | worst device |",
         "|---|---|---|---|",
@@ -497,6 +579,16 @@ def plan_markdown(study: PlanStudy, result: PlanResult) -> str:
             f"the reference would need about {t_eq:.3g} s for that (σ² ∝ 1/T): "
             f"{t_eq / best.candidate.duration_s:.3g}× as long.",
         ]
+        a_rec = best.candidate.config.stimulus.amplitude
+        a_ref = ref.candidate.config.stimulus.amplitude
+        if a_rec != a_ref:
+            # sigma proportional to 1/a: the reference driven at the recommendation's amplitude.
+            t_same = t_eq * (a_ref / a_rec) ** 2
+            lines.append(
+                f"Driven at the same amplitude {a_rec:g} (the reference's is {a_ref:g}; σ ∝ 1/a), "
+                f"the reference would need about {t_same:.3g} s: "
+                f"{t_same / best.candidate.duration_s:.3g}× as long."
+            )
     lines += ["", "## Front", "", "![σ(φe) against duration](front.png)", ""]
     lines += [
         "| family | parameters | duration s | σ(φe) nominal ° | feasible |",
@@ -573,4 +665,7 @@ def write_plan(study: PlanStudy, result: PlanResult, out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "plan.json", json.dumps(plan_json(study, result), indent=2) + "\n")
     atomic_write_text(out / "plan.md", plan_markdown(study, result))
+    if result.recommended is not None:
+        sidecar = json.dumps(recommended_sidecar(study, result), indent=2) + "\n"
+        atomic_write_text(out / "recommended.json", sidecar)
     plot_front(study, result, out / "front.png")
