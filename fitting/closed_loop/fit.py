@@ -4,9 +4,10 @@ r"""Identify $f$, $Q$, loop delay and drive gain from closed-loop telemetry.
 moves (a P-F sweep of the phase setpoint, or the compensator switching on) by
 differentiating the closed-loop simulator, rows from the first lock on, each channel in
 units of its noise (`channel_noise`); `ClosedLoopProblem` is solved by
-`fitting.solver.solve_stepwise`. The covariance is the score's sandwich over simulated
-noise runs or Newey–West (`long_run_covariance`, `hac_bandwidth`); a settled-level χ²
-test flags a mismatch (`ClosedLoopQuality`). docs/design.md §15.
+`fitting.solver.solve_stepwise`. The covariance is the score's sandwich with the noise
+propagated through the linearised loop (`COVARIANCES`), over simulated noise runs, or
+Newey–West (`long_run_covariance`, `hac_bandwidth`); a settled-level χ² test flags a
+mismatch (`ClosedLoopQuality`). docs/design.md §15.
 """
 
 from __future__ import annotations
@@ -29,10 +30,16 @@ from ..interfaces import AbstractQuality
 from ..parameters import RESONATOR, ParameterReference
 from ..result import FitResult
 from ..solver import ResidualProblem, solve_stepwise
-from .model import ClosedLoopModel, noise_realisations
+from .model import ClosedLoopModel, linearised_noise, noise_realisations
 from .start import SettledLevel, at_a_loop_limit, first_lock_row, pf_start
 
-__all__ = ["ClosedLoopQuality", "fit_closed_loop", "hac_bandwidth", "long_run_covariance"]
+__all__ = [
+    "COVARIANCES",
+    "ClosedLoopQuality",
+    "fit_closed_loop",
+    "hac_bandwidth",
+    "long_run_covariance",
+]
 
 NOISE_LAG_ROWS = 25
 """`channel_noise` reads the spread of the data at this lag: beyond the demodulator LPF's
@@ -58,6 +65,19 @@ DEFAULT_ATOL = 0.1
 DEFAULT_NOISE_RUNS = 32
 r"""Simulated noise realisations for the covariance: a second moment over K runs has a
 relative std of $\sqrt{2/K}$ = 25 % in variance, 12.5 % in std."""
+
+COVARIANCES = ("linearised", "simulated")
+r"""How the noise reaches the score (`fit_closed_loop(covariance=)`): "linearised", the
+exact second moment of the linearised loop's response to the stated force, pick-off and
+ADC-rounding noise (one forward and one adjoint sweep, no sampling error); "simulated",
+`noise_runs` runs of the recording's own configuration (nonlinearity included, ~12 % in
+std at K = 32). Either falls back to Newey–West when the recording has no noise."""
+
+LINEAR_PROBES = 4
+r"""Tangent-linear realisations the linearised covariance draws to read the simulated
+noise's variance per channel (the data's over it is `noise_ratio`): each carries ~N/ℓ
+independent rows of a channel of correlation length ℓ, so the ratio's scatter is the
+data's own (one realisation) times $\sqrt{1 + 1/4}$, ~1.1."""
 
 
 def channel_noise(data: np.ndarray, lag: int = NOISE_LAG_ROWS) -> np.ndarray:
@@ -119,9 +139,10 @@ class ClosedLoopQuality(AbstractQuality):
       (a cross-check of the simulated noise: ~1 within the Newey–West's own ~20 %).
     - `level_chi2`, `level_dof`, `level_p`: the settled-level test.
     - `std_inflation`: the factor the std were widened by (1 unless a mismatch).
-    - `noise_runs`: the simulated realisations behind the covariance (0: Newey–West).
+    - `noise_runs`: the simulated realisations behind the covariance (0: none).
     - `fit_from_s`: the first fitted row's time (`first_lock_row`); the rows before it,
       the acquisition, are simulated but not fitted.
+    - `covariance`: "linearised", "simulated" (`COVARIANCES`) or "newey-west".
     """
 
     channels: tuple[str, ...]
@@ -136,6 +157,7 @@ class ClosedLoopQuality(AbstractQuality):
     std_inflation: float
     noise_runs: int
     fit_from_s: float = 0.0
+    covariance: str = "simulated"
 
     @property
     def mismatch(self) -> bool:
@@ -174,13 +196,13 @@ class ClosedLoopQuality(AbstractQuality):
     def notes(self) -> tuple[str, ...]:
         out = []
         lo, hi = NOISE_RATIO_RANGE
-        if self.noise_runs and any(not lo <= k <= hi for k in self.noise_ratio):
+        if self.covariance != "newey-west" and any(not lo <= k <= hi for k in self.noise_ratio):
             ratios = ", ".join(
                 f"{c} x{k:.3g}" for c, k in zip(self.channels, self.noise_ratio, strict=True)
             )
             out.append(
                 f"the residual's noise differs from the sidecar's noise model ({ratios} in "
-                f"variance); the simulated covariance is scaled to the data"
+                f"variance); the covariance is scaled to the data"
             )
         if self.mismatch:
             out.append(
@@ -195,6 +217,7 @@ class ClosedLoopQuality(AbstractQuality):
             "residual_rms": [float(v) for v in self.noise],
             "noise_ratio": [float(v) for v in self.noise_ratio],
             "noise_runs": int(self.noise_runs),
+            "covariance": self.covariance,
             "hac_bandwidth_rows": int(self.bandwidth_rows),
             "correlation_inflation": [float(v) for v in self.correlation_inflation],
             "hac_ratio": [float(v) for v in self.hac_ratio],
@@ -218,29 +241,34 @@ LEVEL_CHANNELS = ("drive_freq_hz", "drive_amplitude")
 """The settled-level test reads these (their noises are uncorrelated with each other)."""
 
 
-def _level_test(residual, channels, time_s, levels, bandwidth, realisations=None):
+def _level_tails(channels, time_s, levels) -> list[tuple[int, np.ndarray]]:
+    """The settled-level test's means: (channel index, rows of the tail) pairs."""
+    return [
+        (channels.index(name), tail) for name in LEVEL_CHANNELS for tail in _tails(time_s, levels)
+    ]
+
+
+def _level_test(residual, tails, bandwidth, variances=None):
     """χ² of the settled levels' mean residuals against the noise of such a mean.
 
-    The variance of a tail's mean comes from the simulated realisations when given
-    (their tails' mean squares), else from the residual's Bartlett long-run variance.
+    The variance of each tail's mean (`_level_tails`) is given (from simulated
+    realisations, their tails' mean squares, or from the linearised loop), else it is
+    the residual's Bartlett long-run variance over the tail's length.
     """
     from scipy.stats import chi2
 
     w = 1.0 - np.arange(bandwidth + 1) / (bandwidth + 1.0)
     stat, dof = 0.0, 0
-    for name in LEVEL_CHANNELS:
-        c = channels.index(name)
+    for k, (c, tail) in enumerate(tails):
         r = residual[c]
-        g = autocorrelation(r[None] - r.mean(), bandwidth)[0]
-        long_run = g[0] + 2.0 * np.dot(w[1:], g[1:])
-        for tail in _tails(time_s, levels):
-            if realisations is not None:
-                var = float(np.mean(np.mean(realisations[:, c, tail], axis=1) ** 2))
-            else:
-                var = long_run / int(tail.sum())
-            if var > 0:
-                stat += float(np.mean(r[tail]) ** 2 / var)
-                dof += 1
+        if variances is not None:
+            var = float(variances[k])
+        else:
+            g = autocorrelation(r[None] - r.mean(), bandwidth)[0]
+            var = (g[0] + 2.0 * np.dot(w[1:], g[1:])) / int(tail.sum())
+        if var > 0:
+            stat += float(np.mean(r[tail]) ** 2 / var)
+            dof += 1
     p = float(chi2.sf(stat, dof)) if dof else 1.0
     return stat, dof, p
 
@@ -320,6 +348,7 @@ def fit_closed_loop(
     max_steps: int = 20,
     atol: float = DEFAULT_ATOL,
     noise_runs: int = DEFAULT_NOISE_RUNS,
+    covariance: str = "linearised",
     start: DriveMode | None = None,
     progress: bool = False,
     seed: int = 0,
@@ -332,13 +361,18 @@ def fit_closed_loop(
     - `recording`: a `gyrojax.telemetry.TelemetryRecording` (`read_telemetry`).
     - `max_steps`: most Jacobian evaluations (Levenberg–Marquardt trial points).
     - `atol`: stop when the Gauss–Newton step is shorter than this many std.
-    - `noise_runs`: simulated noise realisations for the covariance (0: the data-driven
-      Newey–West sandwich alone; also used when the recording's noise is off).
+    - `noise_runs`: simulated noise realisations for `covariance="simulated"` (0: the
+      data-driven Newey–West sandwich alone, whatever `covariance`; also used when the
+      recording's noise is off).
+    - `covariance`: how the noise reaches the score (`COVARIANCES`): "linearised"
+      (default; falls back to "simulated" with a note for noise it does not carry:
+      delay drift, rate noise) or "simulated".
     - `start`: the starting drive mode (default: `pf_start` of the recording).
     - `progress`: tqdm bars over evaluations and noise runs.
     - `seed`: seed of the simulated noise realisations (never the recording's own).
     - `realisations`: precomputed `fitting.closed_loop.model.noise_realisations` of this
-      configuration (K, channels, rows), in place of `noise_runs` new ones: recordings
+      configuration (K, channels, rows), in place of `noise_runs` new ones (the
+      "simulated" covariance, whatever `covariance` says): recordings
       of one configuration and nearly one device (a production batch) can share them
       (they depend on θ only through the loop's small-signal gains).
 
@@ -349,6 +383,10 @@ def fit_closed_loop(
     import jax
     from tqdm import tqdm
 
+    from gyrojax.loop.noise_response import linear_noise_supported
+
+    if covariance not in COVARIANCES:
+        raise ValueError(f"covariance must be one of {COVARIANCES}, got {covariance!r}")
     t0 = time.perf_counter()
     start_device, levels = pf_start(recording)
     if start is not None:
@@ -410,7 +448,22 @@ def fit_closed_loop(
             f"what the drive limit can hold"
         )
     given = realisations is not None
-    if given or (noise_runs > 0 and cfg.noise):
+    time_s = np.asarray(recording["time_s"])[window]
+    tails = _level_tails(channels, time_s, levels)
+    tail_var = None
+    method_used = "newey-west"
+    unsupported = linear_noise_supported(cfg)
+    linear = covariance == "linearised" and not given and noise_runs > 0 and cfg.noise
+    if linear and unsupported is not None:
+        notes.append(f"the linearised covariance does not carry {unsupported}: simulated runs")
+        linear = False
+    if linear:
+        cov, ratio = _linearised_covariance(model, cfg, theta, ev, res, sigma, window, a_inv, seed)
+        method = (
+            "the score's covariance through the linearised loop (force, pick-off and ADC noise)"
+        )
+        method_used = "linearised"
+    elif given or (noise_runs > 0 and cfg.noise):
         if not given:
             keys = jax.random.split(jax.random.PRNGKey(seed), noise_runs)
             runs = tqdm(total=noise_runs, unit="run", desc="noise runs", disable=not progress)
@@ -425,8 +478,11 @@ def fit_closed_loop(
         realisations = np.asarray(realisations)[:, :, window] / sigma[None, :, None]
         cov, ratio = _simulated_covariance(ev, res, realisations, a_inv)
         # The level test then reads the noise as scaled to the data, as the covariance.
-        realisations = realisations * np.sqrt(ratio)[None, :, None]
+        tail_var = [
+            ratio[c] * np.mean(np.mean(realisations[:, c, tail], axis=1) ** 2) for c, tail in tails
+        ]
         method = f"the score's covariance over {noise_runs} simulated noise runs"
+        method_used = "simulated"
     else:
         cov, ratio = hac, np.ones(len(channels))
         method = f"the Newey-West sandwich (bandwidth {bw} rows)"
@@ -440,8 +496,7 @@ def fit_closed_loop(
                     else ""
                 )
             )
-    time_s = np.asarray(recording["time_s"])[window]
-    stat, dof, p = _level_test(res, channels, time_s, levels, bw, realisations)
+    stat, dof, p = _level_test(res, tails, bw, tail_var)
     widen = math.sqrt(stat / dof) if (p < MISMATCH_P and dof) else 1.0
     cov = cov * widen**2
     quality = ClosedLoopQuality(
@@ -455,8 +510,9 @@ def fit_closed_loop(
         level_dof=dof,
         level_p=p,
         std_inflation=widen,
-        noise_runs=0 if realisations is None else noise_runs,
+        noise_runs=noise_runs if method_used == "simulated" else 0,
         fit_from_s=float(time_s[0]),
+        covariance=method_used,
     )
     notes = [
         f"closed-loop fit: {len(levels)} settled levels, {data.shape[1]} rows of "
@@ -517,4 +573,25 @@ def _simulated_covariance(ev: _Evaluation, res, realisations, a_inv):
     scaled = realisations * np.sqrt(kappa)[None, :, None]
     s = np.einsum("cnp,kcn->kp", ev.jacobian, scaled)
     omega = s.T @ s / s.shape[0]
+    return a_inv @ omega @ a_inv, kappa
+
+
+def _linearised_covariance(model, cfg, theta, ev: _Evaluation, res, sigma, window, a_inv, seed):
+    r"""$A^{-1}\,\mathrm{Cov}(S)\,A^{-1}$ with the noise through the linearised loop.
+
+    $S_i = \sum_c \sqrt{\kappa_c} \sum_n J_{cni}\, e_{cn}/\sigma_c$ is linear in the
+    channels' noise $e = L w$, so $\mathrm{Cov}(S)$ is the Gram matrix of the cotangents
+    $U_i = \sqrt{\kappa_c} J_{c\cdot i}/\sigma_c$ (`linearised_noise`, exact); $\kappa_c$
+    is the data residual's variance over that of `LINEAR_PROBES` tangent-linear
+    realisations (as `_simulated_covariance` scales its runs), read first.
+
+    **Returns:** `(covariance, kappa)`.
+    """
+    n_ch, rows, p = ev.jacobian.shape
+    real, _ = linearised_noise(model, cfg, theta, LINEAR_PROBES, seed)
+    real = real[:, :, window] / sigma[None, :, None]
+    kappa = np.mean(res**2, axis=1) / np.maximum(np.mean(real**2, axis=(0, 2)), 1e-300)
+    u = np.zeros((p, n_ch, model.config.n_rows))
+    u[:, :, window] = np.transpose(ev.jacobian * (np.sqrt(kappa) / sigma)[:, None, None], (2, 0, 1))
+    _, omega = linearised_noise(model, cfg, theta, 0, cotangents=u)
     return a_inv @ omega @ a_inv, kappa

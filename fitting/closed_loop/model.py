@@ -4,8 +4,9 @@ r"""The closed-loop simulator as a differentiable model of a telemetry recording
 `ParameterReference`) to the recorded channels by running the recording's own loop from
 rest, noise-free with an ideal ADC, the drive mode replaced (`params_at`), and gives its
 Jacobian by forward-mode tangents (`values_and_jacobian`); `noise_realisations`
-simulates what the recording's noise does to the channels; `fit_channels`,
-`model_config`. Its `truth` block is never read. docs/design.md §15.
+simulates what the recording's noise does to the channels, `linearised_noise` propagates
+it through the linearised loop; `fit_channels`, `model_config`. Its `truth` block is
+never read. docs/design.md §15.
 """
 
 from __future__ import annotations
@@ -164,3 +165,26 @@ def noise_realisations(
         if on_batch is not None:
             on_batch(part.shape[0])
     return np.concatenate(out, axis=0)
+
+
+def linearised_noise(model: ClosedLoopModel, recording_config: LoopConfig, theta, probes: int,
+                     seed: int = 0, cotangents=None):  # fmt: skip
+    r"""What the recording's noise does to the channels, through the linearised loop.
+
+    The loop linearised about the model's noise-free run at $\theta$, driven by the
+    recording's force, pick-off and ADC-rounding noise (`gyrojax.loop.noise_response`;
+    `linear_noise_supported(recording_config)` must be None): `probes` tangent-linear
+    realisations $e_k$ (probes, C, rows; None for 0) and, given `cotangents` $U$
+    (m, C, rows), the exact $\mathrm{Cov}(U e)$ (m, m) (else None). On the host.
+    """
+    from gyrojax.loop.noise_response import linear_realisations, noise_gram, noise_variances
+
+    params = model.params_at(theta)
+    var = noise_variances(params, recording_config)
+    cfg, ch = model.config, model.channels
+    real = gram = None
+    if probes:
+        real = np.asarray(linear_realisations(params, cfg, ch, var, jnp.uint64(seed), probes))
+    if cotangents is not None:
+        gram = np.asarray(noise_gram(params, cfg, ch, jnp.asarray(cotangents), var))
+    return real, gram

@@ -50,8 +50,9 @@ Closed-loop telemetry (gyrojax-telemetry/1) is fitted by the whole loop simulato
 with the drive mode's f, Q, loop delay and gain free (the sidecar's truth is never
 read), started from the P-F relations of the settled levels. Its noise is filtered by
 the loops (rows and channels are correlated), so the std come from the scores'
-covariance over simulated noise runs of the recording's own configuration
-(--noise-runs; 0: a data-driven Newey-West sandwich); a settled-level chi2 test flags a
+covariance with the sidecar's noise propagated through the linearised loop
+(--covariance simulated: over --noise-runs runs of the recording's own configuration;
+--noise-runs 0: a data-driven Newey-West sandwich); a settled-level chi2 test flags a
 model mismatch and widens them. A recording whose lock phase never moves (no setpoint
 program, no compensator switching on) cannot separate f, Q and the delay (exit 6).
 """
@@ -205,12 +206,21 @@ def register(subparsers) -> None:
         "run of the whole loop); --json, --plot and --progress apply.",
     )
     closed.add_argument(
+        "--covariance",
+        choices=("linearised", "simulated"),
+        default="linearised",
+        help="how the noise reaches the std: 'linearised' (default), the stated force, "
+        "pick-off and ADC noise propagated exactly through the loop linearised about the "
+        "fit (one forward and one adjoint run); 'simulated', --noise-runs runs of the "
+        "recording's configuration (nonlinearity included, the std to ~12 %% at 32)",
+    )
+    closed.add_argument(
         "--noise-runs",
         type=int_at_least(0),
         default=32,
         help="simulated noise realisations of the recording's configuration at the fit, "
-        "for the covariance (default 32: the std to ~12 %%); 0: the data-driven "
-        "Newey-West sandwich only",
+        "for --covariance simulated (default 32: the std to ~12 %%); 0: the data-driven "
+        "Newey-West sandwich only (either --covariance)",
     )
     add_progress(parser)
     parser.set_defaults(func=run)

@@ -156,6 +156,7 @@ def _fit_telemetry(args, recording):
         recording,
         max_steps=args.max_steps,
         noise_runs=args.noise_runs,
+        covariance=args.covariance,
         progress=show_progress(args),
     )
 

@@ -6,7 +6,8 @@ block of $M$ steps at a time (plant block kernels, LPF block filters). Physical 
 are array leaves of `LoopParams` (vmappable, no recompilation); structure is the static
 `LoopConfig`. Modules: `params`, `config`, `channels` (the `Telemetry` schema), `plant`,
 `step` (`control_block`), `run` (the scans and drivers), `tangent` (forward-mode lanes),
-`design` (`design_controller`). docs/design.md §3 and §4.
+`noise_response` (the linear response to the noise), `design` (`design_controller`).
+docs/design.md §3 and §4.
 """
 
 from .channels import TELEMETRY_CHANNELS as TELEMETRY_CHANNELS

@@ -246,20 +246,25 @@ def rate_noise_row(rc: RunConstants, config: LoopConfig, state, n):
     return state, rc.params.controller.rate_scale_factor * jnp.sum(state)
 
 
+def noise_sigma(params: LoopParams, config: LoopConfig, res: Resonator, temperature, adc_gain):
+    """Per-sample std (4,) of `step_noise`: force per unit mass on x, y, pick-off LSB on x, y."""
+    fs = config.sample_rate_hz
+    nz = params.noise
+    force_psd = nz.thermomechanical * thermomechanical_force_psd(res, temperature)
+    pick = jnp.stack(
+        [pickoff_sigma(nz.pickoff_x_m_rthz, fs), pickoff_sigma(nz.pickoff_y_m_rthz, fs)]
+    )
+    return jnp.concatenate([white_sigma(force_psd, fs), adc_gain * pick])
+
+
 def step_noise(rc: RunConstants, config: LoopConfig, res: Resonator, temperature, key) -> Array:
     """One row's noise for `control_block`, shape (decimation/M, M, 4).
 
     `key`: the row's noise key ("threefry": `fold_in(key_rows, n)`) or its index $n$
     ("splitmix"); see `row_normals`.
     """
-    fs = config.sample_rate_hz
     dec, M = config.decimation, config.control_decimation
-    nz = rc.params.noise
-    force_psd = nz.thermomechanical * thermomechanical_force_psd(res, temperature)
-    pick = jnp.stack(
-        [pickoff_sigma(nz.pickoff_x_m_rthz, fs), pickoff_sigma(nz.pickoff_y_m_rthz, fs)]
-    )
-    sigma = jnp.concatenate([white_sigma(force_psd, fs), rc.step.adc_gain * pick])
+    sigma = noise_sigma(rc.params, config, res, temperature, rc.step.adc_gain)
     if config.noise_generator == "threefry":
         z = jax.random.normal(key, (dec, 4))
     else:
@@ -282,14 +287,17 @@ def row_inputs(params, config, t0):
 
 
 def row_step(
-    rc: RunConstants, config: LoopConfig, batched: bool, carry: RowCarry, xs
+    rc: RunConstants, config: LoopConfig, batched: bool, carry: RowCarry, xs, unroll: int = 1
 ) -> tuple[RowCarry, Telemetry]:
-    """One telemetry row: rate and switch-on gates at the row start, then dec/M blocks."""
+    """One telemetry row: rate and switch-on gates at the row start, then dec/M blocks
+    (a scan unrolled by `unroll`)."""
     ts = config.sample_period_s
     dec, M = config.decimation, config.control_decimation
     env = rc.params.environment
     st, plant, kern, omega_prev, tau, res, temperature = carry
-    n, key_steps = xs
+    # `xs` is `(n, key)`, or `(n, key, noise)` with the row's noise given (the additive
+    # inputs of `step_noise`'s shape; `noise_response` differentiates through them).
+    n, key_steps, *given = xs
     t0 = n * dec * ts
     rate_dps = environment_rate_dps(env, config, t0)
     omega = rate_dps * DEG
@@ -299,7 +307,9 @@ def row_step(
         omega != omega_prev, lambda: block_kernels_at_rate(plant, omega, config), lambda: kern
     )
     ref_amp, comp_gate, setpoint_deg, setpoint = row_inputs(rc.params, config, t0)
-    if config.noise:
+    if given:
+        noise = given[0]
+    elif config.noise:
         noise = step_noise(rc, config, res, temperature, key_steps)
     else:
         noise = None
@@ -315,7 +325,7 @@ def row_step(
     def scan_body(s, nk):
         return blk(s, nk), None
 
-    st, _ = jax.lax.scan(scan_body, st, noise, length=dec // M)
+    st, _ = jax.lax.scan(scan_body, st, noise, length=dec // M, unroll=unroll)
     tel = row_telemetry(rc.params, config, st, n, setpoint_deg, rate_dps, tau, temperature)
     return RowCarry(st, plant, kern, omega, tau, res, temperature), tel
 

@@ -384,6 +384,22 @@ def control_block(
     return LoopState(s_next, F[M:], dds, lpf, integ, reg, carrier, st.drift, st.rate_noise)
 
 
+@jax.custom_jvp
+def hypot(x, y):
+    """`jnp.hypot`, with the derivative 0 at the origin (not 0/0: a loop from rest has
+    $D_I = D_Q = 0$ there)."""
+    return jnp.hypot(x, y)
+
+
+@hypot.defjvp
+def _hypot_jvp(primals, tangents):
+    x, y = primals
+    dx, dy = tangents
+    r = jnp.hypot(x, y)
+    safe = jnp.where(r > 0, r, 1.0)
+    return r, jnp.where(r > 0, (x * dx + y * dy) / safe, 0.0)
+
+
 def block_update(dem, integ, dds, f, comp_gate, setpoint, consts: StepConstants, config):
     r"""The controller update at a block's end (step 4): the five PI loops, DDS, carriers.
 
@@ -396,14 +412,18 @@ def block_update(dem, integ, dds, f, comp_gate, setpoint, consts: StepConstants,
     ts = config.sample_period_s
     st_integ, st_dds = integ, dds
     # Controllers, one vector PI update for all five loops.
-    amp = jnp.hypot(dem[X_I], dem[X_Q])
+    amp = hypot(dem[X_I], dem[X_Q])
+    locked = amp > consts.lock_level
     # The phase detector: atan2(D_I, -D_Q) + φs, wrapped, as the angle of the phasor
     # (-D_Q + i D_I) rotated by e^{iφs} (exact for φs = 0: cos 1, sin 0). No phase before
     # there is amplitude (a lock detector): atan2(0, -0) = π.
     cs, sn = setpoint[0], setpoint[1]
     ph_re = -dem[X_Q] * cs - dem[X_I] * sn
     ph_im = dem[X_I] * cs - dem[X_Q] * sn
-    e_pll = jnp.where(amp > consts.lock_level, jnp.arctan2(ph_im, ph_re), 0.0)
+    # (Both arguments replaced before lock: the same values, and derivatives without 0/0.)
+    e_pll = jnp.where(
+        locked, jnp.arctan2(jnp.where(locked, ph_im, 0.0), jnp.where(locked, ph_re, 1.0)), 0.0
+    )
     # Errors by loop: PLL, AGC, FTR_RATE, FTR_QUAD, COMPENSATOR.
     err = jnp.stack([e_pll, consts.amplitude_ref - amp, dem[Y_I], dem[Y_Q], -comp_gate * dem[REF]])
     # Conditional integration (anti-windup): hold an integrator whose register is

@@ -1,0 +1,175 @@
+r"""The loop's linear response to its noise sources, by forward and adjoint sweeps.
+
+About a noise-free run the channels move by $e = L w$, $w$ the per-sample additive
+noise (force per unit mass on x, y; measurement LSB on x, y; `noise_variances`, the
+ADC's rounding as uniform noise of LSB²/12). `noise_gram` gives the Gram matrix
+$U L \Sigma_w L^\top U^\top$ of cotangents $U$ on the channels exactly, by an adjoint
+sweep (a `jax.vjp` of each row at the row states a primal sweep stored: memory
+O(rows)); `linear_realisations` gives $L w_k$ for random $w_k$ at $\Sigma_w$, by
+forward tangents. docs/design.md §15.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import _x64  # noqa: F401
+from .config import LoopConfig
+from .params import DEG, LoopParams
+from .plant import block_kernels_at_rate, effective_resonator, environment_rate_dps
+from .run import RowCarry, noise_sigma, row_step, run_constants, splitmix64, start_groups
+from .step import initial_state
+
+ROUNDING_VARIANCE_LSB2 = 1.0 / 12.0
+"""Variance of rounding to integer LSB, the error uniform on ±½ LSB."""
+
+ADJOINT_UNROLL = True
+"""The row's block scan fully unrolled under the adjoint sweep's `vjp` (XLA:CPU pays per
+operation of a loop body: measured 1.5x faster; the forward tangents were slower so)."""
+
+
+def linear_noise_supported(config: LoopConfig) -> str | None:
+    """Why the linear response cannot stand for `config`'s noise (None: it can).
+
+    It carries the force, pick-off and rounding noise; the delay drift (with
+    `time_varying_plant`) and the rate noise are not inputs of a constant-plant row.
+    """
+    if not config.noise:
+        return "the recording has no noise"
+    if config.time_varying_plant:
+        return "a time-varying plant (its delay drift is not a per-sample input)"
+    if config.rate_noise:
+        return "rate noise (bias instability, rate random walk)"
+    return None
+
+
+def noise_variances(params: LoopParams, config: LoopConfig):
+    """Per-sample variances (4,) of the additive noise of a run of `config` at T(0).
+
+    Force per unit mass on x, y ((m/s²)²) and measurement on x, y (LSB²: pick-off
+    noise, plus `ROUNDING_VARIANCE_LSB2` when `config.adc_bits` rounds).
+    """
+    rc = run_constants(params, config.with_(noise=False), jax.random.PRNGKey(0))
+    res = effective_resonator(params, rc.temperature0_c)
+    var = noise_sigma(params, config, res, rc.temperature0_c, rc.step.adc_gain) ** 2
+    if config.adc_bits is not None:
+        var = var + jnp.array([0.0, 0.0, ROUNDING_VARIANCE_LSB2, ROUNDING_VARIANCE_LSB2])
+    return var
+
+
+def _rows(params, config, channels, unroll=1):
+    """The constant-plant run as `row(state, noise, n) -> (state, channels)` and its start."""
+    if config.noise or config.time_varying_plant:
+        raise ValueError("the linear noise response needs a noise-free, constant-plant config")
+    rc = run_constants(params, config, jax.random.PRNGKey(0))
+    g0 = start_groups(rc, config, initial_state(params, config))
+    kern0, omega0 = g0.kernels, g0.omega
+    env = params.environment
+    row_s = config.decimation * config.sample_period_s
+
+    def kernels(omega):
+        return jax.lax.cond(
+            omega == omega0,
+            lambda: kern0,
+            lambda: block_kernels_at_rate(rc.plant0, omega, config),
+        )
+
+    def row(state, noise, n):
+        omega = environment_rate_dps(env, config, n * row_s) * DEG
+        carry = RowCarry(
+            state, rc.plant0, kernels(omega), omega, rc.loop_delay0_s, rc.resonator0,
+            rc.temperature0_c,
+        )  # fmt: skip
+        new, tel = row_step(rc, config, False, carry, (n, jnp.zeros(()), noise), unroll)
+        return new.state, jnp.stack([getattr(tel, c) for c in channels])
+
+    return row, g0.state
+
+
+def _shape(config: LoopConfig):
+    dec, M = config.decimation, config.control_decimation
+    return (dec // M, M, 4)
+
+
+def _probe_noise(config, variances, seed, n, probes):
+    """Row `n`'s probe noise (probes, dec/M, M, 4): ±σ with equal odds (Rademacher, the
+    variances of `variances`; SplitMix64 words of `seed`, one per sample)."""
+    shape = _shape(config)
+    size = int(np.prod(shape))
+    counter = (jnp.asarray(n).astype(jnp.uint64) * np.uint64(probes * size)) + np.arange(
+        probes * size, dtype=np.uint64
+    )
+    sign = jnp.where((splitmix64(seed, counter) >> np.uint64(63)) == 1, 1.0, -1.0)
+    return jnp.sqrt(variances) * sign.reshape(probes, *shape)
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 5))
+def linear_realisations(params: LoopParams, config: LoopConfig, channels, variances, seed,
+                        probes: int):  # fmt: skip
+    r"""`probes` realisations $L w_k$ of the channels' linear noise response, (probes, C, rows).
+
+    $w_k$ has the per-sample `variances` (4,) (`noise_variances`), ±σ with equal odds
+    (second moments are what the covariance reads); `seed` a uint64. `params`,
+    `config`: the noise-free run (`config.noise` False, constant plant); `channels`:
+    `Telemetry` names (static).
+    """
+    row, state0 = _rows(params, config, channels)
+    zero = jnp.zeros(_shape(config))
+
+    def forward(carry, n):
+        state, tstate = carry
+        w = _probe_noise(config, variances, seed, n, probes)
+        (new, _), (dnew, dch) = jax.vmap(
+            lambda ts, tw: jax.jvp(lambda s, x: row(s, x, n), (state, zero), (ts, tw)),
+            out_axes=(None, 0),
+        )(tstate, w)
+        return (new, dnew), dch
+
+    tstate0 = jax.tree.map(lambda a: jnp.zeros((probes, *a.shape), a.dtype), state0)
+    _, real = jax.lax.scan(forward, (state0, tstate0), jnp.arange(config.n_rows))
+    return jnp.moveaxis(real, 0, 2)
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 6))
+def noise_gram(params: LoopParams, config: LoopConfig, channels, cotangents, variances,
+               seed=None, probes: int = 0):  # fmt: skip
+    r"""$U L \Sigma_w L^\top U^\top$ (m, m): the covariance of $U e$ under the linear response.
+
+    **Arguments:** `params`, `config`, `channels` as `linear_realisations`;
+    `cotangents` $U$ (m, C, rows); `variances` (4,) the diagonal of $\Sigma_w$. With
+    `probes` > 0 also returns $\langle L^\top U, w_k\rangle$ (m, probes) for the $w_k$
+    of `linear_realisations(..., seed, probes)`: equal to $U L w_k$ (duality, a check of
+    the adjoint against the forward tangents).
+    """
+    row, state0 = _rows(params, config, channels, ADJOINT_UNROLL)
+    zero = jnp.zeros(_shape(config))
+    n_idx = jnp.arange(config.n_rows)
+
+    def forward(state, n):
+        return row(state, zero, n)[0], state
+
+    _, states = jax.lax.scan(forward, state0, n_idx)  # each row's starting state
+    m = cotangents.shape[0]
+    sd = jnp.sqrt(variances)
+
+    def backward(carry, x):
+        ct_state, gram, cross = carry
+        n, state, u = x
+        _, pullback = jax.vjp(lambda s, w: row(s, w, n), state, zero)
+        ct_prev, ct_w = jax.vmap(pullback)((ct_state, u))
+        a = (ct_w * sd).reshape(m, -1)
+        if probes:
+            w = _probe_noise(config, variances, seed, n, probes).reshape(probes, -1)
+            cross = cross + ct_w.reshape(m, -1) @ w.T
+        return (ct_prev, gram + a @ a.T, cross), None
+
+    ct0 = jax.tree.map(lambda a: jnp.zeros((m, *a.shape), a.dtype), state0)
+    init = (ct0, jnp.zeros((m, m)), jnp.zeros((m, probes)))
+    u_rows = jnp.moveaxis(cotangents, 2, 0)  # (rows, m, C)
+    (_, gram, cross), _ = jax.lax.scan(backward, init, (n_idx, states, u_rows), reverse=True)
+    gram = 0.5 * (gram + gram.T)
+    return (gram, cross) if probes else gram
