@@ -7,10 +7,11 @@ Usage::
 
 On a `pf-sweep` recording it measures (medians of `--repeat` calls after a warm-up) the
 model's primal run, its Jacobian (four forward-mode tangents) and their ratio, simulated
-noise runs, the first call of each, and `gyrojax fit REC.csv` as whole processes with
-an empty and then a warm compilation cache. `--baseline DIR` (a source tree of the code
-before) runs every measurement for both trees in one invocation, alternated round by
-round, so that the table compares them on a shared machine. Writes
+noise runs, the linearised covariance's sweeps, the first call of each, and `gyrojax fit
+REC.csv` as whole processes with an empty and then a warm compilation cache.
+`--baseline DIR` (a source tree of the code before) runs every measurement for both
+trees in one invocation, alternated round by round, so that the table compares them on
+a shared machine. Writes
 `benchmarks/results/closed_loop_fit.md`.
 """
 
@@ -76,6 +77,18 @@ def measure(csv: Path, repeat: int) -> dict:
     keys = jax.random.split(jax.random.PRNGKey(1), 8)
     out["noise8"] = timed(
         lambda: noise_realisations(model, rec.config, theta, keys), max(1, repeat - 1)
+    )
+    try:
+        from fitting.closed_loop.fit import LINEAR_PROBES
+        from fitting.closed_loop.model import linearised_noise
+    except ImportError:  # a tree from before the linearised covariance
+        return out
+    import numpy as np
+
+    _, jac = model.predict_and_jacobian(theta)
+    u = np.transpose(jac, (2, 0, 1))  # the score's cotangents, one per parameter
+    out["linearised"] = timed(
+        lambda: linearised_noise(model, rec.config, theta, LINEAR_PROBES, cotangents=u), repeat
     )
     return out
 
@@ -172,10 +185,14 @@ def main(argv=None) -> int:
         ("primal", "primal run (noise off, ideal ADC)", 1),
         ("jacobian", "Jacobian: primal + 4 tangents", 1),
         ("noise8", "8 simulated noise runs (vmap), per run", 8),
+        ("linearised", "linearised covariance (4 probes + adjoint of 4 cotangents)", 1),
     )
     for key, label, per in labels:
         cells = []
         for n in names:
+            if key not in inproc[n]:
+                cells += ["—", "—", "—"]
+                continue
             first, steady = inproc[n][key]
             cells += [
                 f"{steady / per:.2f}",

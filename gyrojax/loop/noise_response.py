@@ -173,3 +173,38 @@ def noise_gram(params: LoopParams, config: LoopConfig, channels, cotangents, var
     (_, gram, cross), _ = jax.lax.scan(backward, init, (n_idx, states, u_rows), reverse=True)
     gram = 0.5 * (gram + gram.T)
     return (gram, cross) if probes else gram
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def driven_channels(params: LoopParams, config: LoopConfig, channels, noise):
+    """The channels (C, rows) of the noise-free run with the additive `noise` given.
+
+    `noise`: (rows, dec/M, M, 4), each row's `step_noise` (force per unit mass on x, y,
+    measurement LSB on x, y). Differentiable in `noise` (forward and reverse): the map
+    whose derivative `noise_gram` and `linear_realisations` propagate.
+    """
+    row, state0 = _rows(params, config, channels)
+
+    def one(state, x):
+        n, w = x
+        return row(state, w, n)
+
+    _, ch = jax.lax.scan(one, state0, (jnp.arange(config.n_rows), noise))
+    return ch.T
+
+
+def drawn_noise(params: LoopParams, config: LoopConfig, key):
+    """The additive noise (rows, dec/M, M, 4) a run of `config` (with noise) draws from `key`.
+
+    The same numbers `run_closed_loop(params, config, key)` adds (`step_noise`), for a
+    constant plant.
+    """
+    from .run import step_noise
+
+    rc = run_constants(params, config, key)
+
+    def one(n):
+        key_n = jax.random.fold_in(rc.key_rows, n) if config.noise_generator == "threefry" else n
+        return step_noise(rc, config, rc.resonator0, rc.temperature0_c, key_n)
+
+    return jax.vmap(one)(jnp.arange(config.n_rows))
