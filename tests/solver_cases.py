@@ -136,7 +136,7 @@ def _closed_loop():
         stem = pathlib.Path(tmp) / "pf"
         write_telemetry(stem, tel, sc.params, sc.config, seed=3, scenario=sc.name)
         rec = read_telemetry(f"{stem}.csv")
-        return _summary(fit_closed_loop(rec, noise_runs=8))
+        return _summary(fit_closed_loop(rec, noise_runs=8, covariance="simulated"))
 
 
 CASES = {

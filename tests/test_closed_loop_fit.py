@@ -219,10 +219,11 @@ def test_fit_of_a_device_unlike_the_default(tmp_path, capsys):
     assert truth["f_hz"] == pytest.approx(meta["resonator"]["fx_hz"], abs=1e-9)
     (tmp_path / "dev.json").write_text(json.dumps(written))  # stripped for the fit
     out = tmp_path / "fit.json"
-    # 16 noise runs (the default is 32): the std to ~18 %, half the covariance's cost.
-    assert main(["fit", str(tmp_path / "dev.csv"), "--json", str(out), "--noise-runs", "16"]) == 0
+    # The default covariance: the linearised loop's.
+    assert main(["fit", str(tmp_path / "dev.csv"), "--json", str(out)]) == 0
     fit = json.loads(out.read_text())
     assert fit["model"] == "closed-loop" and fit["converged"]
+    assert fit["quality"]["covariance"] == "linearised"
     p = fit["parameters"]
     err = {k: p[k]["value"] - truth[k] for k in ("f_hz", "Q", "loop_delay_s", "phase_delay_deg")}
     assert abs(err["f_hz"]) < 2e-3
@@ -269,39 +270,66 @@ def test_device_far_from_the_controller_centre_fits_to_round_off(tmp_path):
     assert r.quality.fit_from_s > 1.0  # the acquisition (|phase error| > 2°) is not fitted
 
 
+def test_linearised_covariance_agrees_with_simulated_runs(short_recording):
+    """The default (linearised) std against 32 simulated noise runs' on one recording.
+
+    The linearised covariance has no sampling error (the adjoint's Gram matrix; its κ
+    from 4 probes scatters the std by ~1/√(4·N/ℓ), a few %). The simulated one is a
+    second moment over K = 32 runs of Gaussian scores: its variance has relative std
+    √(2/K) = 0.25, its std ~0.125 (delta method). Four parameters at 3.3 of those
+    (two-sided 1e-3 each): |std_lin/std_sim − 1| ≤ 0.41. The Q–gain and f–τ pairs are
+    correlated at ~0.95 and ~−0.88: a correlation estimated from K runs scatters by
+    (1 − ρ²)/√K, ≤ 0.04 there, so they must agree within 3.3 of it, 0.15.
+    """
+    names = ("f_hz", "Q", "loop_delay_s", "gain")
+    lin = fit_closed_loop(short_recording)
+    assert lin.quality.covariance == "linearised" and lin.quality.noise_runs == 0
+    start = DriveMode(*(lin.value(n) for n in names))
+    sim = fit_closed_loop(short_recording, covariance="simulated", start=start)
+    assert sim.quality.covariance == "simulated" and sim.quality.noise_runs == 32
+    ratio = np.array([lin.std(n) / sim.std(n) for n in names])
+    assert np.all(np.abs(ratio - 1) <= 0.41), ratio
+    at = list(lin.names).index
+
+    def rho(r, a, b):
+        c = np.asarray(r.covariance)
+        return c[at(a), at(b)] / np.sqrt(c[at(a), at(a)] * c[at(b), at(b)])
+
+    for a, b in (("Q", "gain"), ("f_hz", "loop_delay_s")):
+        assert abs(rho(sim, a, b)) > 0.8, (a, b, rho(sim, a, b))
+        assert abs(rho(lin, a, b) - rho(sim, a, b)) <= 0.15, (a, b, rho(lin, a, b), rho(sim, a, b))
+    # The same point estimate either way (the covariance does not move the fit).
+    for n in names:
+        assert abs(lin.value(n) - sim.value(n)) < 0.1 * lin.std(n)
+
+
+def test_unknown_covariance_is_refused(short_recording):
+    with pytest.raises(ValueError, match="covariance must be one of"):
+        fit_closed_loop(short_recording, covariance="bootstrap")
+
+
 @pytest.mark.slow
 def test_coverage_over_seeds(short_sweep, tmp_path):
     """The reported std are honest: 20 seeds of the short pf-sweep.
 
     Every error within 4σ; per quantity, the count within 1σ and 2σ inside the central
     99.9 % binomial interval of 20 draws at 68.3 % and 95.4 %. The covariance is the
-    CLI's: 32 simulated noise runs, computed once for the configuration at the truth and
-    shared by the 20 fits (`realisations`; they depend on θ only through the loop's
-    small-signal gains, and the fits' θ differ by 1e-7), so the test costs three
-    Jacobians a seed. One draw of 32 runs scatters the std by ~12 %, alike for all seeds.
+    CLI's default, each fit's own linearised covariance (no sampling error; the
+    simulated runs' coverage was checked this way with 32 runs shared by the seeds).
     """
-    from fitting.closed_loop.model import noise_realisations
-
     truth = truth_block(short_sweep.params, short_sweep.config)
     names = ("f_hz", "Q", "loop_delay_s", "gain", "phase_delay_deg")
-    shared, start, z = None, None, []
+    start, z = None, []
     for seed in range(100, 120):
         rec = _record(tmp_path, short_sweep, seed, f"s{seed}")
-        if shared is None:
-            dev = _truth_device(short_sweep)
-            ref = ParameterReference.of(dev)
-            model = ClosedLoopModel(rec.params, rec.config, ref)
-            keys = jax.random.split(jax.random.PRNGKey(7), 32)
-            theta = RESONATOR.from_device(dev, ref)
-            shared = noise_realisations(model, rec.config, theta, keys)
         # Seeds after the first start from the first one's estimate, ~1σ from their own
         # optimum: two Jacobians instead of three, and the same estimator (the fit ends
         # at a Gauss–Newton step under 0.1σ whatever the start; the P-F start is tested
         # by the acceptance case above).
-        r = fit_closed_loop(rec, realisations=shared, start=start)
+        r = fit_closed_loop(rec, start=start)
         if start is None:
             start = DriveMode(*(r.value(n) for n in ("f_hz", "Q", "loop_delay_s", "gain")))
-        assert r.quality.noise_runs == 32
+        assert r.quality.covariance == "linearised"
         z.append([(r.value(n) - truth[n]) / r.std(n) for n in names])
     z = np.abs(np.asarray(z))
     assert np.all(z < 4.0), z.max(axis=0)
