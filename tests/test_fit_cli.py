@@ -23,7 +23,7 @@ def test_fit_help():
         [sys.executable, "-m", "gyrojax.cli", "fit", "--help"], capture_output=True, text=True
     )
     assert proc.returncode == 0
-    for word in ("--json", "--plot", "--model", "steady-state", "exit codes"):
+    for word in ("--json", "--plot", "--model", "steady-state", "exit codes", "--covariance"):
         assert word in proc.stdout
 
 
