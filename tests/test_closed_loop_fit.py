@@ -270,6 +270,7 @@ def test_device_far_from_the_controller_centre_fits_to_round_off(tmp_path):
     assert r.quality.fit_from_s > 1.0  # the acquisition (|phase error| > 2°) is not fitted
 
 
+@pytest.mark.slow
 def test_linearised_covariance_agrees_with_simulated_runs(short_recording):
     """The default (linearised) std against 32 simulated noise runs' on one recording.
 
