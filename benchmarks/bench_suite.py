@@ -91,15 +91,18 @@ def run_tiers(tiers: list[str]) -> None:
         install_s = time.perf_counter() - t0
         for tier in tiers:
             print(f"pytest, {tier} ...", flush=True)
+            log = Path(tempfile.gettempdir()) / f"gyrojax-suite-{tier}.log"
+            print(f"  its output: {log}", flush=True)
             t0 = time.perf_counter()
-            proc = subprocess.run(
-                [str(python), "-m", "pytest", *TIERS[tier]],
-                cwd=python.parents[2],
-                capture_output=True,
-                text=True,
-            )
+            with log.open("w", encoding="utf-8") as sink:
+                proc = subprocess.run(
+                    [str(python), "-m", "pytest", *TIERS[tier]],
+                    cwd=python.parents[2],
+                    stdout=sink,
+                    stderr=subprocess.STDOUT,
+                )
             wall = time.perf_counter() - t0
-            out = proc.stdout + proc.stderr
+            out = log.read_text(encoding="utf-8")
             rows.append(
                 f"| `python3 -m pytest {' '.join(repr(a) if ' ' in a else a for a in TIERS[tier])}`"
                 f" | {wall / 60:.1f} | {proc.returncode} | {summary_counts(out)} |"
