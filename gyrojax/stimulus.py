@@ -9,6 +9,7 @@ stimulus: docs/design.md §6, "Extension points".
 """
 
 import abc
+import dataclasses
 import math
 from collections.abc import Callable
 from typing import ClassVar
@@ -101,6 +102,14 @@ class AbstractStimulus(eqx.Module):
     @abc.abstractmethod
     def to_json(self) -> dict:
         """The sidecar's `stimulus` object."""
+
+    def with_band(self, start_hz: float, stop_hz: float) -> "AbstractStimulus":
+        """The same design over another band (a stepped sweep keeps its level count)."""
+        return dataclasses.replace(self, start_hz=start_hz, stop_hz=stop_hz)
+
+    def with_duration(self, duration_s: float) -> "AbstractStimulus":
+        """The same design lasting `duration_s` (a stepped sweep: its dwell, levels kept)."""
+        return dataclasses.replace(self, duration_s=duration_s)
 
 
 class AbstractSweptSine(AbstractStimulus):
@@ -212,6 +221,16 @@ class Stepped(AbstractSweptSine):
     @property
     def duration_s(self) -> float:
         return self.n_levels * self.dwell_s
+
+    def with_band(self, start_hz: float, stop_hz: float) -> "Stepped":
+        n = self.n_levels
+        if n < 2:
+            raise ConfigError(f"{self.describe()}: one level has no band to move")
+        step = (stop_hz - start_hz) / (n - 1)
+        return dataclasses.replace(self, start_hz=start_hz, stop_hz=stop_hz, step_hz=step)
+
+    def with_duration(self, duration_s: float) -> "Stepped":
+        return dataclasses.replace(self, dwell_s=duration_s / self.n_levels)
 
     def dwell_steps(self, sample_rate_hz: float) -> int:
         return int(round(self.dwell_s * sample_rate_hz))
@@ -410,7 +429,7 @@ STIMULUS_KINDS: dict[str, type[AbstractStimulus]] = {
 """The stimulus class of each sidecar `stimulus.kind`: a new stimulus is one entry here."""
 
 
-def stimulus_from_keys(kind: str, keys: dict) -> AbstractStimulus:
+def stimulus_from_keys(kind: str, keys: dict) -> "AbstractStimulus":
     """Build the stimulus of `kind` from its keys (`start_hz`, `stop_hz`, `amplitude` and
     the class's `sidecar_keys`); raises `ConfigError` for an unknown kind."""
     if kind not in STIMULUS_KINDS:

@@ -103,7 +103,7 @@ def test_closed_loop_estimate_is_the_fits_phase_at_the_drive():
     fs, fd, df_r = 200_000.0, 3436.86, 80.0
     values = {"f_hz": 3436.88, "Q": 8129.82, "loop_delay_s": 1.99374e-6, "phase_delay_deg": -5.56}
     stds = {"f_hz": 1e-6, "Q": 0.01, "loop_delay_s": 2e-11, "phase_delay_deg": 2.5e-5}
-    quality = SimpleNamespace(mismatch=False, std_inflation=1.0)
+    quality = SimpleNamespace(widened=False, std_inflation=1.0)
     result = SimpleNamespace(
         value=values.__getitem__, std=stds.__getitem__, quality=quality, to_json=dict
     )

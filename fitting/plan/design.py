@@ -43,6 +43,7 @@ __all__ = [
     "Targets",
     "amplitude_limit",
     "check_constraints",
+    "design_values",
     "effective_noise_lsb",
     "family_candidates",
     "predict",
@@ -57,6 +58,12 @@ BAND_MARGIN_WIDTHS = 1.0
 """The resonance is 'inside the band' when the band covers $f \\pm$ this many half-power
 widths $f/Q$ for every device of the class (the fit's start needs the peak and both
 half-power points inside the sweep)."""
+
+
+def design_values(params: dict, stimulus) -> dict:
+    """The values of a candidate's report parameters `params` that are the stimulus's own
+    design values (its `sidecar_keys`), read back from `stimulus` after it changed."""
+    return {k: round(float(getattr(stimulus, k)), 9) for k in stimulus.sidecar_keys if k in params}
 
 
 def effective_noise_lsb(noise_lsb: float, adc_bits: int | None) -> float:

@@ -21,7 +21,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from gyrojax.params import DriveMode
-from gyrojax.stimulus import Stepped
 from gyrojax.sweep import SweepConfig
 
 from ..parameters import _reported_and_jacobian
@@ -33,6 +32,7 @@ from .design import (
     JacobianBank,
     Targets,
     check_constraints,
+    design_values,
     effective_noise_lsb,
     search,
 )
@@ -90,12 +90,7 @@ def _band_std(problem, config_static, band, names_idx, sigma):
 def _canonical_band(config: SweepConfig) -> SweepConfig:
     """`config` with its band set to 1–2 Hz (a stepped sweep's step to keep its levels): the
     band enters `_band_std` as an argument, so every band of one design shares a compile."""
-    st = config.stimulus
-    if isinstance(st, Stepped):
-        st = dataclasses.replace(st, start_hz=1.0, stop_hz=2.0, step_hz=1.0 / (st.n_levels - 1))
-    else:
-        st = dataclasses.replace(st, start_hz=1.0, stop_hz=2.0)
-    return dataclasses.replace(config, stimulus=st)
+    return dataclasses.replace(config, stimulus=config.stimulus.with_band(1.0, 2.0))
 
 
 class _Static(eqx.Module):
@@ -167,15 +162,9 @@ dwell (its step the band over the levels less one)."""
 
 
 def _with_band(c: Candidate, band) -> Candidate:
-    st = c.config.stimulus
     band = [float(band[0]), float(band[1])]
-    params = dict(c.params)
-    if isinstance(st, Stepped):
-        step = (band[1] - band[0]) / (st.n_levels - 1)
-        st = dataclasses.replace(st, start_hz=band[0], stop_hz=band[1], step_hz=step)
-        params["step_hz"] = round(step, 9)
-    else:
-        st = dataclasses.replace(st, start_hz=band[0], stop_hz=band[1])
+    st = c.config.stimulus.with_band(*band)
+    params = {**c.params, **design_values(c.params, st)}
     params["band_hz"] = [round(band[0], 6), round(band[1], 6)]
     return Candidate(c.family, params, dataclasses.replace(c.config, stimulus=st))
 

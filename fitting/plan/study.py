@@ -22,7 +22,6 @@ import numpy as np
 from gyrojax.datasets import bundled_path
 from gyrojax.errors import ConfigError
 from gyrojax.io import atomic_write_text, config_from_sidecar, read_sidecar, sidecar_from_config
-from gyrojax.stimulus import Stepped
 from gyrojax.sweep import SweepConfig
 
 from .design import (
@@ -35,6 +34,7 @@ from .design import (
     Prediction,
     Targets,
     amplitude_limit,
+    design_values,
     family_candidates,
     feasible,
     search,
@@ -318,11 +318,8 @@ def _refined(study: PlanStudy, best, evals, bank, cache):
 def _with_duration(c: Candidate, t: float):
     """The stimulus and report parameters of `c` lasting `t` (a stepped sweep: its dwell
     `t` over its levels, the levels kept)."""
-    st = c.config.stimulus
-    if isinstance(st, Stepped):
-        dwell = t / st.n_levels
-        return dataclasses.replace(st, dwell_s=dwell), {**c.params, "dwell_s": round(dwell, 9)}
-    return dataclasses.replace(st, duration_s=t), {**c.params, "duration_s": t}
+    st = c.config.stimulus.with_duration(t)
+    return st, {**c.params, **design_values(c.params, st)}
 
 
 def _shortened(study: PlanStudy, best, bank, cache):
