@@ -154,3 +154,20 @@ def test_no_module_tests_the_concrete_stimulus_type():
         if concrete.search(line) or re.search(r"\.kind == \"(chirp|stepped|multisine)\"", line)
     ]
     assert offenders == []
+
+
+def test_a_design_moved_to_another_band_or_duration_keeps_its_shape():
+    """`with_band`/`with_duration`: a stepped sweep keeps its level count (its step and
+    dwell follow), a chirp or multisine its other design values."""
+    from gyrojax.stimulus import Chirp, Multisine, Stepped
+
+    st = Stepped(3430.0, 3440.0, 0.5, 0.2)
+    moved = st.with_band(3435.0, 3437.0).with_duration(8.4)
+    assert moved.n_levels == st.n_levels == 21
+    assert moved.step_hz == pytest.approx(0.1, rel=1e-12)
+    assert moved.duration_s == pytest.approx(8.4, rel=1e-12)
+    assert moved.band_hz == (3435.0, 3437.0)
+    ch = Chirp(3430.0, 3440.0, 4.0, 0.7).with_band(3437.0, 3435.0).with_duration(2.5)
+    assert (ch.start_hz, ch.stop_hz, ch.duration_s, ch.amplitude) == (3437.0, 3435.0, 2.5, 0.7)
+    ms = Multisine(3430.0, 3440.0, 12, 4.0).with_band(3435.0, 3437.0)
+    assert (ms.n_tones, ms.duration_s, ms.band_hz) == (12, 4.0, (3435.0, 3437.0))
