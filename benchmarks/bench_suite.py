@@ -42,10 +42,15 @@ def write(path: Path, text: str) -> None:
     sys.stdout.write(text)
 
 
-def header(title: str, command: str) -> list[str]:
-    head = subprocess.run(
-        ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+def commit_of(repo: Path) -> str:
+    return subprocess.run(
+        ["git", "-C", str(repo), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
     ).stdout.strip()
+
+
+def header(title: str, command: str, head: str | None = None) -> list[str]:
+    """The file's head; `head`: the commit measured (default: this checkout's now)."""
+    head = commit_of(ROOT) if head is None else head
     return [
         f"# {title} (`benchmarks/bench_suite.py`)",
         "",
@@ -89,6 +94,7 @@ def run_tiers(tiers: list[str]) -> None:
         t0 = time.perf_counter()
         python = fresh_install(Path(tmp))
         install_s = time.perf_counter() - t0
+        measured = commit_of(python.parents[2])
         for tier in tiers:
             print(f"pytest, {tier} ...", flush=True)
             log = Path(tempfile.gettempdir()) / f"gyrojax-suite-{tier}.log"
@@ -109,7 +115,7 @@ def run_tiers(tiers: list[str]) -> None:
                 f" {slowest_files(out)} |"
             )
     command = f"python benchmarks/bench_suite.py --tiers {' '.join(tiers)}"
-    lines = header("Test suite wall time", command)
+    lines = header("Test suite wall time", command, measured)
     lines += [
         f"A fresh clone installed with `pip install -e '.[dev]'` ({install_s:.0f} s, pip's cache "
         "warm), then each tier in it, both cores used through pytest-xdist.",
