@@ -157,6 +157,7 @@ def test_compensator_residual_phase_table1():
     assert eps_deg == pytest.approx(0.15317, abs=1e-5)
 
 
+@pytest.mark.slow
 def test_compensator_fixed_point_nulls_reference_demodulation():
     # At phi0* = phi_e(fr) + eps the reference demodulation of Eq. 27 with
     # phi_r = phi_e(fr) + phi_r* (Eq. 25) vanishes; and phi0* = phi_r - 180 deg.

@@ -146,6 +146,7 @@ def test_compare_verdict_uses_the_most_complete_comparison():
     )
 
 
+@pytest.mark.slow
 def test_import_fitting_is_lazy():
     """`import fitting` loads no JAX, emcee or h5py: its public names load on first use,
     and a name used gives the object of its module (with float64 on)."""

@@ -49,6 +49,7 @@ def fast_clock_fit():
     return fitting.fit_sweep(_fast_clock_recording(EPS))
 
 
+@pytest.mark.slow
 def test_fit_of_a_fast_clock_lands_where_the_exponents_say(fast_clock_fit):
     r = fast_clock_fit
     truth = {"f_hz": DEVICE.f_hz, "Q": DEVICE.Q, "loop_delay_s": DEVICE.loop_delay_s}
@@ -86,6 +87,7 @@ def test_clock_uncertainty_covers_the_clock_error(fast_clock_fit):
         with_clock_uncertainty(r, -1.0)
 
 
+@pytest.mark.slow
 def test_cli_clock_ppm(tmp_path, capsys):
     """`gyrojax fit --clock-ppm`: the JSON's f std includes f·ppm; without it, it does not."""
     import json

@@ -12,6 +12,7 @@ import json
 from pathlib import Path
 
 import jax
+import pytest
 
 from gyrojax.cli import main
 from gyrojax.loop import LoopConfig, simulate_closed_loop
@@ -21,6 +22,7 @@ from gyrojax.telemetry import write_telemetry
 DATA = Path(__file__).resolve().parents[1] / "data"
 
 
+@pytest.mark.slow
 def test_compare_noise_free_loop(tmp_path, capsys):
     # Compensator on at 2 s with a 0.5 s time constant: settled to 1e-6 deg by 8 s.
     config = LoopConfig(duration_s=8.0, noise=False, decimation=2000)

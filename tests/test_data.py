@@ -24,6 +24,7 @@ def test_telemetry_and_sweep_describe_the_same_gyro():
     assert phi[0] == 0.0 and abs(phi[-1] - sweep.truth["phase_delay_deg"]) < 0.2
 
 
+@pytest.mark.slow
 def test_make_data_regenerates_the_telemetry_byte_for_byte(tmp_path):
     spec = importlib.util.spec_from_file_location("make_data", DATA / "make_data.py")
     make_data = importlib.util.module_from_spec(spec)

@@ -237,6 +237,7 @@ def test_recommendation_excludes_unlocked_devices_and_finds_the_front():
 # --- the small study -------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_small_study_metrics(small):
     """Every point locks and settles; bias, ripple and the kinds behave as the physics says.
 
@@ -271,6 +272,7 @@ def test_small_study_metrics(small):
     assert np.all(np.abs(ds["scale_factor_error_ppm"].values) < 1e4)
 
 
+@pytest.mark.slow
 def test_settled_scale_factor_error_follows_eq17():
     """Noise off, ideal ADC, the nominal device, 8 s: the scale-factor error is Eq. 17's.
 
@@ -309,6 +311,7 @@ def test_settled_scale_factor_error_follows_eq17():
         assert got == pytest.approx(expected, abs=0.1), (off, got, expected)
 
 
+@pytest.mark.slow
 def test_chunked_metrics_equal_one_unchunked_run(small):
     """The study's chunk-accumulated metrics of one trajectory against one `run_closed_loop`.
 
@@ -344,6 +347,7 @@ def test_chunked_metrics_equal_one_unchunked_run(small):
     assert float(sel["ripple_dps"]) == pytest.approx(2 * abs(z) / hann.sum(), rel=1e-6)
 
 
+@pytest.mark.slow
 def test_sharded_over_four_devices_is_bit_identical(small, small_toml, tmp_path):
     """The CLI in a subprocess with 4 forced host devices: the same numbers, bit for bit.
 
@@ -397,6 +401,7 @@ def test_interrupted_study_resumes_from_its_finished_chunks(small, small_toml, t
 # --- gradient refinement ------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_refinement_derivative_matches_central_differences():
     """dJ/dθ by `jax.jvp` through `run_closed_loop` against central differences (noise off).
 
@@ -450,6 +455,7 @@ def test_refinement_derivative_matches_central_differences():
 # --- the command --------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_cli_quick_writes_dataset_table_summary_and_plots(tmp_path, capsys):
     out = tmp_path / "quick"
     assert main(["design", "--quick", "--out", str(out), "--no-progress"]) == 0

@@ -130,6 +130,7 @@ def tables(tmp_path_factory):
     return folder, paths, one
 
 
+@pytest.mark.slow
 def test_shards_merge_into_the_one_process_summary(tables, capsys):
     folder, paths, one = tables
     reference = _rows(one)

@@ -22,6 +22,7 @@ UP = SweepConfig(Chirp(990.0, 1010.0, 1.5), **BASE)
 NOISE = 2.0
 
 
+@pytest.mark.slow
 def test_a_down_chirp_runs_down_and_the_block_chain_is_exact():
     f = DOWN.freq_hz
     assert f[0] > f[-1] and np.all(np.diff(f) < 0)
@@ -35,6 +36,7 @@ def test_a_down_chirp_runs_down_and_the_block_chain_is_exact():
     assert np.max(np.abs(np.asarray(d_q) - r_q)) < 1e-9 * scale
 
 
+@pytest.mark.slow
 def test_a_down_chirp_is_fitted_within_its_std():
     rec = synthesize_sweep(DEVICE, DOWN, noise_lsb=NOISE, seed=11)
     result = fitting.fit_sweep(rec)

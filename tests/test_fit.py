@@ -113,6 +113,7 @@ OTHER = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(OTHER))
 def test_other_recordings_accuracy(name):
     device, config = OTHER[name]
@@ -254,6 +255,7 @@ def test_jacobian_matches_finite_differences(small):
         assert err < 1e-3, (i, err)
 
 
+@pytest.mark.slow
 def test_returned_point_is_converged(small):
     """Re-evaluated at the returned parameters, the Gauss-Newton step left is tiny."""
     config, device, model, rec = small
@@ -290,6 +292,7 @@ def test_no_recompile_across_recordings(small):
     assert_accurate(result, rec2.truth)
 
 
+@pytest.mark.slow
 def test_fit_many_matches_fit_sweep(small):
     config, _, model, _ = small
     fitter = TimeDomainFitter(config, model)
@@ -306,6 +309,7 @@ def test_fit_many_matches_fit_sweep(small):
             assert b.std(n) == pytest.approx(single.std(n), rel=1e-3)
 
 
+@pytest.mark.slow
 def test_fit_many_rejects_mixed_configurations(small):
     config, device, model, rec = small
     other = synthesize_sweep(device, SweepConfig(Chirp(3420.0, 3455.0, 1.2)), 3.0, seed=1)
@@ -313,6 +317,7 @@ def test_fit_many_rejects_mixed_configurations(small):
         fitting.fit_many([rec, other])
 
 
+@pytest.mark.slow
 def test_dc_offsets(small):
     config, device, model, rec = small
     rec.d_i = rec.d_i + 25.0
@@ -324,6 +329,7 @@ def test_dc_offsets(small):
         assert abs(result.value(n) - truth[n]) <= MAX_Z * result.std(n)
 
 
+@pytest.mark.slow
 def test_steady_state_response_matches_exact_chain():
     """At the end of each long dwell the exact chain has settled: the Lorentzian formula
     (signs, ZOH half-sample, demodulation phase) must match it there.
@@ -409,6 +415,7 @@ def test_result_json(bundled_fit):
 PAPER = DriveMode.paper()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "stimulus, error",
     [
@@ -424,6 +431,7 @@ def test_recordings_without_a_resolved_resonance_are_refused(stimulus, error):
         fitting.fit_sweep(rec)
 
 
+@pytest.mark.slow
 def test_weak_signal_does_not_identify_q(coverage_fitter):
     """Peak |D| ~ 0.2 LSB against 0.03 LSB row noise: Q's relative std is ~5 %."""
     device = DriveMode(PAPER.f_hz, PAPER.Q, PAPER.loop_delay_s, 3e4)
@@ -435,6 +443,7 @@ def test_weak_signal_does_not_identify_q(coverage_fitter):
     assert e.value.relative_std > fitting.sweep.fit.MAX_RELATIVE_STD_Q
 
 
+@pytest.mark.slow
 def test_fit_that_does_not_converge_is_refused(coverage_fitter):
     """No signal at all (gain 0): the solver chases noise and runs out of steps."""
     device = DriveMode(PAPER.f_hz, PAPER.Q, PAPER.loop_delay_s, 0.0)

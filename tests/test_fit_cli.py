@@ -27,6 +27,7 @@ def test_fit_help():
         assert word in proc.stdout
 
 
+@pytest.mark.slow
 def test_fit_default_recording_json_and_plot(tmp_path, capsys):
     out_json = tmp_path / "fit.json"
     out_png = tmp_path / "fit.png"
@@ -76,6 +77,7 @@ def _write(tmp_path, stimulus, name):
     return csv
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "stimulus, code, kind",
     [
@@ -100,6 +102,7 @@ def test_fit_unreadable_recording(tmp_path, capsys):
 # --- lab frequency-response tables ----------------------------------------------------
 
 
+@pytest.mark.slow
 def test_fit_recognises_a_table_without_sidecar(tmp_path, capsys):
     """The bundled lab table (no sidecar) is fitted as a table: JSON, plot, outlier note."""
     table = bundled_path("lab_table_example.csv")
@@ -148,6 +151,7 @@ def test_fit_table_with_mapped_columns(tmp_path, capsys):
 # --- many recordings in one process -----------------------------------------------------
 
 
+@pytest.mark.slow
 def test_fit_batch_summary(tmp_path, capsys):
     """A glob of sweeps and tables: one row per file, a failure in its row, exit 10."""
     import csv
@@ -188,6 +192,7 @@ def test_fit_batch_refuses_json_for_many(tmp_path, capsys):
     assert not (tmp_path / "x.json").exists()
 
 
+@pytest.mark.slow
 def test_one_fit_designs_the_lpf_once_and_parses_the_sidecar_once(tmp_path, monkeypatch):
     """`gyrojax fit REC.csv`: the LPF's design (`LowPass.sos`) and its block kernels
     (`block_filter`) are made once for the simulator's chain, the whitener, the envelope

@@ -26,6 +26,7 @@ def _flat(plant):
     return np.concatenate([np.ravel(np.asarray(x)) for x in plant])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fs", [1e5, 2e5, 5e5])
 def test_closed_form_plant_matches_expm(fs):
     worst = 0.0
@@ -45,6 +46,7 @@ def test_closed_form_plant_matches_expm(fs):
     assert worst < 1e-14
 
 
+@pytest.mark.slow
 def test_closed_form_plant_derivatives_and_damping_regimes():
     x = jnp.array([3436.88, 8129.82, 1.99374e-6])
 
@@ -98,7 +100,7 @@ CASES = [
         DriveMode(3436.88, 8129.82, 1.99374e-6, 1e10),
         2e-10,
     ),
-    (
+    pytest.param(
         SweepConfig(
             Stepped(6011.0, 6014.0, 0.25, 0.05),
             sample_rate_hz=250e3,
@@ -108,8 +110,9 @@ CASES = [
         ),
         DriveMode(6012.5, 2e4, 7.3e-6, 1e10),
         2e-9,
+        marks=pytest.mark.slow,
     ),
-    (
+    pytest.param(
         SweepConfig(
             Chirp(4476.8, 4480.8, 0.5),
             sample_rate_hz=100e3,
@@ -119,6 +122,7 @@ CASES = [
         ),
         DriveMode(4480.0, 1e3, -3e-6, 1e9),
         2e-10,
+        marks=pytest.mark.slow,
     ),
 ]
 
@@ -194,6 +198,7 @@ def test_envelope_lowpass_matches_the_block_filter():
     assert np.max(np.abs(got - ref)) <= 1e-9 * np.max(np.abs(ref))
 
 
+@pytest.mark.slow
 def test_envelope_of_a_narrow_sixth_order_lpf_does_not_overflow():
     """6th-order 5 Hz LPF at 500 kHz, decimation 500 (1 kHz rows), Q = 1e3 at 5 kHz: the
     SOS form of the row-rate LPF (poles from an eigen-decomposition of A^D) had a pole of

@@ -189,6 +189,7 @@ def small():
     return model, fitter, rec, fitting.fit_sweep(rec, fitter=fitter)
 
 
+@pytest.mark.slow
 def test_outliers_in_exact_row_noise(small, rng):
     """Row noise with the whitener's own correlation (`color` of white noise), plus one
     spike: found at its entry, sized to 1 % (its std is ~1e-3 LSB), nothing else; pure
@@ -248,6 +249,7 @@ def _spiked(rec: SweepRecording, index: int, column: str, size: float) -> SweepR
     return dataclasses.replace(rec, **{column: values})
 
 
+@pytest.mark.slow
 def test_a_spike_is_reported_by_its_csv_row(small, tmp_path):
     """300 LSB in one d_i row: today's σ̂ and std ~1e4× inflated, no hint. Now the note
     names the row as the CSV's line (checked against the written file), and robust=True

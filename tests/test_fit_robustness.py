@@ -142,6 +142,7 @@ def chirp():
 # --- (a) the issue's recordings converge -----------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["exact", "floor"])
 @pytest.mark.parametrize("name", ["stepped", "chirp"])
 def test_issue_recordings_converge(name, kind, request):
@@ -172,6 +173,7 @@ def test_floor_changes_nothing_but_sigma_bookkeeping(stepped):
     assert abs(sigma_floor / sigma_true - 1.0) <= 4.0 / np.sqrt(2.0 * n_eff)
 
 
+@pytest.mark.slow
 def test_drive_frequency_drift_still_converges(stepped):
     """A model mismatch: the applied drive drifts from the nominal levels by 0 to +1e-6 Hz
     across the sweep (each step 1.25e-7 Hz long). The verdict must not change; the fitted
@@ -318,6 +320,7 @@ def test_coverage_at_the_hardest_corner():
 # --- the whitener's floor and square-root gains ----------------------------------
 
 
+@pytest.mark.slow
 def test_floored_whitener_matches_dense_oracle(rng):
     """`from_config(floor=κ)` whitens C + κ²I (dense Cholesky), and its N_eff is
     tr((C + κ²I)⁻¹C). cond(C + κ²I) ~ 2e7 bounds the disagreement of the two float64

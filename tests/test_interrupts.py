@@ -2,7 +2,8 @@
 
 Each command runs as a user runs it (the installed entry point through `timeout
 --preserve-status -s INT DELAY`, so the exit status is the command's own). The delays
-start at 0.1 s (Python's start-up and the imports) and go into the work (JAX's
+start at 0.5 s (the imports; an earlier signal can land in the interpreter's own start-up,
+before any of gyrojax's code) and go into the work (JAX's
 compilation and the solver, where JAX's garbage-collector callback runs). The unit test
 interrupts inside a finaliser and a garbage-collector callback, where Python's own
 handler raises `KeyboardInterrupt` only for it to be printed and dropped.
@@ -49,10 +50,14 @@ def _check(proc, cwd: Path, outputs) -> None:
     assert left == [], left
 
 
+@pytest.mark.slow
 @needs_timeout
-@pytest.mark.parametrize("delay_s", [0.1, 0.4, 0.8, 1.5])
+@pytest.mark.parametrize("delay_s", [0.5, 0.9, 1.5])
 def test_fit_interrupted(tmp_path, delay_s):
-    # The fit of the bundled chirp takes several seconds: every delay lands inside it.
+    # The fit of the bundled chirp takes several seconds: every delay lands inside it. None
+    # is shorter: on a loaded machine a signal at 0.1 s can arrive while the interpreter is
+    # still importing `site` ("Fatal Python error: init_import_site", exit 1), before any
+    # code of gyrojax's has run.
     proc = _interrupted(["fit", SWEEP, "--json", "y.json"], delay_s, tmp_path)
     _check(proc, tmp_path, {"y.json"})
 
@@ -67,7 +72,7 @@ def test_fit_interrupted(tmp_path, delay_s):
         (["design", "--quick", "--out", "dq"], {"dq/summary.json"}),
     ],
 )
-@pytest.mark.parametrize("delay_s", [0.2, 1.0])
+@pytest.mark.parametrize("delay_s", [0.5, 1.0])
 def test_commands_interrupted(tmp_path, argv, outputs, delay_s):
     proc = _interrupted(argv, delay_s, tmp_path)
     _check(proc, tmp_path, outputs)

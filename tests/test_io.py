@@ -573,6 +573,7 @@ def _one_code_flip_peak(config) -> float:
     return float(np.max(np.abs(signal.sosfilt(sos, impulse))))
 
 
+@pytest.mark.slow
 def test_make_data_regenerates_the_chirp(tmp_path, capsys):
     """`data/make_data.py` rewrites the shipped chirp: byte for byte on the CPU that made it,
     and elsewhere up to ADC code flips.

@@ -58,6 +58,7 @@ def test_each_kind_detects_and_reads_its_example(kind, tmp_path):
                 other.read(args, path)
 
 
+@pytest.mark.slow
 def test_table_kind_fits_and_reports(capsys):
     path = bundled_path(EXAMPLES["table"])
     args = _fit_args(str(path))

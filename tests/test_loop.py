@@ -112,6 +112,7 @@ def runs():
 # --- drive loop: Eq. 9 and the AGC ----------------------------------------------------
 
 
+@pytest.mark.slow
 def test_locked_drive_frequency_follows_eq9(runs):
     """f_x - f_d = Δω/2π of Eq. 9 within 1 %, with φe the loop phase at the lock.
 
@@ -246,6 +247,7 @@ def _fixed_point(params, tel):
     )
 
 
+@pytest.mark.slow
 def test_compensator_converges_to_fixed_point(runs):
     """φ0 → φe(f_r) + ε (Eqs. 25-30 with the exact ε of Eq. 5) within 0.01°.
 
@@ -372,6 +374,7 @@ def test_control_block_matches_every_sample_update(runs):
     assert tail_mean(t1.comp_phase_deg) == pytest.approx(tail_mean(t20.comp_phase_deg), abs=2e-4)
 
 
+@pytest.mark.slow
 def test_chunked_simulation_is_the_same_run():
     """`simulate_closed_loop` in chunks gives the numbers of one `run_closed_loop` call
     (noise on: the keys depend on the global row index), to round-off of the two
@@ -387,6 +390,7 @@ def test_chunked_simulation_is_the_same_run():
         np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-9 * np.max(np.abs(a)) + 1e-300)
 
 
+@pytest.mark.slow
 def test_vmap_matches_single_run_and_values_do_not_recompile(runs):
     """A trajectory of the vmapped batch equals the same parameters run alone (1e-9), and
     new parameter values reuse the compiled function (`jit` cache size unchanged)."""

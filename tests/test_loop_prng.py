@@ -124,6 +124,7 @@ def test_long_draw_distribution(long_draw):
         assert abs(np.sum(np.abs(flat) > k) - expected) < 5 * np.sqrt(expected)
 
 
+@pytest.mark.slow
 def test_threefry_generator_reproduces_the_earlier_runs():
     """`noise_generator="threefry"` is the generator before 2026-12-15, bit for bit.
 

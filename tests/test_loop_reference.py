@@ -54,6 +54,7 @@ def _run_reference(tmp_path) -> tuple[np.ndarray, list[str]]:
         return saved["ref"], [str(c) for c in saved["columns"]]
 
 
+@pytest.mark.slow
 def test_block_solution_matches_per_sample_loop(tmp_path):
     """1.5 s from rest (startup, lock, compensator switched on at 0.5 s), noise-free and
     unrounded: every channel within 1e-7 of its range. Round-off through 3e5 steps of

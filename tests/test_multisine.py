@@ -115,6 +115,7 @@ def recording(tmp_path_factory):
     return stem
 
 
+@pytest.mark.slow
 def test_simulate_writes_the_multisine_sidecar(recording, tmp_path, capsys):
     capsys.readouterr()
     rec = read_sweep(recording.with_suffix(".csv"))
@@ -129,6 +130,7 @@ def test_simulate_writes_the_multisine_sidecar(recording, tmp_path, capsys):
     assert again.with_suffix(".csv").read_bytes() == recording.with_suffix(".csv").read_bytes()
 
 
+@pytest.mark.slow
 def test_fit_of_a_multisine_recording_lands_within_4_sigma(recording, tmp_path, capsys):
     out = tmp_path / "fit.json"
     assert main(["fit", str(recording.with_suffix(".csv")), "--json", str(out)]) == 0

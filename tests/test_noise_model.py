@@ -61,6 +61,7 @@ def test_color_inverts_whiten(short_config, rng):
     assert np.max(np.abs(back - r)) <= 1e-10 * np.max(np.abs(r))
 
 
+@pytest.mark.slow
 def test_white_mixing_approximation_is_accurate():
     """Exact row covariance (mixer weights sin²θ_k, cos²θ_k, sinθ cosθ) vs the model's.
 
@@ -103,6 +104,7 @@ def noise_only():
     return cfg, model, measure, W
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("quantised", [False, True], ids=["gaussian", "quantised"])
 def test_whitened_noise_is_white_with_injected_variance(noise_only, quantised):
     cfg, model, measure, W = noise_only

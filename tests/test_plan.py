@@ -66,6 +66,7 @@ def test_prediction_is_the_fits_reported_covariance(name, bank):
     np.testing.assert_allclose(got / np.outer(d, d), at_truth / np.outer(d, d), atol=1e-2)
 
 
+@pytest.mark.slow
 def test_bank_swaps_the_stimulus_without_changing_the_answer(bank):
     """A design evaluated through another design's compiled chain (same shape) gives its
     own covariance: the fresh `predict` with a new bank is the oracle."""

@@ -50,6 +50,7 @@ def bank():
     return JacobianBank()
 
 
+@pytest.mark.slow
 def test_sigma_scales_as_one_over_amplitude(bank):
     """The chain is linear in the drive, so $J \\propto a$ and every σ $\\propto 1/a$. The
     two predictions differ only by the chain's round-off (1e-9 of max|D|, docs/design.md
@@ -61,6 +62,7 @@ def test_sigma_scales_as_one_over_amplitude(bank):
         assert quiet.std(n) / strong.std(n) == pytest.approx(3.7, rel=1e-6), n
 
 
+@pytest.mark.slow
 def test_chosen_amplitude_is_the_largest_without_clipping():
     (cand,) = family_candidates(
         "chirp",
@@ -117,6 +119,7 @@ def plan_dir(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_plan_names_the_amplitude_constraint(plan_dir):
     doc = json.loads((plan_dir / "plan.json").read_text())
     rec = doc["recommended"]
@@ -128,6 +131,7 @@ def test_plan_names_the_amplitude_constraint(plan_dir):
     assert "gyrojax simulate sweep --like recommended.json" in text
 
 
+@pytest.mark.slow
 def test_recommended_sidecar_simulates_the_assumed_device(plan_dir, tmp_path, capsys):
     doc = json.loads((plan_dir / "plan.json").read_text())
     side = json.loads((plan_dir / "recommended.json").read_text())
@@ -162,6 +166,7 @@ def test_recommended_sidecar_simulates_the_assumed_device(plan_dir, tmp_path, ca
         assert fit.std(name) == pytest.approx(predicted[name], rel=0.10), name
 
 
+@pytest.mark.slow
 def test_like_device_options_replace_the_assumed_values(plan_dir, tmp_path, capsys):
     stem = tmp_path / "moved"
     argv = ["simulate", "sweep", "--like", str(plan_dir / "recommended.json")]

@@ -44,6 +44,7 @@ def _recording(seed, tools):
     return synthesize_sweep(DEVICE, CONFIG, NOISE_LSB, seed, model=tools[0])
 
 
+@pytest.mark.slow
 def test_posterior_agrees_with_laplace_and_exact_chain(tools):
     rec = _recording(100, tools)
     fit = fit_sweep(rec, fitter=tools[1])
@@ -106,6 +107,7 @@ def test_short_chain_is_a_typed_failure(tools):
         posterior_draws(post)
 
 
+@pytest.mark.slow
 def test_cli_reports_short_chain_and_resumes(tools, tmp_path, capsys):
     rec = _recording(7, tools)
     stem = tmp_path / "rec"

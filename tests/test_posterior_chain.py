@@ -78,6 +78,7 @@ def _refused(excinfo, *names):
 # --- refused chain files ---------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_a_file_that_is_not_hdf5_is_refused(setup, tmp_path):
     chain = tmp_path / "chain.h5"
     chain.write_text("step,walker,f_hz\n1,2,3\n")
@@ -88,6 +89,7 @@ def test_a_file_that_is_not_hdf5_is_refused(setup, tmp_path):
     assert chain.read_text().startswith("step,walker")  # left alone
 
 
+@pytest.mark.slow
 def test_a_truncated_chain_file_is_refused(setup, tmp_path):
     chain = tmp_path / "chain.h5"
     _posterior(setup, 20, chain_path=chain)
@@ -167,6 +169,7 @@ def test_cli_refuses_in_one_line_and_writes_nothing(setup, tmp_path, capsys):
 # --- resume and block writing ----------------------------------------------------
 
 
+@pytest.mark.slow
 def test_resumed_and_blocked_chains_equal_one_run_in_memory(setup, tmp_path, monkeypatch):
     whole = _posterior(setup, 90)  # no chain file: in memory, one go
     monkeypatch.setattr(sampling, "BLOCK_STEPS", 7)  # many blocks, one cut mid-block

@@ -165,6 +165,7 @@ def test_sweep_reader_accepts_or_refuses_clearly(sweep_files, tmp_path, data):
     _check(read_sweep, tmp_path, "fuzzed_sweep", blob, side)
 
 
+@pytest.mark.slow
 @settings(FUZZ, max_examples=100)
 @given(data=st.data())
 def test_telemetry_reader_accepts_or_refuses_clearly(telemetry_files, tmp_path, data):

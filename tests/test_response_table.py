@@ -99,6 +99,7 @@ def write(path: Path, text: str) -> Path:
 # --- truth recovery ------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_paper_table_recovers_truth_and_holds_an_unresolved_delay(tmp_path):
     f, z = synth(0)
     path = write(tmp_path / "t.csv", format_response_table(f, z))
@@ -244,6 +245,7 @@ def _polar(f, z, header, phase, sep=","):
     return "\n".join(lines) + "\n"
 
 
+@pytest.mark.slow
 def test_every_layout_reads_to_the_same_numbers(tmp_path):
     f, z = synth(3, freq=PAPER_FREQ[::5])
     rad = np.angle(z)
@@ -339,6 +341,7 @@ def test_a_50_sigma_outlier_is_flagged_and_the_robust_fit_ignores_it(tmp_path, l
     assert plain.noise > 1.5 * NOISE
 
 
+@pytest.mark.slow
 def test_absurd_but_finite_values_do_not_break_the_fit(tmp_path):
     f, z = synth(12)
     z[50] = 1e90
@@ -353,6 +356,7 @@ def test_absurd_but_finite_values_do_not_break_the_fit(tmp_path):
     json.loads(format_json(res.to_json()))  # finite throughout
 
 
+@pytest.mark.slow
 def test_unsorted_and_repeated_frequencies(tmp_path):
     f, z = synth(13)
     perm = np.random.default_rng(0).permutation(f.size)
@@ -403,6 +407,7 @@ def test_drift_between_points_is_reported():
 # --- refusals ------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_refusals():
     f, z = synth(16)
     table = ResponseTable.from_arrays(f, z)
@@ -491,6 +496,7 @@ def test_unreadable_files_and_bad_arguments(tmp_path):
 # --- outputs -------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_json_shape(tmp_path):
     f, z = synth(18)
     z[40] += 30 * NOISE
@@ -536,6 +542,7 @@ def _maker():
     return mod
 
 
+@pytest.mark.slow
 def test_bundled_example_is_what_the_script_writes_and_fits_to_its_truth():
     mod = _maker()
     shipped = DATA / "lab_table_example.csv"

@@ -44,6 +44,7 @@ def _resolved(problem):
     return jnp.stack([device.f_hz, device.Q, device.loop_delay_s, phi, device.gain])
 
 
+@pytest.mark.slow
 def test_scaling_the_rows_scales_only_the_gain(case):
     rec, fit, _, sens = case
     d = np.stack([rec.d_i, rec.d_q], axis=1)
@@ -66,6 +67,7 @@ def test_amplitude_moves_the_gain_only(case):
         assert abs(amp[i]) <= 1e-3 * fit.std(name), name
 
 
+@pytest.mark.slow
 def test_row_derivatives_match_central_differences(case):
     _, fit, problem, sens = case
     base = np.asarray(_resolved(problem))

@@ -101,6 +101,7 @@ def test_linear_problem_in_one_step_with_closed_form_covariance(rng):
     np.testing.assert_allclose(cov, expect, rtol=1e-10, atol=1e-14 * np.abs(expect).max())
 
 
+@pytest.mark.slow
 def test_vmap_equals_one_at_a_time():
     problems = [_decay(s, start=(1.0 + 0.2 * s, 1.0, 0.1)) for s in range(3)]
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *problems)
@@ -112,6 +113,7 @@ def test_vmap_equals_one_at_a_time():
         assert int(batch.num_steps[i]) == int(one.num_steps)
 
 
+@pytest.mark.slow
 def test_exact_data_terminate_with_a_known_noise():
     # Noise-free data: the residual vanishes, so an estimated σ never lets the step fall
     # below atol; with the residual's scale stated the solve ends at the truth.
@@ -131,6 +133,7 @@ def test_non_finite_start_is_a_failure_value_not_an_exception():
     assert int(out.num_steps) == 1
 
 
+@pytest.mark.slow
 def test_implicit_derivative_of_the_solution_matches_finite_differences():
     problem = _decay(1)
 
@@ -160,6 +163,7 @@ def test_custom_jvp_is_the_problem_jacobian():
     np.testing.assert_allclose(lin, ref, rtol=1e-13)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("atol", [0.1, 1e-3])
 def test_stops_at_the_stated_step_length(atol):
     problem = _decay(3)

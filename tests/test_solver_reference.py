@@ -49,6 +49,7 @@ def _check(name):
         assert new["iterations"] == old["iterations"], name
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", QUICK)
 def test_same_answers_as_before(name):
     _check(name)

@@ -76,6 +76,7 @@ def _configs():
     return tone, stepped
 
 
+@pytest.mark.slow
 def test_a_new_stimulus_runs_through_the_simulators_bit_for_bit():
     tone, stepped = _configs()
     assert tone.n_steps == stepped.n_steps

@@ -46,6 +46,7 @@ def test_surrogate_error_is_third_order_for_a_smooth_residual(rng):
     assert check.max_loglik_error_nats == pytest.approx(errs[0] / 2.0, rel=1e-9)
 
 
+@pytest.mark.slow
 def test_ensemble_recovers_a_known_gaussian_posterior(tmp_path):
     # Linear model with known noise: posterior N(mu, Sigma) in closed form.
     rng = np.random.default_rng(3)

@@ -57,6 +57,7 @@ def _level_ends(config):
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "device, stimulus, options",
     [
@@ -188,6 +189,7 @@ def chirp_model():
     return gyrojax.SweepModel(short_chirp_config())
 
 
+@pytest.mark.slow
 def test_forward_derivatives_match_central_differences(chirp_model):
     # Central differences err by truncation (c^2/6 in units where the parameter's natural
     # scale is 1) plus the function's computational noise eta over the step, eta / c.

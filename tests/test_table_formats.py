@@ -145,6 +145,7 @@ def test_frequency_units_in_names(tmp_path, freq_name, scale):
     np.testing.assert_allclose(table.freq_hz, f, rtol=1e-15)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("amp_name", "ref_db"), [("Amplitude (dB)", 0.0), ("mag_dbm", 13.0), ("Amp (dB re 1 V)", -7.0)]
 )

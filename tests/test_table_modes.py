@@ -71,6 +71,7 @@ QUICK = [(0.5, 1.0), (2.0, 0.05), (20.0, 0.3)]
 GRID = [(s, r) for s in (0.5, 1.0, 2.0, 5.0, 20.0) for r in (1.0, 0.3, 0.05)]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("sep", "ratio"), QUICK)
 def test_two_modes_are_found_and_fitted(sep, ratio):
     table, truth = two_modes(sep, ratio)

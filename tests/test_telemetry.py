@@ -42,6 +42,7 @@ def recording(tmp_path_factory):
     return sc, tel, files
 
 
+@pytest.mark.slow
 def test_sidecar_holds_the_contract(recording):
     sc, tel, (csv_file, json_file) = recording
     meta, _ = read_sidecar(json_file)
@@ -298,6 +299,7 @@ def test_command_refuses_a_rate_the_gyro_cannot_run_at(tmp_path, rate_hz, words)
     assert not list(tmp_path.glob("x.*"))
 
 
+@pytest.mark.slow
 def test_command_says_when_the_compensator_never_ran(tmp_path, capsys):
     """A run that ends before the switch-on says phi_0 is not an estimate."""
     code = main(

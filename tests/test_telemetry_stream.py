@@ -41,6 +41,7 @@ def _stream(stem, sc, chunks):
     return out.csv_file, out.json_file
 
 
+@pytest.mark.slow
 def test_chunks_are_the_run(run):
     """The iterator's chunks, concatenated, are `run_closed_loop`'s telemetry exactly
     (noise on: the keys depend on the global row index only). Measured bit-equal on
@@ -146,6 +147,7 @@ def _peak(fn) -> int:
         tracemalloc.stop()
 
 
+@pytest.mark.slow
 def test_streaming_memory_does_not_grow_with_the_run(run, tmp_path):
     """The heap peak of streaming a run to disk is that of a chunk, not of the run.
 
