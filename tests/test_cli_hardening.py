@@ -84,6 +84,7 @@ def test_a_stimulus_above_nyquist_is_refused(tmp_path, capsys):
     assert not list(tmp_path.iterdir())
 
 
+@pytest.mark.slow
 def test_adc_clipping_is_counted(tmp_path, capsys):
     """A drive far too strong for the 20-bit ADC clips as the converter does, and says so."""
     argv = ["simulate", "sweep", "--amplitude", "1000", "--duration-s", "1", "--no-noise"]
@@ -92,6 +93,7 @@ def test_adc_clipping_is_counted(tmp_path, capsys):
     assert "ADC samples clipped at the 20-bit full scale" in err
 
 
+@pytest.mark.slow
 def test_compare_refuses_a_sweep_of_another_device(tmp_path, capsys):
     """A 12 kHz sweep against the 3.4 kHz telemetry: refused before any sampling."""
     stem = tmp_path / "other"

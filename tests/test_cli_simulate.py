@@ -65,6 +65,7 @@ def test_new_sweep_has_the_documented_defaults(short_sweep):
     assert rec.sidecar["simulation"]["seed"] == 3
 
 
+@pytest.mark.slow
 def test_new_sweep_is_the_chain_plus_noise(short_sweep):
     """The recording is `SweepModel`'s noise-free output plus ADC noise and rounding.
 
@@ -89,6 +90,7 @@ def test_new_sweep_is_the_chain_plus_noise(short_sweep):
     assert np.max(np.hypot(d_i, d_q)) > 100 * bound
 
 
+@pytest.mark.slow
 def test_like_without_noise_is_the_noise_free_chain(short_sweep, tmp_path, capsys):
     code, out, _ = _run(capsys, "--like", str(short_sweep.with_suffix(".json")), "--no-noise",
                         "--out", str(tmp_path / "clean"))  # fmt: skip
@@ -123,6 +125,7 @@ def test_seeds(short_sweep, tmp_path, capsys):
     assert not np.array_equal(other.d_i, read_sweep(short_sweep).d_i)
 
 
+@pytest.mark.slow
 def test_stepped_sweep(tmp_path, capsys):
     code, out, _ = _run(capsys, "--kind", "stepped", "--start-hz", "3436.78",
                         "--stop-hz", "3436.98", "--step-hz", "0.1", "--dwell-s", "0.02",

@@ -71,6 +71,7 @@ def test_fit_of_a_fast_clock_lands_where_the_exponents_say(fast_clock_fit):
     assert abs(r.value("phase_delay_deg") - phi) < 4 * r.std("phase_delay_deg")
 
 
+@pytest.mark.slow
 def test_clock_uncertainty_covers_the_clock_error(fast_clock_fit):
     """With the clock's uncertainty stated (200 ppm), f's std covers the error it makes;
     Q's and φe's std are untouched."""

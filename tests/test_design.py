@@ -382,6 +382,7 @@ def test_sharded_over_four_devices_is_bit_identical(small, small_toml, tmp_path)
     assert (out / "pareto.png").stat().st_size > 0 and (out / "heatmap.png").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_interrupted_study_resumes_from_its_finished_chunks(small, small_toml, tmp_path):
     study = load_study(small_toml)
     first = run_study(study, tmp_path, max_chunks=2)

@@ -269,6 +269,7 @@ def test_returned_point_is_converged(small):
     assert np.linalg.norm(jac @ step) / sigma < 0.02
 
 
+@pytest.mark.slow
 def test_no_recompile_across_recordings(small):
     config, device, model, rec = small
     fitter = TimeDomainFitter(config, model)
@@ -350,6 +351,7 @@ def test_steady_state_response_matches_exact_chain():
     assert err < 3e-4
 
 
+@pytest.mark.slow
 def test_envelope_model_tracks_exact_chain(small):
     """The coarse stage's model is within ~1e-3 of the exact chain (it drops O(1/Q))."""
     config, device, model, rec = small

@@ -47,6 +47,7 @@ def test_fit_default_recording_json_and_plot(tmp_path, capsys):
     assert sorted(f.name for f in tmp_path.iterdir()) == ["fit.json", "fit.png"]
 
 
+@pytest.mark.slow
 def test_fit_steady_state_model_shows_its_bias(tmp_path, capsys):
     out_json = tmp_path / "ss.json"
     assert main(["fit", "--model", "steady-state", "--json", str(out_json)]) == 0
@@ -128,6 +129,7 @@ def test_fit_table_options_are_checked(tmp_path, capsys):
     assert "ROLE=NAME" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_fit_table_with_mapped_columns(tmp_path, capsys):
     """`--columns` maps an instrument's own header names onto the roles."""
     table = bundled_path("lab_table_example.csv")

@@ -155,7 +155,7 @@ def test_chain_and_jacobian_match_sweep_model(config, device, tol):
 
 
 def test_demodulate_is_linear_over_trailing_columns():
-    config, device, _ = CASES[2]
+    config, device, _ = CASES[2].values
     model = TimeDomainModel(config)
     x = model.unit_displacement(device)[0]
     cols = jnp.stack([x, 2.0 * x, -x], axis=-1)
@@ -169,7 +169,7 @@ def test_demodulate_is_linear_over_trailing_columns():
 
 
 def test_outside_the_delay_line_is_nan():
-    config, device, _ = CASES[2]
+    config, device, _ = CASES[2].values
     model = TimeDomainModel(config)
     ts = config.sample_period_s
     for tau in (-1.5 * ts, model.max_loop_delay_s + ts):
@@ -182,7 +182,7 @@ def test_envelope_lowpass_matches_the_block_filter():
     from fitting.sweep.envelope import EnvelopeModel
     from gyrojax.dsp import block_filter
 
-    config = CASES[2][0]
+    config = CASES[2].values[0]
     env = EnvelopeModel(config)
     rng = np.random.default_rng(3)
     d = rng.standard_normal(config.n_rows) + 1j * rng.standard_normal(config.n_rows)

@@ -213,6 +213,7 @@ def test_outliers_in_exact_row_noise(small, rng):
 # --- every fit reports its quality ---------------------------------------------------
 
 
+@pytest.mark.slow
 def test_clean_fit_is_white_and_not_widened(small):
     _, _, rec, result = small
     q = result.quality
@@ -228,6 +229,7 @@ def test_clean_fit_is_white_and_not_widened(small):
     assert block["noise"]["exceeds"] is False
 
 
+@pytest.mark.slow
 def test_table_states_units_and_one_sigma(small):
     _, _, rec, result = small
     text = result.table(rec.truth)
@@ -281,6 +283,7 @@ def test_a_spike_is_reported_by_its_csv_row(small, tmp_path):
     assert block["robust"] is True and block["outliers"][0]["row"] == index + 2
 
 
+@pytest.mark.slow
 def test_robust_fit_of_gross_spikes(small):
     """Spikes 70× and 35× the resonance's peak |D| (within the ADC's reach): the robust
     fit's start (a running median) and first solve (the spikes seen at the start profiled
@@ -298,6 +301,7 @@ def test_robust_fit_of_gross_spikes(small):
     assert {(o.row, o.column) for o in plain.quality.outliers} >= {(152, "d_q")}
 
 
+@pytest.mark.slow
 def test_values_no_adc_can_read_are_refused(small):
     """Beyond full scale × the LPF's peak gain (20 bit, 2nd order: 5.7e5 LSB), or not
     finite: a RecordingError naming row (index + 2) and column, before any fit."""
@@ -391,6 +395,7 @@ def test_mismatch_is_flagged_and_its_widened_std_covers(mismatch_runs, name):
 # --- the command line ----------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_cli_reports_the_spike_and_fits_robustly(small, tmp_path, capsys):
     """`gyrojax fit` of a recording with a spike: exit 6 with the row and the advice;
     `--robust`: exit 0, the row in the notes and the JSON, the quality line printed."""
@@ -412,6 +417,7 @@ def test_cli_reports_the_spike_and_fits_robustly(small, tmp_path, capsys):
     assert "exceeds" not in capsys.readouterr().out  # 3 LSB is below the stated 6
 
 
+@pytest.mark.slow
 def test_no_fit_reads_truth(small):
     """Deleting the recording's `truth`, or making it wildly wrong, changes no fitted number,
     std or quality verdict: the χ² reference is the sidecar's `controller.adc_noise_lsb`."""

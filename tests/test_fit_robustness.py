@@ -156,6 +156,7 @@ def test_issue_recordings_converge(name, kind, request):
     assert np.all(np.abs(z) <= MAX_Z), z
 
 
+@pytest.mark.slow
 def test_floor_changes_nothing_but_sigma_bookkeeping(stepped):
     """Exact and floored likelihoods agree to ~1e-5 of σ on the stepped recording (the
     stopband carries no information), while the exact σ̂ carries the amplified

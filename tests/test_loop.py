@@ -134,6 +134,7 @@ def test_locked_drive_frequency_follows_eq9(runs):
             assert fd < FX  # a lag locks below resonance
 
 
+@pytest.mark.slow
 def test_agc_holds_amplitude(runs):
     """hypot(D_I, D_Q) at the AGC setpoint within 1e-4 relative on each of the last 500
     rows (no reference tone in these runs, so no beat ripple), and the drive it takes
@@ -154,6 +155,7 @@ def test_agc_holds_amplitude(runs):
         assert force * sinc * gain == pytest.approx(x, rel=2e-4)
 
 
+@pytest.mark.slow
 def test_startup_from_off_centre_pll(runs):
     """From rest with the PLL centre ±1 Hz (2.4 bandwidths) off f_x: lock and amplitude
     without help, 1e-4 relative amplitude and 1e-4 Hz after 4 s."""
@@ -202,6 +204,7 @@ def _eq17(params, tel, rate_dps):
     return out, v_q, phi
 
 
+@pytest.mark.slow
 def test_ftr_rate_output_follows_eq17(runs):
     """V_Ω linear in Ω, scale factor ∝ sin φx* and quadrature leakage ∝ cos φx* (Eq. 17)
     within 0.5 %; V_Q from the same force balance. Measured agreement 1e-5 (scale
@@ -227,6 +230,7 @@ def test_ftr_rate_output_follows_eq17(runs):
         assert tail_mean(tel.quad_out) == pytest.approx(v_q, rel=5e-3)
 
 
+@pytest.mark.slow
 def test_in_phase_error_term_of_eq17(runs):
     """The damping coupling d enters V_Ω as d A_x ω sin φx* (Eq. 17, in-phase term)."""
     params, tel = runs["in_phase"]
@@ -269,6 +273,7 @@ def test_compensator_converges_to_fixed_point(runs):
     assert expected - (-5.56) == pytest.approx(0.0237, abs=2e-4)
 
 
+@pytest.mark.slow
 def test_drive_sits_at_resonance_after_compensation(runs):
     """With φ0 in the demodulation the PLL locks where φx* = -90° - (φe(f_d) - φ0) (Eq. 6):
     within 1e-5 Hz of Eq. 8 at that residual phase, i.e. 0.09 mHz from f_x instead of
@@ -286,6 +291,7 @@ def test_drive_sits_at_resonance_after_compensation(runs):
     assert abs(FX - fd) < 0.01 * uncompensated
 
 
+@pytest.mark.slow
 def test_compensator_step_response(runs):
     """The φ0 loop responds as designed: an integrator of gain 1/(T_c·slope) on the
     7 Hz 6th-order LPF'd D_ref (slope ½g x_r per radian, Eq. 29 linearised).
@@ -343,6 +349,7 @@ def test_drive_lpf_order_sets_leakage_bias(runs):
     assert abs(bias2) > 8 * abs(bias4)
 
 
+@pytest.mark.slow
 def test_compensation_removes_quadrature_leakage(runs):
     """Paper-calibrated couplings: uncompensated, V_Ω carries k A_x cos φx* of Eq. 17;
     compensated, only the in-phase term and k A_x sin(0.024°) are left, and the ZRO

@@ -183,6 +183,7 @@ def test_like_device_options_replace_the_assumed_values(plan_dir, tmp_path, caps
     np.testing.assert_equal(rec.config.n_rows, 500)
 
 
+@pytest.mark.slow
 def test_a_bad_assumed_block_is_named(plan_dir, tmp_path, capsys):
     side = json.loads((plan_dir / "recommended.json").read_text())
     side["assumed"]["Q"] = -1.0

@@ -94,6 +94,7 @@ def test_credible_intervals_are_calibrated(tools):
         assert zlo <= np.mean(z2[k]) <= zhi, (k, np.mean(z2[k]))
 
 
+@pytest.mark.slow
 def test_short_chain_is_a_typed_failure(tools):
     """A fixed chain too short for 50 autocorrelation times is returned, marked as not
     converged; asking for its draws (or a converged result) raises `ChainNotConverged`."""

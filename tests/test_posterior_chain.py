@@ -103,6 +103,7 @@ def test_a_truncated_chain_file_is_refused(setup, tmp_path):
     assert post.diagnostics.n_steps == 20
 
 
+@pytest.mark.slow
 def test_a_chain_of_another_recording_is_refused(setup, tmp_path):
     rec, fit, fitter = setup
     chain = tmp_path / "chain.h5"
@@ -125,6 +126,7 @@ def test_a_chain_of_another_recording_is_refused(setup, tmp_path):
     assert stored.iteration == 20
 
 
+@pytest.mark.slow
 def test_a_chain_without_fingerprint_is_refused(setup, tmp_path):
     chain = tmp_path / "old.h5"
     # What an older gyrojax wrote: emcee's layout, no fingerprint.
@@ -137,6 +139,7 @@ def test_a_chain_without_fingerprint_is_refused(setup, tmp_path):
     assert "without a fingerprint" in _refused(e, chain)
 
 
+@pytest.mark.slow
 def test_cli_refuses_in_one_line_and_writes_nothing(setup, tmp_path, capsys):
     rec = setup[0]
     out, plot = tmp_path / "post.json", tmp_path / "corner.png"

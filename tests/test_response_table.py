@@ -521,6 +521,7 @@ def test_json_shape(tmp_path):
     assert "(fixed)" in off.table()
 
 
+@pytest.mark.slow
 def test_plot_writes_a_png(tmp_path):
     f, z = synth(19)
     z[30] += 60 * NOISE

@@ -58,6 +58,7 @@ def test_scaling_the_rows_scales_only_the_gain(case):
         assert abs(effect[i]) <= 1e-3 * fit.std(name), name
 
 
+@pytest.mark.slow
 def test_amplitude_moves_the_gain_only(case):
     _, fit, _, sens = case
     # Rows ∝ a·g: ∂ĝ/∂a = -ĝ/a (a = 1), nothing else moves.
@@ -87,6 +88,7 @@ def test_row_derivatives_match_central_differences(case):
         assert np.all(np.isfinite(base))
 
 
+@pytest.mark.slow
 def test_demodulator_phase_derivative_matches_central_differences(case):
     _, fit, problem, sens = case
     tangent = _design_tangents(problem)["demod_phase_deg"]

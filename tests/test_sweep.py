@@ -103,6 +103,7 @@ def test_settled_sweep_matches_sampled_steady_state(device, stimulus, options):
     assert float(mid.phase_deg) == pytest.approx(expected, abs=1e-3)
 
 
+@pytest.mark.slow
 def test_phase_is_linear_in_loop_delay_across_sample_boundaries():
     # A constant tone at fx - 1 Hz, Q = 400 (settled: 0.8 s = 22 ring-downs, e^-22), LPF
     # order 4 so the 2f ripple is |L(2f)| = (20/6870)^4 = 7e-11 and negligible. The
@@ -215,6 +216,7 @@ def test_forward_derivatives_match_central_differences(chirp_model):
         assert err < tols[i], (name, err)
 
 
+@pytest.mark.slow
 def test_delay_derivative_is_continuous_across_sample_boundary(chirp_model):
     # x(kTs) depends on tau through the held input's edges, -sum_j (u_j - u_{j-1})
     # g(kTs - jTs - tau), continuous in tau, so dD/dtau at 2 Ts -+ 1e-9 Ts must agree to
@@ -238,6 +240,7 @@ def test_delay_derivative_is_continuous_across_sample_boundary(chirp_model):
 # --- compilation ------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_jitted_and_eager_agree():
     # Same arithmetic, possibly fused differently by XLA: agreement to CHAIN_RTOL.
     config = gyrojax.SweepConfig(Chirp(FX - 2.0, FX + 2.0, 0.05), decimation=50)
@@ -246,6 +249,7 @@ def test_jitted_and_eager_agree():
     assert relative_error(model(dev), _run(model, dev)) < CHAIN_RTOL
 
 
+@pytest.mark.slow
 def test_new_parameter_values_do_not_retrace(monkeypatch):
     # Count traces: the plant is discretised once per trace of either simulator, so a
     # counter on `discretize_drive_mode` counts traces. New f, Q, gain and a tau across

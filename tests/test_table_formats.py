@@ -193,6 +193,7 @@ def test_phase_units_and_contradictions(tmp_path):
         read_response_table(table_with("phase_deg", ph * 1e3))
 
 
+@pytest.mark.slow
 def test_conjugate_convention_detected_and_forced():
     f, z = synth(noise=1e-3)
     assert circle_sense(f, z) < 0 < circle_sense(f, np.conj(z))

@@ -88,6 +88,7 @@ def test_two_modes_across_separations_and_ratios(sep, ratio):
     assert_modes_match(fit_response_table(table), truth)
 
 
+@pytest.mark.slow
 def test_a_second_mode_is_fitted_or_undetected_never_blended_silently():
     # Half a linewidth apart with a fifth of the peak, from the noise where the residual's
     # peak test misses it to where it finds it: either two modes each within its std, or

@@ -60,6 +60,7 @@ def test_chunks_are_the_run(run):
         np.testing.assert_array_equal(getattr(again, name), getattr(parts, name))
 
 
+@pytest.mark.slow
 def test_streamed_file_is_the_one_shot_file(run, tmp_path):
     """Chunk by chunk, `TelemetryWriter` writes the bytes of `write_telemetry` on the
     whole run, CSV and sidecar, and the result reads back."""
@@ -80,6 +81,7 @@ class Boom(Exception):
     pass
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("error", [Boom, KeyboardInterrupt])
 def test_an_interrupted_stream_leaves_nothing_behind(run, tmp_path, error):
     """An exception (or Ctrl-C) mid-stream removes the temporary files; an earlier
@@ -109,6 +111,7 @@ def test_an_interrupted_stream_leaves_nothing_behind(run, tmp_path, error):
     assert (old / "run.json").read_text() == "{}\n"
 
 
+@pytest.mark.slow
 def test_a_short_or_long_stream_is_refused(run, tmp_path):
     """Too few rows at the end, or more than the run has, write nothing."""
     sc, _, chunks = run
@@ -121,6 +124,7 @@ def test_a_short_or_long_stream_is_refused(run, tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_the_driver_keeps_no_chunk(run):
     """Once the consumer drops a chunk it is freed: the generator holds only the loop
     state between chunks."""
