@@ -121,15 +121,45 @@ def _crash_head(text: str) -> list[str]:
 
 @pytest.fixture(scope="module", autouse=True)
 def _release_compiled_programs():
-    """After each test file, drop JAX's compiled programs (and their memory mappings).
+    """After a test file, drop JAX's compiled programs once the worker holds too many.
 
     A worker that keeps every program it compiled grows by thousands of memory mappings per
     minute; near the kernel's `vm.max_map_count` (65 530 by default) XLA's compiler then
     fails to map memory and the worker dies (the crashes this suite's dumps showed, always
-    late in a worker's life, never on rerun). Files share no compiled work across files."""
+    late in a worker's life, never on rerun). Below a quarter of that limit (and of
+    `_MAX_RSS_BYTES` resident) the programs stay, so the next file reuses what it shares
+    with this one (the bundled chirp's fitter, the paper's loop)."""
     yield
-    jax.clear_caches()
+    if _mappings() > _max_mappings() // 4 or _resident_bytes() > _MAX_RSS_BYTES:
+        jax.clear_caches()
     gc.collect()
+
+
+_MAX_RSS_BYTES = 2 << 30  # per worker: two stay well inside a 7 GiB runner
+
+
+def _mappings() -> int:
+    """This process's memory mappings (Linux); elsewhere a count that always releases."""
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            return sum(1 for _ in f)
+    except OSError:
+        return 1 << 30
+
+
+def _max_mappings() -> int:
+    try:
+        return int(Path("/proc/sys/vm/max_map_count").read_text())
+    except (OSError, ValueError):
+        return 65530
+
+
+def _resident_bytes() -> int:
+    try:
+        fields = Path("/proc/self/statm").read_text().split()
+        return int(fields[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return 1 << 62
 
 
 @pytest.fixture
