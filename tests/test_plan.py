@@ -44,7 +44,8 @@ def bank():
     return JacobianBank()
 
 
-@pytest.mark.parametrize("name", ["chirp", pytest.param("multisine", marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["chirp", "multisine"])
 def test_prediction_is_the_fits_reported_covariance(name, bank):
     cfg = DESIGNS[name]
     rec = synthesize_sweep(DEVICE, cfg, noise_lsb=NOISE, seed=3)
