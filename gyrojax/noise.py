@@ -10,6 +10,8 @@ r"""Noise sources of the closed loop: densities and their per-sample equivalents
   stationary rms $\sigma$, correlation time $T_c$.
 - Rate noise (IEEE Std 952): flicker $B^2/(2\pi f)$ as a sum of such processes with
   log-spaced corners, a random walk $K^2/(2\pi f)^2$, both two-sided; a warm-up trend.
+- Host-side closed forms of what the warm-up and a Gauss–Markov rate do to a record:
+  its 1 s means and Allan variance (`warmup_bias_stability`, `warmup_allan_variance`).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array
 
 from . import _x64  # noqa: F401
@@ -138,3 +141,60 @@ def warmup_offset_c(noise, t_s):
     tau = noise.warmup_time_s
     safe = jnp.where(tau > 0, tau, 1.0)
     return noise.warmup_c * jnp.where(tau > 0, -jnp.expm1(-t_s / safe), 1.0)
+
+
+# --- closed forms of the warm-up seen in a rate record (host-side, numpy) ----------
+
+
+def warmup_rate_means(amplitude, warmup_time_s, start_s, record_s, averaging_s=1.0):
+    r"""Means over consecutive `averaging_s` of $a(1 - e^{-t/\tau_w})$ from `start_s` (exact).
+
+    $a$ = `amplitude` is the warm-up's rate offset (e.g. its temperature times a ZRO
+    tempco); the mean over $[t, t+T]$ is $a(1 - \tau_w e^{-t/\tau_w}(1 - e^{-T/\tau_w})/T)$.
+    """
+    n = int(round(record_s / averaging_s))
+    t = start_s + averaging_s * np.arange(n)
+    tw = float(warmup_time_s)
+    return amplitude * (1.0 - tw / averaging_s * np.exp(-t / tw) * -np.expm1(-averaging_s / tw))
+
+
+def warmup_bias_stability(
+    amplitude, warmup_time_s, start_s, record_s, averaging_s=1.0, white_density=0.0
+):
+    r"""Expected std (ddof 1) of the `averaging_s` means of the warm-up plus white noise.
+
+    The warm-up's means are deterministic (`warmup_rate_means`); white rate noise of
+    two-sided density $N$ (`white_density`, rate·√s) adds $N^2/T$ to the expected sample
+    variance. Units: those of `amplitude`.
+    """
+    means = warmup_rate_means(amplitude, warmup_time_s, start_s, record_s, averaging_s)
+    return float(np.sqrt(np.var(means, ddof=1) + white_density**2 / averaging_s))
+
+
+def warmup_allan_variance(taus, amplitude, warmup_time_s, start_s, record_s):
+    r"""Overlapping Allan variance of the warm-up over a record (continuous-time limit).
+
+    The difference of consecutive τ-means of $a(1 - e^{-t/\tau_w})$ is
+    $a(\tau_w/\tau)(1 - e^{-\tau/\tau_w})^2e^{-t/\tau_w}$; half its square, averaged over
+    the $T - 2\tau$ of start times, is
+    $\tfrac12 a^2(\tau_w/\tau)^2(1-e^{-\tau/\tau_w})^4\,\tau_w(e^{-2t_0/\tau_w} -
+    e^{-2(t_0+T-2\tau)/\tau_w})/2(T-2\tau)$. For $\tau_w \gg T$ it is a ramp's
+    $R^2\tau^2/2$, $R = a/\tau_w$. Units: those of $a^2$.
+    """
+    tau = np.asarray(taus, dtype=float)
+    tw = float(warmup_time_s)
+    span = record_s - 2.0 * tau
+    decay = tw / (2.0 * span) * (np.exp(-2.0 * start_s / tw) - np.exp(-2.0 * (start_s + span) / tw))
+    return 0.5 * (amplitude * tw / tau) ** 2 * np.expm1(-tau / tw) ** 4 * decay
+
+
+def gauss_markov_allan_variance(taus, rms, correlation_time_s):
+    r"""Allan variance of a first-order Gauss–Markov rate of stationary rms $\sigma$, time $T_c$.
+
+    $\sigma^2(\tau) = \frac{\sigma^2}{x^2}\left(2x - 3 + 4e^{-x} - e^{-2x}\right)$,
+    $x = \tau/T_c$ (IEEE Std 952 Annex C); $2\sigma^2\tau/3T_c$ for $\tau \ll T_c$ (a random
+    walk), $2\sigma^2T_c/\tau$ for $\tau \gg T_c$ (white). Written with `expm1`: no
+    cancellation at small $x$.
+    """
+    x = np.asarray(taus, dtype=float) / correlation_time_s
+    return rms**2 / x**2 * (2.0 * x + 4.0 * np.expm1(-x) - np.expm1(-2.0 * x))

@@ -36,6 +36,10 @@ COMP_PHASE_SPAN_DEG = 0.78
 """Change of the compensation phase from −20 to 40 °C, degrees (Fig. 18)."""
 ARW_DPH_RTHZ = 0.77
 """Angle random walk, °/h/√Hz (Fig. 17)."""
+BIAS_STABILITY_RAW_DPH = 23.301
+"""Bias stability without compensation, °/h: std of the 1 s means of 60 min (Fig. 16)."""
+ZRO_SAMPLE_S = 1.0
+"""Fig. 16's ZRO was logged at 1 Hz for 60 min."""
 SCALE_FACTOR_CODE_PER_DPS = 6537.0
 """Compensated scale factor, output code per °/s (Fig. 15)."""
 REFERENCE_OFFSET_HZ = 80.0

@@ -38,7 +38,7 @@ from .loop import (
     Thermal,
     design_controller,
 )
-from .noise import thermomechanical_force_psd
+from .noise import DPH_PER_DPS, thermomechanical_force_psd, warmup_bias_stability
 from .params import (
     PAPER_AX_M,
     PAPER_FX_HZ,
@@ -245,13 +245,14 @@ FX_TEMPCO_PPM_PER_C = -30.0
 """Silicon's Young's modulus falls ≈ 60 ppm/°C, so the frequency ≈ −30 ppm/°C."""
 QX_TEMPCO_PER_C = -0.003
 """Q falls with temperature (thermoelastic and gas damping); −0.3 %/°C."""
-DELAY_DRIFT_S = 58e-9
-"""Gauss–Markov drift of τ: 58 ns rms (0.072° of phase at f_x). Through the quadrature
-leakage (dZRO/dδ = −325 °/h per degree of lock phase, Eq. 17 with the calibrated k) that
-is an uncompensated bias stability of ≈23 °/h, the paper's 23.3 — derived from the slope,
-not from a simulated hour. The compensator tracks it (T_c = 2.5 s against a 300 s
-correlation time). Runs start with zero drift, so five 18 s runs differ by ≈0.025° rms of
-φ0, as in the paper's Fig. 13 (within 0.1°, tested)."""
+DELAY_DRIFT_S = 0.0
+"""No stationary drift of τ by default. Fig. 17 bounds it: a Gauss–Markov drift of rms
+σ_τ (300 s) reads through the quadrature leakage (dZRO/dδ = −325 °/h per degree of lock
+phase, Eq. 17 with the calibrated k) as a rate of rms 0.40 °/h per ns, whose Allan
+variance below 300 s is a random walk's, $2\\sigma^2\tau/3T_c$; at the raw curve's
+minimum (τ ≈ 11 s) the warm-up and the white noise already reach Fig. 17's floor, so the
+drift must add less than its χ² scatter (a few %): σ_τ ≲ 1 ns, under 1 °/h of Fig. 16's
+23.3 °/h (`drift_allan_bound_s`, docs/design.md §9). The machinery stays (tests, studies)."""
 DELAY_DRIFT_TIME_S = 300.0
 
 
@@ -484,18 +485,65 @@ def _temperature(duration_s, noise, compensation, fs):
 
 ZRO_WARMUP_S = 20.0
 """`zro`: drive lock, FTR and compensator (on at 2 s, T_c = 2.5 s) settled after 20 s."""
+ZRO_RECORD_S = 3600.0
+"""`zro`: the paper's 60 min record (Fig. 16), after `ZRO_WARMUP_S`."""
+ZRO_FTR_CROSSOVER_HZ = 2.0
+"""`zro`: the FTR's integral crossover. The rate output is the FTR integrator, white
+force noise seen through the loop; at the default 0.8 Hz its Allan deviation is below the
+−½ line up to ≈2 s (σ(1 s)·√τ ≈ 0.85 N), while Fig. 17 shows white noise through
+τ ≈ 1 s. 2 Hz (gain margin 2.6) brings the −½ region down to ≈0.3 s (0.95 N at 1 s);
+3 Hz leaves a gain margin of 1.7, 4 Hz a resonance near 10 Hz."""
+WARMUP_TIME_S = 3600.0
+r"""Time constant of the switch-on warm-up (`NoiseParams.warmup_time_s`). Not in the
+paper: a gyro board in its housing at room temperature warms over tens of minutes to
+hours, and Fig. 16's raw record drifts through the whole hour; chosen, not fitted. The
+Allan predictions depend on it (docs/design.md §9 tabulates 600 s to a ramp)."""
+
+
+def paper_warmup_c(sample_rate_hz: float = 200_000.0) -> float:
+    r"""Warm-up amplitude $A$ (K) that gives Fig. 16's raw bias stability, 23.3 °/h.
+
+    The device heats by $A(1 - e^{-t/\tau_w})$ after switch-on, which the raw ZRO follows
+    at Fig. 18's −0.009 °/s/°C (the calibrated $k'$, $d'$ and $d	au/dT$); the std of the
+    1 s means of the record ($t$ from `ZRO_WARMUP_S` for `ZRO_RECORD_S`) is
+    `gyrojax.noise.warmup_bias_stability`, linear in $A$, with the ARW's $N^2/1\,$s
+    added, so $A = \sqrt{23.3^2 - N^2}/s_1$, $s_1$ the trend's std at $A$ = 1 K. Only the raw
+    figure is used: the compensated bias stability (the same trend at −0.003 °/s/°C) is
+    a prediction.
+    """
+    del sample_rate_hz  # the closed form does not depend on it
+    per_kelvin = abs(PAPER_ZRO_TEMPCO_RAW_DPS_PER_C) * DPH_PER_DPS
+    unit = warmup_bias_stability(
+        per_kelvin, WARMUP_TIME_S, ZRO_WARMUP_S, ZRO_RECORD_S, paper.ZRO_SAMPLE_S
+    )
+    return float(np.sqrt(paper.BIAS_STABILITY_RAW_DPH**2 - PAPER_ARW_DPH_RTHZ**2) / unit)
+
+
+def zro_design() -> dict:
+    """`design_controller` keywords of the `zro` scenario (compensator on at 2 s, T_c 2.5 s)."""
+    return {
+        "compensation_on_s": 2.0,
+        "compensator_time_constant_s": 2.5,
+        "ftr_crossover_hz": ZRO_FTR_CROSSOVER_HZ,
+    }
 
 
 def _zro(duration_s, noise, compensation, fs):
     config = LoopConfig(
         sample_rate_hz=fs,
-        duration_s=3600.0 + ZRO_WARMUP_S if duration_s is None else duration_s,
+        duration_s=ZRO_RECORD_S + ZRO_WARMUP_S if duration_s is None else duration_s,
         noise=noise,
         compensation=compensation,
-        time_varying_plant=noise,  # the delay drift needs the per-row plant
+        time_varying_plant=noise,  # the warm-up needs the per-row plant
     )
-    design = {"compensation_on_s": 2.0, "compensator_time_constant_s": 2.5}
-    params = paper_params(config, design=design)
+    params = paper_params(config, design=zro_design())
+    # The switch-on record at room temperature warms up (the other scenarios start warm:
+    # Fig. 18's incubator soaks, Figs. 13-15's runs are seconds to minutes).
+    params = eqx.tree_at(
+        lambda p: (p.noise.warmup_c, p.noise.warmup_time_s),
+        params,
+        (jnp.asarray(paper_warmup_c(fs)), jnp.asarray(WARMUP_TIME_S)),
+    )
     return Scenario("zro", config, params, SCENARIO_DESCRIPTIONS["zro"])
 
 

@@ -23,8 +23,11 @@ from gyrojax.noise import (
     DPH_PER_DPS,
     DPH_RTH_PER_DPS_RTS,
     flicker_psd,
+    gauss_markov_allan_variance,
     rate_noise_coefficients,
     rate_noise_update,
+    warmup_allan_variance,
+    warmup_bias_stability,
     warmup_offset_c,
 )
 from gyrojax.scenario import PAPER_ZRO_TEMPCO_RAW_DPS_PER_C, paper_params
@@ -421,3 +424,135 @@ def test_chunked_run_carries_the_rate_noise_state():
     parts = simulate_closed_loop(p, cfg, KEY, chunk_s=0.03)
     a, b = np.asarray(whole.rate_out), np.asarray(parts.rate_out)
     assert np.max(np.abs(a - b)) <= 1e-9 * np.max(np.abs(a))
+
+
+# --- the warm-up's and a Gauss–Markov rate's closed forms (host-side, numpy) ----------
+
+
+def _sampled_warmup(amplitude, tau_w, start, record, dt):
+    """The warm-up's rate at the midpoints of a `dt` grid: the brute-force oracle."""
+    t = start + dt * (np.arange(int(round(record / dt))) + 0.5)
+    return amplitude * (1.0 - np.exp(-t / tau_w))
+
+
+@pytest.mark.parametrize("tau_w", [300.0, 3600.0, 1e6])
+def test_warmup_bias_stability_is_the_sampled_trend_std(tau_w):
+    """`warmup_bias_stability` against 1 s means of the trend sampled every 1 ms (the
+    midpoint rule's error in a 1 s mean is (1 ms)²/24 · a/τ_w², < 1e-9 of the std) with
+    white noise's N²/1 s added to the variance."""
+    a, start, record, n = 30.0, 20.0, 3600.0, 0.77
+    y = _sampled_warmup(a, tau_w, start, record, 1e-3).reshape(-1, 1000).mean(axis=1)
+    expect = np.sqrt(np.var(y, ddof=1) + n**2)
+    got = warmup_bias_stability(a, tau_w, start, record, 1.0, n)
+    assert got == pytest.approx(expect, rel=1e-8)
+
+
+@pytest.mark.parametrize("tau_w", [300.0, 3600.0, 1e6])
+def test_warmup_allan_variance_is_the_sampled_trend_oadev(tau_w):
+    """`warmup_allan_variance` (continuous start times) against the overlapping ADEV of the
+    trend sampled every 10 ms: the discrete sum over (T−2τ)/τ₀ start times differs from
+    the integral by O(τ₀/(T−2τ)) (the end point), < 1e-5 relative for τ ≤ 900 s, and
+    the 10 ms means of the trend are its midpoint values to (10 ms/τ_w)²/24. 1e-4."""
+    a, start, record, dt = 30.0, 20.0, 3600.0, 1e-2
+    y = _sampled_warmup(a, tau_w, start, record, dt)
+    taus = np.array([1.0, 10.0, 100.0, 900.0])
+    adev = overlapping_adev(y, 1.0 / dt, taus)
+    model = warmup_allan_variance(adev.taus, a, tau_w, start, record)
+    np.testing.assert_allclose(adev.adev**2, model, rtol=1e-4)
+    # τ_w ≫ T: a ramp R = a/τ_w, Allan variance R²τ²/2
+    if tau_w > 1e5:
+        np.testing.assert_allclose(model, 0.5 * (a / tau_w * taus) ** 2, rtol=1e-2)
+
+
+def test_gauss_markov_allan_variance_is_its_psd_integral():
+    """IEEE 952's Gauss–Markov Allan variance against $4\\int_0^\\infty S(f)\\sin^4(\\pi f\\tau)/
+    (\\pi f\\tau)^2df$ of its two-sided PSD $2\\sigma^2T_c/(1+(2\\pi fT_c)^2)$ (scipy quad to
+    1e-9), and its random-walk limit $2\\sigma^2\\tau/3T_c$ for τ ≪ T_c (next term
+    −3τ/4T_c relative: 0.75 % at τ/T_c = 0.01)."""
+    import scipy.integrate
+
+    sigma, tc = 1.3, 300.0
+    for tau in (0.5, 12.0, 300.0, 5000.0):
+
+        def integrand(u, tau=tau):  # u = π f τ
+            f = u / (np.pi * tau)
+            return 2 * sigma**2 * tc / (1 + (2 * np.pi * f * tc) ** 2) * np.sin(u) ** 4 / u**2
+
+        edges = np.pi * np.arange(0, 400)
+        num = sum(
+            scipy.integrate.quad(integrand, lo, hi)[0]
+            for lo, hi in zip(edges[:-1], edges[1:], strict=True)
+        )
+        num *= 4.0 / (np.pi * tau)
+        assert gauss_markov_allan_variance(tau, sigma, tc) == pytest.approx(num, rel=1e-4)
+    tau = 3.0
+    rw = 2 * sigma**2 * tau / (3 * tc)
+    assert gauss_markov_allan_variance(tau, sigma, tc) == pytest.approx(rw, rel=0.008)
+
+
+def test_paper_warmup_is_calibrated_to_the_raw_bias_stability_only():
+    """`paper_warmup_c`: the raw ZRO follows the warm-up at Fig. 18's −0.009 °/s/°C, so the
+    std of its 1 s means over the `zro` record (sampled every 1 ms, as above) with the
+    ARW's N²/1 s is Fig. 16's 23.3 °/h. The compensated value is then fixed, not fitted:
+    the same trend at −0.003 °/s/°C, a third, with the same white noise (Fig. 16 says 5.2).
+    The `zro` scenario carries that warm-up; `paper` (short runs, already warm) none."""
+    from fitting.reproduce import zro
+    from gyrojax import paper
+    from gyrojax.scenario import (
+        PAPER_ARW_DPH_RTHZ,
+        WARMUP_TIME_S,
+        ZRO_RECORD_S,
+        ZRO_WARMUP_S,
+        build_scenario,
+        paper_warmup_c,
+    )
+
+    a = paper_warmup_c() * abs(PAPER_ZRO_TEMPCO_RAW_DPS_PER_C) * DPH_PER_DPS
+    y = _sampled_warmup(a, WARMUP_TIME_S, ZRO_WARMUP_S, ZRO_RECORD_S, 1e-3)
+    one_s = y.reshape(-1, 1000).mean(axis=1)
+    n2 = PAPER_ARW_DPH_RTHZ**2
+    assert np.sqrt(np.var(one_s, ddof=1) + n2) == pytest.approx(
+        paper.BIAS_STABILITY_RAW_DPH, rel=1e-8
+    )
+    third = np.sqrt((paper.BIAS_STABILITY_RAW_DPH**2 - n2) / 9.0 + n2)
+    assert zro.closed_form(True)["bs_dph"] == pytest.approx(third, rel=1e-8)
+    sc = build_scenario("zro", duration_s=1.0)
+    assert float(sc.params.noise.warmup_c) == paper_warmup_c()
+    assert float(sc.params.noise.warmup_time_s) == WARMUP_TIME_S and sc.config.time_varying_plant
+    assert float(build_scenario("paper", duration_s=1.0).params.noise.warmup_c) == 0.0
+
+
+def test_simulate_flags_set_the_noise_terms_and_switch_what_they_need():
+    """`gyrojax simulate closed-loop`'s noise-term flags: each sets its `NoiseParams` field;
+    B or K turn on the rate-noise state, a warm-up or delay drift the per-row plant; with
+    --no-noise they are refused; none given leaves the scenario as built."""
+    from gyrojax.cli import build_parser
+    from gyrojax.commands.closed_loop import with_noise_terms
+    from gyrojax.commands.options import UsageError
+    from gyrojax.scenario import build_scenario
+
+    def parse(*flags):
+        return build_parser().parse_args(["simulate", "closed-loop", "--out", "x", *flags])
+
+    sc = build_scenario("scale-factor", duration_s=1.0)
+    assert with_noise_terms(sc, parse()) is sc
+    args = parse(
+        "--bias-instability-dph", "0.3", "--flicker-corners-hz", "1e-3", "2",
+        "--rate-random-walk-dph-rth", "0.05", "--warmup-c", "2.5", "--warmup-time-s", "600",
+        "--delay-drift-s", "1e-9",
+    )  # fmt: skip
+    out = with_noise_terms(sc, args)
+    nz = out.params.noise
+    got = [float(getattr(nz, k)) for k in ("bias_instability_dph", "flicker_corner_low_hz")]
+    got += [float(getattr(nz, k)) for k in ("flicker_corner_high_hz", "rate_random_walk_dph_rth")]
+    got += [float(getattr(nz, k)) for k in ("warmup_c", "warmup_time_s", "delay_drift_s")]
+    assert got == [0.3, 1e-3, 2.0, 0.05, 2.5, 600.0, 1e-9]
+    assert out.config.rate_noise and out.config.time_varying_plant
+    assert not sc.config.rate_noise and not sc.config.time_varying_plant
+    check_noise_terms(out.params, out.config)
+    with pytest.raises(UsageError, match="--no-noise"):
+        with_noise_terms(
+            build_scenario("paper", duration_s=1.0, noise=False), parse("--warmup-c", "1")
+        )
+    with pytest.raises(SystemExit):
+        parse("--bias-instability-dph", "-1")

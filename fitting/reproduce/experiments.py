@@ -162,7 +162,7 @@ def fig5_14_sweeps(sizes: Sizes, seed: int = 0, phi0_deg: float | None = None) -
             "%",
             None,
             "scale-free; the simulated loop is left with only ε and the dispersion "
-            "(≈0.02-0.04° with the drift), the paper's with ≈0.1° (2000/100,000 LSB)",
+            "(≈0.02-0.04°), the paper's with ≈0.1° (2000/100,000 LSB)",
         ),
     ]
     series = {
@@ -190,7 +190,7 @@ def fig5_14_sweeps(sizes: Sizes, seed: int = 0, phi0_deg: float | None = None) -
 
 
 def fig13_compensation(sizes: Sizes, seed: int = 0) -> ExperimentResult:
-    """Five seeded runs of the paper scenario (noise and delay drift on), the compensator
+    """Five seeded runs of the paper scenario (noise on), the compensator
     switched on at `compensation_on_s`; each read by `fitting.compare.online.online_reading`
     (settling time and settled φ0)."""
     from ..compare.online import online_reading
@@ -233,8 +233,8 @@ def fig13_compensation(sizes: Sizes, seed: int = 0) -> ExperimentResult:
             float(np.ptp(final)),
             "deg",
             None,
-            'paper: "within 0.1°"; from the delay drift '
-            f"(its size set from Fig. 16) and noise over {sizes.compensation_s:g} s runs",
+            'paper: "within 0.1°"; from the white noise alone over '
+            f"{sizes.compensation_s:g} s runs (no delay drift: Fig. 17 bounds it to ≲1 ns)",
         ),
         Row(
             "Fig. 13",
@@ -465,8 +465,7 @@ def fig18_temperature(
             abs(span),
             "deg",
             CAL_TAU_T,
-            f"slope of φ0 against T × 60 °C; {ramp}; the delay drift (0.07° rms, 300 s) "
-            "moves φ0 as well, by ≈±0.1° over a 600 s ramp",
+            f"slope of φ0 against T × 60 °C; {ramp}",
         ),
         Row(
             "Fig. 18",

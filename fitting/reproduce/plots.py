@@ -45,9 +45,22 @@ def _zro(r, plt):
     for k, label in (("raw", "without"), ("comp", "with")):
         y = s[f"{k}_one_s_dph"] / 3600.0
         a1.plot(np.arange(y.size), y, lw=0.8, label=f"{label} compensation")
-        a2.loglog(s[f"{k}_taus"], s[f"{k}_adev"], "o-", ms=3, label=f"{label} compensation")
+        line = a2.loglog(s[f"{k}_taus"], s[f"{k}_adev"], "o-", ms=3, label=f"{label} compensation")
+        if f"{k}_adev_lo" in s:  # 1σ χ² intervals (white-noise edf)
+            a2.fill_between(
+                s[f"{k}_taus"],
+                s[f"{k}_adev_lo"],
+                s[f"{k}_adev_hi"],
+                color=line[0].get_color(),
+                alpha=0.25,
+                lw=0,
+            )
     a1.set(xlabel="time (s)", ylabel="ZRO, 1 s means (deg/s)", title="Fig. 16: ZRO")
-    a2.set(xlabel="τ (s)", ylabel="Allan deviation (deg/h)", title="Fig. 17: Allan deviation")
+    a2.set(
+        xlabel="τ (s)",
+        ylabel="Allan deviation (deg/h), 1σ χ² bands",
+        title="Fig. 17: Allan deviation",
+    )
     a1.legend(fontsize=8)
     a2.legend(fontsize=8)
     return fig

@@ -45,12 +45,12 @@ NONLINEARITY_200_COMPENSATED_PPM = 125.63
 # Fig. 16 (ZRO, 60 min at 1 Hz) and Fig. 17 (Allan deviation)
 ZRO_RECORD_S = 3600.0
 """The ZRO was recorded for 60 min, sampled at 1 Hz (Fig. 16)."""
-ZRO_SAMPLE_S = 1.0
+ZRO_SAMPLE_S = paper.ZRO_SAMPLE_S
 ZRO_RAW_DPS = -0.717
 """ZRO before compensation, as printed with Fig. 16 (−0.71 in the abstract)."""
 ZRO_COMPENSATED_DPS = -0.210
 """ZRO after compensation, the mean of three tests (Fig. 16)."""
-BIAS_STABILITY_RAW_DPH = 23.301
+BIAS_STABILITY_RAW_DPH = paper.BIAS_STABILITY_RAW_DPH
 """Bias stability before compensation (Fig. 16; printed "°/s", meant °/h)."""
 BIAS_STABILITY_COMPENSATED_DPH = 5.195
 """... after, the mean of three tests (Fig. 16; the abstract and conclusion say 4.49)."""

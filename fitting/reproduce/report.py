@@ -119,8 +119,9 @@ def reproduction_markdown(rep: Reproduction) -> str:
     lines += [
         "",
         "Calibrated constants (`gyrojax.scenario`, docs/design.md §9): loop delay from "
-        "Fig. 5's φe; couplings k, d from Fig. 16's ZRO through Eq. 17; the delay drift "
-        "from Fig. 16's raw bias stability; the pick-off noise from Fig. 17's ARW; the "
+        "Fig. 5's φe; couplings k, d from Fig. 16's ZRO through Eq. 17; the warm-up's "
+        "amplitude from Fig. 16's raw bias stability (through Fig. 18's raw ZRO tempco; its "
+        "time constant chosen); the pick-off noise from Fig. 17's ARW; the "
         "sense DAC gain from Fig. 15's compensated scale factor; dτ/dT and the coupling "
         "tempcos from Fig. 18; the compensator's T_c from Fig. 13's settling time.",
         "",

@@ -1,6 +1,6 @@
 r"""Figs. 16 and 17: zero-rate output, bias stability and Allan deviation, simulated.
 
-Records of the `zro` scenario (zero rate at 25 °C, noise and delay drift on) without
+Records of the `zro` scenario (zero rate at 25 °C, noise and warm-up on) without
 and with compensation, streamed in resumable chunks (`fitting.reproduce.stream`) and
 kept as 0.1 s means. The ZRO is the record's mean; the bias stability the standard
 deviation of its 1 s means (the paper logged at 1 Hz); the ARW and the bias instability
@@ -15,8 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from gyrojax import allan
-from gyrojax.scenario import build_scenario
+from gyrojax import allan, scenario
+from gyrojax.noise import warmup_allan_variance, warmup_bias_stability, warmup_rate_means
+from gyrojax.scenario import WARMUP_TIME_S, build_scenario, paper_warmup_c
 
 from . import published as P
 from .results import ExperimentResult, Row
@@ -24,10 +25,36 @@ from .sizes import Sizes
 from .stream import streamed_run
 
 CAL_ZRO = "Fig. 16: couplings k, d solved from Eq. 17 for −0.71 → −0.21 °/s"
-CAL_DRIFT = "Fig. 16: delay drift 58 ns rms chosen so the raw bias stability is ≈23 °/h"
+CAL_WARMUP = (
+    "Fig. 16: warm-up amplitude solved for the raw bias stability 23.3 °/h through Fig. 18's "
+    "−0.009 °/s/°C (τ_w chosen)"
+)
 ARW_REGION_MAX_S = 3.0
 """An automatic −½ region must reach down to this τ to be read as the ARW at 1 s."""
 CAL_ARW = "Fig. 17: pick-off noise chosen so the noise budget is 0.77 °/h/√Hz"
+
+
+def closed_form(compensation: bool) -> dict:
+    """The warm-up's and the white noise's closed forms for the `zro` record (°/h).
+
+    Bias stability: `gyrojax.noise.warmup_bias_stability`; Allan: white $N^2/\tau$ plus
+    `warmup_allan_variance`; the bias instability is its minimum / 0.664.
+    """
+    tempco = P.ZRO_TEMPCO_COMPENSATED_DPS_PER_C if compensation else P.ZRO_TEMPCO_RAW_DPS_PER_C
+    amp = paper_warmup_c() * abs(tempco) * 3600.0
+    start, record = scenario.ZRO_WARMUP_S, scenario.ZRO_RECORD_S
+    n = scenario.PAPER_ARW_DPH_RTHZ
+    bs = warmup_bias_stability(amp, WARMUP_TIME_S, start, record, P.ZRO_SAMPLE_S, n)
+    taus = np.logspace(-1, np.log10(record / 4.0), 400)
+    avar = n**2 / taus + warmup_allan_variance(taus, amp, WARMUP_TIME_S, start, record)
+    i = int(np.argmin(avar))
+    shift = warmup_rate_means(paper_warmup_c() * tempco, WARMUP_TIME_S, start, record, record)
+    return {
+        "bs_dph": bs,
+        "bi_dph": float(np.sqrt(avar[i])) / 0.664,
+        "bi_tau_s": float(taus[i]),
+        "zro_shift_dps": float(shift[0]),
+    }
 
 
 def _dec(x, n):
@@ -69,6 +96,7 @@ def _zro_record(sizes, seed, compensation, folder, progress, on_chunk, label):
     }
     adev = allan.overlapping_adev(dph, 1.0 / run.bin_s)
     out["taus"], out["adev"] = adev.taus, adev.adev
+    out["adev_lo"], out["adev_hi"] = adev.lo, adev.hi
     arw = None
     try:
         arw = allan.angle_random_walk(adev, rate_unit="deg/h")
@@ -76,23 +104,13 @@ def _zro_record(sizes, seed, compensation, folder, progress, on_chunk, label):
         pass
     if arw is not None and arw.fit_taus.min() <= ARW_REGION_MAX_S:
         out["arw"] = arw.density
+        lo, hi = float(arw.fit_taus.min()), float(arw.fit_taus.max())
+        out["arw_note"] = f"; −½ region found at τ = {lo:.2g}-{hi:.2g} s"
     else:
-        # No run of slope -1/2 near τ = 1 s (a hump of the drift can mimic one further
-        # out): read the -1/2 line through σ(1 s) itself.
+        # No run of slope -1/2 near τ = 1 s: read the -1/2 line through σ(1 s) itself.
         t1 = float(adev.taus[np.argmin(np.abs(np.log(adev.taus)))])
         out["arw"] = allan.angle_random_walk(adev, rate_unit="deg/h", fit_range=(t1, t1)).density
-        out["arw_note"] = (
-            f"; the curve has no −½ region near 1 s, so this is σ({t1:g} s)·√τ: the delay "
-            "drift's random walk (58 ns rms, 300 s Gauss–Markov, sized from Fig. 16) already "
-            "adds ≈1.1 °/h at τ = 1 s, which the paper's 0.77 at 1 s rules out. No stationary "
-            "drift gives both figures: even a pure random walk whose expected bias stability "
-            "over an hour is Fig. 16's 23.3 °/h adds 0.55 °/h at τ = 1 s (23.3·√(2/3600 s)) "
-            "and rises from there, above the paper's Allan minimum of 0.22 "
-            "°/h (BI 0.338 × 0.664); a slow trend of the same 23.3 °/h (a linear ramp, e.g. "
-            "a warm-up) on 0.77 °/h/√Hz of white noise gives 0.77 at 1 s and a minimum of "
-            "0.29 °/h at 11 s (BI 0.44). So the paper's raw bias stability is most likely a "
-            "warm-up trend, which this model does not have (docs/design.md §9)"
-        )
+        out["arw_note"] = f"; no −½ region near 1 s, so this is σ({t1:g} s)·√τ"
     try:
         bi = allan.bias_instability(adev, rate_unit="deg/h")
         if bi.tau_s <= adev.taus[0]:
@@ -111,8 +129,8 @@ def _zro_record(sizes, seed, compensation, folder, progress, on_chunk, label):
 def fig16_17_zro(
     sizes: Sizes, seed: int = 0, folder=None, *, progress: bool = False, on_chunk=None
 ) -> ExperimentResult:
-    """Zero-rate records without and with compensation (`zro` scenario, noise and delay
-    drift on), streamed in resumable chunks under `folder`: the ZRO, the bias stability
+    """Zero-rate records without and with compensation (`zro` scenario, noise and the
+    warm-up on), streamed in resumable chunks under `folder`: the ZRO, the bias stability
     (std of the 1 s means over the record, the paper's 1 Hz logging) and, through
     `gyrojax.allan`, the ARW and the bias instability (Allan minimum / 0.664)."""
     t0 = time.perf_counter()
@@ -139,18 +157,27 @@ def fig16_17_zro(
         vals = [c[key] for c in comp if c[key] is not None]
         return float(np.mean(vals)) if vals else None
 
-    rec = f"{sizes.zro_record_s:g} s record after {sizes.zro_warmup_s:g} s warm-up"
+    rec = f"{sizes.zro_record_s:g} s record after {sizes.zro_warmup_s:g} s of settling"
     n = len(comp)
     avg = f"mean of {n} compensated runs" if n > 1 else "one compensated run"
     short = ""
     if sizes.zro_record_s < P.ZRO_RECORD_S:
         short = (
-            f"; the record is {sizes.zro_record_s:g} s, not the paper's 3600 s, shorter "
-            "than the drift's 300 s correlation time, so the std is lower than an hour's"
+            f"; the record is {sizes.zro_record_s:g} s, not the paper's 3600 s: the warm-up "
+            "moves less in it, so the std and the Allan floor are not the hour's"
         )
+    cf_raw, cf_comp = closed_form(False), closed_form(True)
+    warm = f"{paper_warmup_c():.2f} K, τ_w = {WARMUP_TIME_S:g} s"
 
     def note(key):
         return raw[key] or next((c[key] for c in comp if c[key]), "")
+
+    def bi_note(cf, which):
+        return (
+            f"Allan minimum / 0.664 (IEEE 952); {which}: the white noise meeting the warm-up "
+            f"trend, closed form {cf['bi_dph']:.3g} °/h at τ = {cf['bi_tau_s']:.2g} s (full "
+            "hour); no flicker term (B = 0): the trend alone already reaches Fig. 17's floor"
+        )
 
     rows = [
         Row(
@@ -160,7 +187,7 @@ def fig16_17_zro(
             raw["zro_dps"],
             "deg/s",
             CAL_ZRO,
-            rec,
+            f"{rec}; the warm-up moves the hour's mean by {cf_raw['zro_shift_dps']:+.3f} °/s",
         ),
         Row(
             "Fig. 16",
@@ -169,7 +196,7 @@ def fig16_17_zro(
             mean("zro_dps"),
             "deg/s",
             CAL_ZRO,
-            avg,
+            f"{avg}; the warm-up moves the hour's mean by {cf_comp['zro_shift_dps']:+.3f} °/s",
         ),
         Row(
             "Fig. 16",
@@ -177,8 +204,9 @@ def fig16_17_zro(
             P.BIAS_STABILITY_RAW_DPH,
             raw["bs_dph"],
             "deg/h",
-            CAL_DRIFT,
-            "std of the 1 s means" + short,
+            CAL_WARMUP,
+            f"std of the 1 s means; warm-up {warm} (closed form {cf_raw['bs_dph']:.3g} °/h)"
+            + short,
         ),
         Row(
             "Fig. 16",
@@ -187,8 +215,8 @@ def fig16_17_zro(
             mean("bs_dph"),
             "deg/h",
             None,
-            f"{avg}; the compensator tracks the drift only below 1/(2π T_c) = 0.06 Hz, so "
-            "the drift's faster part stays, with the white noise" + short,
+            f"{avg}; the same warm-up through Fig. 18's −0.003 °/s/°C (closed form "
+            f"{cf_comp['bs_dph']:.3g} °/h): the tempcos' ratio is 3, Fig. 16's 4.5" + short,
         ),
         Row(
             "Fig. 17",
@@ -197,7 +225,8 @@ def fig16_17_zro(
             raw["arw"],
             "deg/h/rtHz",
             CAL_ARW,
-            "−½ line of the overlapping ADEV at τ = 1 s" + raw["arw_note"],
+            "−½ line of the overlapping ADEV at τ = 1 s (FTR crossover "
+            f"{scenario.ZRO_FTR_CROSSOVER_HZ:g} Hz, 0.1 s means)" + raw["arw_note"],
         ),
         Row(
             "Fig. 17",
@@ -215,8 +244,7 @@ def fig16_17_zro(
             raw["bi"],
             "deg/h",
             None,
-            "Allan minimum / 0.664 (IEEE 952); the model has no "
-            "flicker noise, the floor is white noise meeting the delay drift" + raw["bi_note"],
+            bi_note(cf_raw, "raw") + raw["bi_note"],
         ),
         Row(
             "Fig. 17",
@@ -225,8 +253,7 @@ def fig16_17_zro(
             mean("bi"),
             "deg/h",
             None,
-            "as above; compensated, the floor is set by the record length (white noise only)"
-            + note("bi_note"),
+            bi_note(cf_comp, "compensated, the trend a third") + note("bi_note"),
         ),
     ]
     series = {
@@ -236,6 +263,10 @@ def fig16_17_zro(
         "raw_adev": raw["adev"],
         "comp_taus": comp[0]["taus"],
         "comp_adev": comp[0]["adev"],
+        "raw_adev_lo": raw["adev_lo"],
+        "raw_adev_hi": raw["adev_hi"],
+        "comp_adev_lo": comp[0]["adev_lo"],
+        "comp_adev_hi": comp[0]["adev_hi"],
     }
     settings = {
         "record_s": sizes.zro_record_s,

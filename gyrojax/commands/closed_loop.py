@@ -69,8 +69,8 @@ def register(subparsers) -> None:
         "--noise",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="force, pick-off and delay-drift noise, or with --no-noise none of them (the "
-        "ADC still rounds) (default: --noise; with --like the sidecar's)",
+        help="force and pick-off noise and the noise terms below, or with --no-noise none of "
+        "them (the ADC still rounds) (default: --noise; with --like the sidecar's)",
     )
     p.add_argument(
         "--no-compensation",
@@ -93,8 +93,111 @@ def register(subparsers) -> None:
         "has 15 columns, about 250 bytes a row: at 1 kHz an hour is 3.6 M rows, "
         "about 0.9 GB; a larger decimation shrinks it in proportion (2000: 0.09 GB)",
     )
+    terms = p.add_argument_group(
+        "noise terms (IEEE Std 952; each replaces the scenario's or sidecar's value; "
+        "docs/design.md §4)"
+    )
+    terms.add_argument(
+        "--bias-instability-dph",
+        type=_nonnegative_float,
+        default=None,
+        metavar="B",
+        help="flicker (1/f) rate noise of bias instability B, deg/h (Allan floor 0.664 B); "
+        "turns the rate-noise state on",
+    )
+    terms.add_argument(
+        "--flicker-corners-hz",
+        type=positive_float,
+        nargs=2,
+        default=None,
+        metavar=("LOW", "HIGH"),
+        help="lowest and highest corner of the flicker generator (default 1e-4 1)",
+    )
+    terms.add_argument(
+        "--rate-random-walk-dph-rth",
+        type=_nonnegative_float,
+        default=None,
+        metavar="K",
+        help="rate random walk K, deg/h/sqrt(h); turns the rate-noise state on",
+    )
+    terms.add_argument(
+        "--warmup-c",
+        type=float,
+        default=None,
+        metavar="A",
+        help="switch-on warm-up: the device is A (1 - exp(-t/tau_w)) K warmer (the zro "
+        "scenario's is calibrated to Fig. 16); turns the per-row plant on",
+    )
+    terms.add_argument(
+        "--warmup-time-s",
+        type=_nonnegative_float,
+        default=None,
+        metavar="TAU_W",
+        help="the warm-up's time constant tau_w, s (0: a step at switch-on)",
+    )
+    terms.add_argument(
+        "--delay-drift-s",
+        type=_nonnegative_float,
+        default=None,
+        metavar="S",
+        help="stationary rms of the loop delay's Gauss-Markov drift, s (default 0); turns "
+        "the per-row plant on",
+    )
     add_progress(p)
     p.set_defaults(func=run)
+
+
+def _nonnegative_float(text: str) -> float:
+    """An argparse `type` for a finite value >= 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (value >= 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return value
+
+
+NOISE_TERM_FLAGS = {
+    "bias_instability_dph": "bias_instability_dph",
+    "rate_random_walk_dph_rth": "rate_random_walk_dph_rth",
+    "warmup_c": "warmup_c",
+    "warmup_time_s": "warmup_time_s",
+    "delay_drift_s": "delay_drift_s",
+}
+"""`NoiseParams` fields by the argparse destination of their flag."""
+
+
+def with_noise_terms(sc, args):
+    """`sc` with the noise-term flags applied, the config switched on where they need it.
+
+    B or K turn on `LoopConfig.rate_noise`, a warm-up or a delay drift
+    `time_varying_plant`; `check_noise_terms` (in the driver) refuses the rest.
+    """
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    changes = {f: getattr(args, d) for d, f in NOISE_TERM_FLAGS.items()}
+    changes = {f: v for f, v in changes.items() if v is not None}
+    if args.flicker_corners_hz is not None:
+        low, high = args.flicker_corners_hz
+        changes["flicker_corner_low_hz"], changes["flicker_corner_high_hz"] = low, high
+    if not changes:
+        return sc
+    if not sc.config.noise:
+        raise UsageError(
+            "--no-noise with a noise-term flag: the terms are simulated only with noise on"
+        )
+    noise = sc.params.noise
+    for field, value in changes.items():
+        noise = eqx.tree_at(lambda n, f=field: getattr(n, f), noise, jnp.asarray(float(value)))
+    config = sc.config
+    if float(noise.bias_instability_dph) > 0 or float(noise.rate_random_walk_dph_rth) > 0:
+        config = config.with_(rate_noise=True)
+    if float(noise.warmup_c) != 0 or float(noise.delay_drift_s) > 0:
+        config = config.with_(time_varying_plant=True)
+    params = eqx.tree_at(lambda p: p.noise, sc.params, noise)
+    return dataclasses.replace(sc, config=config, params=params)
 
 
 def like_scenario(args):
@@ -158,6 +261,7 @@ def run(args) -> int:
         seed = 0 if args.seed is None else args.seed
         if args.decimation is not None:
             sc = dataclasses.replace(sc, config=sc.config.with_(decimation=args.decimation))
+    sc = with_noise_terms(sc, args)
     if sc.config.n_rows < 1:
         raise UsageError(
             f"--duration-s {args.duration_s:g} s is shorter than one telemetry row "
