@@ -246,13 +246,14 @@ FX_TEMPCO_PPM_PER_C = -30.0
 QX_TEMPCO_PER_C = -0.003
 """Q falls with temperature (thermoelastic and gas damping); −0.3 %/°C."""
 DELAY_DRIFT_S = 0.0
-"""No stationary drift of τ by default. Fig. 17 bounds it: a Gauss–Markov drift of rms
-σ_τ (300 s) reads through the quadrature leakage (dZRO/dδ = −325 °/h per degree of lock
+r"""No stationary drift of τ by default. Fig. 17 bounds it: a Gauss–Markov drift of rms
+σ_τ (300 s) reads through the quadrature leakage (dZRO/dδ = −323 °/h per degree of lock
 phase, Eq. 17 with the calibrated k) as a rate of rms 0.40 °/h per ns, whose Allan
-variance below 300 s is a random walk's, $2\\sigma^2\tau/3T_c$; at the raw curve's
-minimum (τ ≈ 11 s) the warm-up and the white noise already reach Fig. 17's floor, so the
-drift must add less than its χ² scatter (a few %): σ_τ ≲ 1 ns, under 1 °/h of Fig. 16's
-23.3 °/h (`drift_allan_bound_s`, docs/design.md §9). The machinery stays (tests, studies)."""
+variance below 300 s is a random walk's, $2\sigma^2\tau/3T_c$; at the raw curve's
+minimum (τ ≈ 10 s) the warm-up and the white noise already reach Fig. 17's floor, so the
+drift must add less than the estimate's 1σ scatter there: σ_τ ≤ 1.2 ns, 0.5 °/h of
+Fig. 16's 23.3 °/h (`delay_drift_allan_bound_s`, docs/design.md §9). The machinery
+stays (`NoiseParams.delay_drift_s`, `--delay-drift-s`)."""
 DELAY_DRIFT_TIME_S = 300.0
 
 
@@ -517,6 +518,38 @@ def paper_warmup_c(sample_rate_hz: float = 200_000.0) -> float:
         per_kelvin, WARMUP_TIME_S, ZRO_WARMUP_S, ZRO_RECORD_S, paper.ZRO_SAMPLE_S
     )
     return float(np.sqrt(paper.BIAS_STABILITY_RAW_DPH**2 - PAPER_ARW_DPH_RTHZ**2) / unit)
+
+
+def delay_drift_allan_bound_s(sample_rate_hz: float = 200_000.0) -> float:
+    r"""The largest stationary delay drift (rms, s; `DELAY_DRIFT_TIME_S`) Fig. 17 leaves room for.
+
+    The drift $\sigma_\tau$ moves the raw lock phase by $\sigma_\delta = 360^\circ f_x\sigma_\tau$,
+    the ZRO by $(dZRO/d\delta)\,\sigma_\delta$ ($(k\cos\delta - d\,\omega_d\sin\delta)/2\omega_x$,
+    Eq. 17), a Gauss–Markov rate (`gyrojax.noise.gauss_markov_allan_variance`). At the raw
+    curve's closed-form minimum (white noise and the warm-up, `fitting.reproduce.zro`) the
+    warm-up already puts the bias instability at the top of Fig. 17's band, so the drift may
+    add no more than the estimate's own 1σ scatter there, $\sqrt{2/\nu}$ of the variance
+    ($\nu$: Greenhall's white-noise edf of an hour of 0.1 s means).
+    """
+    from .allan import greenhall_edf
+    from .noise import gauss_markov_allan_variance, warmup_allan_variance
+
+    cal = paper_calibration(sample_rate_hz)
+    wx = 2.0 * np.pi * PAPER_FX_HZ
+    d = cal.lock_phase_raw_deg * DEG
+    slope = (cal.kxy * np.cos(d) - cal.dxy * wx * np.sin(d)) / (2.0 * wx)  # rad/s per rad
+    per_s = abs(slope) / DPS_TO_RAD * DPH_PER_DPS * (2.0 * np.pi * PAPER_FX_HZ)  # °/h per s of τ
+    amp = paper_warmup_c(sample_rate_hz) * abs(PAPER_ZRO_TEMPCO_RAW_DPS_PER_C) * DPH_PER_DPS
+    taus = np.logspace(0, 2, 201)
+    avar = PAPER_ARW_DPH_RTHZ**2 / taus + warmup_allan_variance(
+        taus, amp, WARMUP_TIME_S, ZRO_WARMUP_S, ZRO_RECORD_S
+    )
+    i = int(np.argmin(avar))
+    bins = int(round(ZRO_RECORD_S / 0.1))
+    edf = greenhall_edf(0, int(round(taus[i] / 0.1)), bins)
+    room = np.sqrt(2.0 / edf) * avar[i]
+    unit = gauss_markov_allan_variance(taus[i], per_s * 1e-9, DELAY_DRIFT_TIME_S)  # 1 ns
+    return float(1e-9 * np.sqrt(room / unit))
 
 
 def zro_design() -> dict:

@@ -15,6 +15,7 @@ from gyrojax.scenario import (
     PAPER_ARW_DPH_RTHZ,
     PAPER_ZRO_COMPENSATED_DPS,
     PAPER_ZRO_RAW_DPS,
+    PAPER_ZRO_TEMPCO_RAW_DPS_PER_C,
     paper_params,
     predicted_arw_dph_rthz,
 )
@@ -96,3 +97,46 @@ def test_angle_random_walk_matches_noise_budget():
     band = (f >= 0.1) & (f < 0.3)
     arw = np.sqrt(psd[:, band].mean() / 2.0)
     assert arw == pytest.approx(budget["total"], rel=0.2)
+
+
+@pytest.mark.slow
+def test_zro_record_reads_the_budget_arw_and_the_warmup_trend():
+    """Fig. 17's −½ region in the `zro` scenario (FTR crossover 2 Hz, warm-up on, raw):
+    two seeds × 100 s after 20 s of settling, 0.1 s means.
+
+    ARW: the −½ line fitted over τ = 0.5-5 s (`allan.angle_random_walk`) against the
+    budget 0.77 °/h/√Hz. Allowed: 3× the estimate's bound `ln_sd` (correlated points,
+    Minkowski) over √2 for the two seeds, plus 8 % for the loop: the FTR's integral loop
+    passes the white force as $1/(1 + jf/f_c)$, which at f ≈ 1/(2τ) = 1 Hz and f_c = 2 Hz
+    lowers σ by up to 1 − 1/√1.25 = 11 % at τ = 0.5 s and 1 % at 5 s; the fit weights
+    the longer τ, 8 % covers it. Trend: the 1 s means' least-squares slope is the warm-up's
+    closed-form slope $a e^{-t/\\tau_w}/\\tau_w$ at the record's middle (the curvature over
+    100 s changes it by < 0.2 %) within 4σ of the white noise's slope estimate
+    (σ = N√(12/T³) for 1 s means of white density N).
+    """
+    from gyrojax import allan
+    from gyrojax.scenario import WARMUP_TIME_S, build_scenario, paper_warmup_c
+
+    settle, record = 20.0, 100.0
+    sc = build_scenario("zro", duration_s=settle + record, compensation=False)
+    keys = jax.random.split(jax.random.PRNGKey(17), 2)
+    tel = jax.jit(jax.vmap(lambda k: run_closed_loop(sc.params, sc.config, k)))(keys)
+    rate = np.asarray(tel.rate_dps)[:, int(settle * 1000) :] * 3600.0  # °/h, 1 kHz rows
+    tenth = rate.reshape(2, -1, 100).mean(axis=2)
+    fits = [
+        allan.angle_random_walk(
+            allan.overlapping_adev(r, 10.0), rate_unit="deg/h", fit_range=(0.5, 5.0)
+        )
+        for r in tenth
+    ]
+    arw = np.exp(np.mean([np.log(f.density) for f in fits]))
+    ln_sd = np.mean([f.ln_sd for f in fits]) / np.sqrt(2.0)
+    n = PAPER_ARW_DPH_RTHZ
+    assert abs(np.log(arw / n)) < 3.0 * ln_sd + 0.08, (arw, ln_sd)
+    one_s = rate.reshape(2, -1, 1000).mean(axis=2)
+    t = settle + 0.5 + np.arange(one_s.shape[1])
+    slopes = np.polyfit(t, one_s.T, 1)[0]
+    a = paper_warmup_c() * PAPER_ZRO_TEMPCO_RAW_DPS_PER_C * 3600.0
+    expect = a * np.exp(-(settle + record / 2) / WARMUP_TIME_S) / WARMUP_TIME_S
+    sd = n * np.sqrt(12.0 / record**3)
+    np.testing.assert_allclose(slopes, expect, atol=4.0 * sd)
