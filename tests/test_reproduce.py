@@ -210,3 +210,51 @@ def test_reproduce_help_imports_no_jax():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert "scale-factor" in out.stdout and "--quick" in out.stdout
+
+
+@pytest.mark.slow
+def test_fig15_loop_is_linear_and_the_tone_leak_is_a_line():
+    """docs/design.md §9's argument why the loop shows no Fig. 15 nonlinearity, measured.
+
+    Noise off, compensator on (as the `scale-factor` preset), rates 0, ±50, ±200 °/s for
+    5 s each, read over each dwell's second half. The least-squares residual is below
+    10 ppm of full scale (measured 4.9 and 1.5; the paper's 27-126): the FTR has settled
+    (it decays at ≥ 4.5 rad/s, e^{-11} of a step after 2.5 s) and the ADC's rounding is
+    the rest. The reference tone's Coriolis leak is a line at Δf_r = 80 Hz in the rate
+    output that grows with Ω (a proportional line gives 4× from 50 to 200 °/s; the
+    zero-rate line, 4e-6 °/s, the tone's own leak and the rounding, adds or subtracts:
+    more than 3× asserted) and stays below 1e-6 of the rate (measured 1.9e-7): of zero
+    mean over a dwell, and even fully rectified below 1 ppm, against the paper's 126.
+    """
+    from gyrojax.loop import Environment, LoopConfig
+    from gyrojax.scenario import constant_environment, paper_params
+
+    start, dwell, rates = 6.0, 5.0, [0.0, 50.0, -50.0, 200.0, -200.0]
+    times = [0.0] + [start + i * dwell for i in range(len(rates) - 1)]
+    cfg = LoopConfig(duration_s=start + (len(rates) - 1) * dwell, noise=False)
+    env = constant_environment()
+    env = Environment(np.array(times), np.array(rates), env.temperature_times_s, env.temperature_c)
+    design = {"compensation_on_s": 1.0, "compensator_time_constant_s": 0.5}
+    params = paper_params(cfg, environment=env, design=design)
+    tel = jax.tree.map(
+        np.asarray, jax.jit(lambda p: run_closed_loop(p, cfg, jax.random.PRNGKey(0)))(params)
+    )
+    windows = [(0.5 * start, start)] + [
+        (start + (i + 0.5) * dwell, start + (i + 1) * dwell) for i in range(len(rates) - 1)
+    ]
+    means, lines = [], []
+    for lo, hi in windows:
+        w = (tel.time_s > lo) & (tel.time_s <= hi)
+        means.append(tel.rate_out[w].mean())
+        y = tel.rate_dps[w] - tel.rate_dps[w].mean()
+        f = np.fft.rfftfreq(y.size, 1e-3)
+        spectrum = np.abs(np.fft.rfft(y)) * 2.0 / y.size
+        k = int(np.argmin(np.abs(f - 80.0)))
+        lines.append(spectrum[k - 1 : k + 2].max())
+    r, out = np.array(rates), np.array(means)
+    for limit in (50.0, 200.0):
+        m = np.abs(r) <= limit
+        k, b = np.polyfit(r[m], out[m], 1)
+        assert np.abs(out[m] - (k * r[m] + b)).max() / (abs(k) * limit) < 10e-6
+    assert min(lines[3], lines[4]) > 3.0 * max(lines[1], lines[2])
+    assert max(lines[3], lines[4]) / 200.0 < 1e-6
