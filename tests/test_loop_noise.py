@@ -26,8 +26,8 @@ T_ON = 4.0  # compensator switch-on: drive and FTR settled (slowest pole 2.3 rad
 
 @pytest.fixture(scope="module")
 def five_seeds():
-    """The paper's default instrument, noise and delay drift on, compensator on at 4 s
-    with the default T_c = 2.5 s, five seeds (vmap over keys), 18 s."""
+    """The paper's default instrument, noise on (no delay drift: `DELAY_DRIFT_S` = 0),
+    compensator on at 4 s with the default T_c = 2.5 s, five seeds (vmap over keys), 18 s."""
     cfg = LoopConfig(duration_s=18.0, noise=True, compensation=True, time_varying_plant=True)
     params = paper_params(cfg, design={"compensation_on_s": T_ON})
     keys = jax.random.split(jax.random.PRNGKey(2026), 5)
@@ -39,14 +39,13 @@ def five_seeds():
 def test_five_runs_settle_together(five_seeds):
     """Fig. 13: five runs settle within 0.1° of each other, in ≈10 s.
 
-    The runs differ through their delay drift (58 ns rms, 300 s correlation, from zero
-    at t = 0: ≈0.025° rms of φ0 after 18 s) and noise (1e-4° rms after the 7 Hz LPF and
-    the integrator). Settling: the last exit from a ±2 % band around the final value
+    The runs differ through their noise (1e-4° rms of φ0 after the 7 Hz LPF and the
+    integrator; the 58 ns delay drift this test once allowed for, ≈0.025° after 18 s, is
+    no longer in the instrument). Settling: the last exit from a ±2 % band around the final value
     (the mean of the last 2 s), 9 s for a first-order loop of T_c = 2.5 s with the LPF;
     7-12 s accepted as "≈10 s". Each run sits within 0.06° of its own fixed point
     (`analytic.compensator_fixed_point_deg` at its true delay): the loop's residual
-    transient after 14 s (5.5° e^{-14/2.5} = 0.02°), its lag behind the drift and the
-    LPF leakage bias (+0.005°).
+    transient after 14 s (5.5° e^{-14/2.5} = 0.02°) and the LPF leakage bias (+0.005°).
     """
     cfg, params, tel = five_seeds
     final = tel.comp_phase_deg[:, -2000:].mean(axis=1)
@@ -66,8 +65,8 @@ def test_zero_rate_output_before_and_after(five_seeds):
     """ZRO -0.71 → -0.21 °/s (Fig. 16), the calibration of `gyrojax.scenario`.
 
     Before: the mean over the second before switch-on; after: the last 2 s. Allowed
-    0.01 °/s: the drift moves the raw ZRO by 0.09 °/s per degree of lock phase, i.e.
-    0.002 °/s for 0.025°, and the white noise averages to 2e-4 °/s in 1 s.
+    0.01 °/s: the compensator's residual transient moves the ZRO by 0.09 °/s per degree
+    of lock phase (0.002 °/s for 0.02°), and the white noise averages to 2e-4 °/s in 1 s.
     """
     cfg, params, tel = five_seeds
     before = tel.rate_dps[:, int(T_ON * 1000) - 1000 : int(T_ON * 1000)].mean(axis=1)
