@@ -335,7 +335,9 @@ def fig15_scale_factor(
     dwell = f"{sizes.scale_factor_dwell_s:g} s dwells, second half averaged"
     nl_note = (
         "max |residual| of the least-squares line over the full-scale output; the "
-        "model's only nonlinearity is Ω's own (tiny) and what the FTR has not settled"
+        "simulated loop is linear (noise-free: 4.9 ppm within ±50 °/s, 1.5 within ±200), "
+        "this is the dwell means' noise (≈2 ppm of ±50 °/s per 5 s mean) and settling; the paper's converters' nonlinearity is not "
+        "modelled (docs/design.md §9)"
     )
     rows = [
         Row(
@@ -391,8 +393,9 @@ def fig15_scale_factor(
             fig["comp"][2],
             "ppm",
             None,
-            "the paper's rise is the reference tone leaking "
-            "through its LPF at high rates; " + nl_note,
+            "the paper's rise is the reference tone leaking through its LPF at high rates: "
+            "in the model that leak is an 80 Hz line of 1.9e-7·Ω, linear and of zero mean, "
+            "so it adds nothing; " + nl_note,
         ),
     ]
     series = {
