@@ -336,8 +336,8 @@ def fig15_scale_factor(
     nl_note = (
         "max |residual| of the least-squares line over the full-scale output; the "
         "simulated loop is linear (noise-free: 4.9 ppm within ±50 °/s, 1.5 within ±200), "
-        "this is the dwell means' noise (≈2 ppm of ±50 °/s per 5 s mean) and settling; the paper's converters' nonlinearity is not "
-        "modelled (docs/design.md §9)"
+        "this is the dwell means' noise (≈2 ppm of ±50 °/s per 5 s mean) and settling; "
+        "the paper's converters' nonlinearity is not modelled (docs/design.md §9)"
     )
     rows = [
         Row(
