@@ -169,8 +169,8 @@ def fig16_17_zro(
     cf_raw, cf_comp = closed_form(False), closed_form(True)
     warm = f"{paper_warmup_c():.2f} K, τ_w = {WARMUP_TIME_S:g} s"
 
-    def note(key):
-        return raw[key] or next((c[key] for c in comp if c[key]), "")
+    def note(key):  # a compensated row's note: the compensated runs' own
+        return next((c[key] for c in comp if c[key]), "")
 
     def bi_note(cf, which):
         return (
