@@ -104,7 +104,7 @@ def test_adjoint_gram_matches_reverse_mode_and_duality(case):
     (one reverse pass of the whole scan, the pullbacks stored): $\\sum_k \\sigma_k^2 g_{ik}
     g_{jk}$ is the Gram matrix. Both are float64 sums of the same products in other
     orders: 1e-9 of the diagonal's scale. Duality: $\\langle L^\\top U, w_k\\rangle$ from
-    the adjoint sweep equals $U L w_k$ from `linear_realisations`' forward tangents to
+    the adjoint sweep equals $U L w_k$ from `linear_realisations`' tangent lanes to
     the same 1e-9 of $\\|U\\|\\|Lw_k\\|$.
     """
     model, cfg, theta, params, key, w = case
@@ -128,7 +128,13 @@ def test_adjoint_gram_matches_reverse_mode_and_duality(case):
     scale = np.sqrt(np.outer(np.diag(direct), np.diag(direct)))
     assert np.all(np.abs(gram - direct) <= 1e-9 * scale), (gram, direct)
 
-    real = np.asarray(linear_realisations(params, model.config, ch, var, seed, probes))
+    mean, real = linear_realisations(params, model.config, ch, var, seed, probes)
+    real = np.asarray(real)
+    # Lane 0 is the noise-free run (the fit's mean, from it): the primal's arithmetic
+    # with the lanes' matrix products, equal to round-off (1e-9 of each channel's range).
+    primal = np.asarray(model.predict(theta))
+    span = np.ptp(primal, axis=1)[:, None]
+    assert np.all(np.abs(np.asarray(mean) - primal) <= 1e-9 * span)
     forward = np.einsum("icn,kcn->ik", np.asarray(u), real)
     bound = 1e-9 * np.sqrt(np.sum(np.asarray(u) ** 2, axis=(1, 2)))[:, None]
     bound = bound * np.sqrt(np.sum(real**2, axis=(1, 2)))[None, :]

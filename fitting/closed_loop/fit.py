@@ -429,14 +429,21 @@ def fit_closed_loop(
         )
     theta = np.asarray(out.theta)
     step_sigma = float(out.final_step_sigma)
+    cfg = recording.config
+    given = realisations is not None
+    unsupported = linear_noise_supported(cfg)
+    linear = covariance == "linearised" and not given and noise_runs > 0 and cfg.noise
     # The residual at the final point (one primal run) with the last Jacobian: within
-    # `atol` std the model is linear far below the noise.
-    predicted = model.predict(theta)
+    # `atol` std the model is linear far below the noise. The linearised covariance's
+    # probes run on lanes beside that primal run (one program, one run).
+    if linear and unsupported is None:
+        predicted, real, _ = linearised_noise(model, cfg, theta, LINEAR_PROBES, seed)
+    else:
+        predicted = model.predict(theta)
     res = (predicted[:, window] - data) / sigma[:, None]
     hac, bw = _hac_covariance(ev, res)
     a_inv = np.linalg.inv(ev.hessian)
     naive = a_inv * float(np.sum(res**2)) / max(res.size - len(theta), 1)
-    cfg = recording.config
     notes = []
     limited = _rows_at_a_limit(recording, window)
     if limited.size:
@@ -447,18 +454,15 @@ def fit_closed_loop(
             f"there and the fit may stop off the optimum; keep the setpoint program inside "
             f"what the drive limit can hold"
         )
-    given = realisations is not None
     time_s = np.asarray(recording["time_s"])[window]
     tails = _level_tails(channels, time_s, levels)
     tail_var = None
     method_used = "newey-west"
-    unsupported = linear_noise_supported(cfg)
-    linear = covariance == "linearised" and not given and noise_runs > 0 and cfg.noise
     if linear and unsupported is not None:
         notes.append(f"the linearised covariance does not carry {unsupported}: simulated runs")
         linear = False
     if linear:
-        cov, ratio = _linearised_covariance(model, cfg, theta, ev, res, sigma, window, a_inv, seed)
+        cov, ratio = _linearised_covariance(model, cfg, theta, ev, res, sigma, window, a_inv, real)
         method = (
             "the score's covariance through the linearised loop (force, pick-off and ADC noise)"
         )
@@ -576,22 +580,21 @@ def _simulated_covariance(ev: _Evaluation, res, realisations, a_inv):
     return a_inv @ omega @ a_inv, kappa
 
 
-def _linearised_covariance(model, cfg, theta, ev: _Evaluation, res, sigma, window, a_inv, seed):
+def _linearised_covariance(model, cfg, theta, ev: _Evaluation, res, sigma, window, a_inv, real):
     r"""$A^{-1}\,\mathrm{Cov}(S)\,A^{-1}$ with the noise through the linearised loop.
 
     $S_i = \sum_c \sqrt{\kappa_c} \sum_n J_{cni}\, e_{cn}/\sigma_c$ is linear in the
     channels' noise $e = L w$, so $\mathrm{Cov}(S)$ is the Gram matrix of the cotangents
     $U_i = \sqrt{\kappa_c} J_{c\cdot i}/\sigma_c$ (`linearised_noise`, exact); $\kappa_c$
     is the data residual's variance over that of `LINEAR_PROBES` tangent-linear
-    realisations (as `_simulated_covariance` scales its runs), read first.
+    realisations `real` (probes, C, rows; as `_simulated_covariance` scales its runs).
 
     **Returns:** `(covariance, kappa)`.
     """
     n_ch, rows, p = ev.jacobian.shape
-    real, _ = linearised_noise(model, cfg, theta, LINEAR_PROBES, seed)
     real = real[:, :, window] / sigma[None, :, None]
     kappa = np.mean(res**2, axis=1) / np.maximum(np.mean(real**2, axis=(0, 2)), 1e-300)
     u = np.zeros((p, n_ch, model.config.n_rows))
     u[:, :, window] = np.transpose(ev.jacobian * (np.sqrt(kappa) / sigma)[:, None, None], (2, 0, 1))
-    _, omega = linearised_noise(model, cfg, theta, 0, cotangents=u)
+    *_, omega = linearised_noise(model, cfg, theta, 0, cotangents=u)
     return a_inv @ omega @ a_inv, kappa

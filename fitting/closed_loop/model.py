@@ -173,18 +173,21 @@ def linearised_noise(model: ClosedLoopModel, recording_config: LoopConfig, theta
 
     The loop linearised about the model's noise-free run at $\theta$, driven by the
     recording's force, pick-off and ADC-rounding noise (`gyrojax.loop.noise_response`;
-    `linear_noise_supported(recording_config)` must be None): `probes` tangent-linear
-    realisations $e_k$ (probes, C, rows; None for 0) and, given `cotangents` $U$
-    (m, C, rows), the exact $\mathrm{Cov}(U e)$ (m, m) (else None). On the host.
+    `linear_noise_supported(recording_config)` must be None): with `probes` > 0 the
+    noise-free channels (C, rows; `predict` to round-off) and `probes` tangent-linear
+    realisations $e_k$ (probes, C, rows) from one run on lanes (else None, None); given
+    `cotangents` $U$ (m, C, rows), the exact $\mathrm{Cov}(U e)$ (m, m) (else None). On
+    the host: `(mean, realisations, gram)`.
     """
     from gyrojax.loop.noise_response import linear_realisations, noise_gram, noise_variances
 
     params = model.params_at(theta)
     var = noise_variances(params, recording_config)
     cfg, ch = model.config, model.channels
-    real = gram = None
+    mean = real = gram = None
     if probes:
-        real = np.asarray(linear_realisations(params, cfg, ch, var, jnp.uint64(seed), probes))
+        mean, real = linear_realisations(params, cfg, ch, var, jnp.uint64(seed), probes)
+        mean, real = np.asarray(mean), np.asarray(real)
     if cotangents is not None:
         gram = np.asarray(noise_gram(params, cfg, ch, jnp.asarray(cotangents), var))
-    return real, gram
+    return mean, real, gram

@@ -47,6 +47,7 @@ def linear_noise_supported(config: LoopConfig) -> str | None:
     return None
 
 
+@functools.partial(jax.jit, static_argnums=1)
 def noise_variances(params: LoopParams, config: LoopConfig):
     """Per-sample variances (4,) of the additive noise of a run of `config` at T(0).
 
@@ -61,10 +62,14 @@ def noise_variances(params: LoopParams, config: LoopConfig):
     return var
 
 
-def _rows(params, config, channels, unroll=1):
-    """The constant-plant run as `row(state, noise, n) -> (state, channels)` and its start."""
+def _check_noise_free(config: LoopConfig) -> None:
     if config.noise or config.time_varying_plant:
         raise ValueError("the linear noise response needs a noise-free, constant-plant config")
+
+
+def _rows(params, config, channels, unroll=1):
+    """The constant-plant run as `row(state, noise, n) -> (state, channels)` and its start."""
+    _check_noise_free(config)
     rc = run_constants(params, config, jax.random.PRNGKey(0))
     g0 = start_groups(rc, config, initial_state(params, config))
     kern0, omega0 = g0.kernels, g0.omega
@@ -110,28 +115,28 @@ def _probe_noise(config, variances, seed, n, probes):
 @functools.partial(jax.jit, static_argnums=(1, 2, 5))
 def linear_realisations(params: LoopParams, config: LoopConfig, channels, variances, seed,
                         probes: int):  # fmt: skip
-    r"""`probes` realisations $L w_k$ of the channels' linear noise response, (probes, C, rows).
+    r"""The noise-free channels (C, rows) and `probes` realisations $L w_k$ of their linear
+    noise response (probes, C, rows), from one run on tangent lanes.
 
     $w_k$ has the per-sample `variances` (4,) (`noise_variances`), ±σ with equal odds
-    (second moments are what the covariance reads); `seed` a uint64. `params`,
+    (second moments are what the covariance reads); `seed` a uint64. Lane $k$ of
+    `tangent.closed_loop_lanes` carries zero parameter tangents and the additive noise
+    $w_k$, so it is the tangent-linear response at the noise-free run (lane 0). `params`,
     `config`: the noise-free run (`config.noise` False, constant plant); `channels`:
     `Telemetry` names (static).
     """
-    row, state0 = _rows(params, config, channels)
-    zero = jnp.zeros(_shape(config))
+    from .tangent import closed_loop_lanes
 
-    def forward(carry, n):
-        state, tstate = carry
+    _check_noise_free(config)
+    zero = jax.tree.map(lambda a: jnp.zeros((probes, *jnp.shape(a)), jnp.result_type(a)), params)
+
+    def noise_lanes(n):
         w = _probe_noise(config, variances, seed, n, probes)
-        (new, _), (dnew, dch) = jax.vmap(
-            lambda ts, tw: jax.jvp(lambda s, x: row(s, x, n), (state, zero), (ts, tw)),
-            out_axes=(None, 0),
-        )(tstate, w)
-        return (new, dnew), dch
+        return jnp.moveaxis(jnp.concatenate([jnp.zeros_like(w[:1]), w]), 1, 0)
 
-    tstate0 = jax.tree.map(lambda a: jnp.zeros((probes, *a.shape), a.dtype), state0)
-    _, real = jax.lax.scan(forward, (state0, tstate0), jnp.arange(config.n_rows))
-    return jnp.moveaxis(real, 0, 2)
+    tel, d = closed_loop_lanes(params, config, jax.random.PRNGKey(0), zero, noise_lanes)
+    mean = jnp.stack([getattr(tel, c) for c in channels])
+    return mean, jnp.stack([getattr(d, c) for c in channels], axis=1)
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2, 6))

@@ -306,8 +306,14 @@ def _carrier_tangent(c0, dc, config, dds, f, phi0, ddds, df, dphi0):
 # --- the run on lanes ----------------------------------------------------------------
 
 
-def closed_loop_lanes(params: LoopParams, config: LoopConfig, key, tangents: LoopParams):
+def closed_loop_lanes(params: LoopParams, config: LoopConfig, key, tangents: LoopParams,
+                      noise_lanes=None):  # fmt: skip
     """`run_closed_loop` and its derivatives along `tangents` (leading axis k), on lanes.
+
+    `noise_lanes(n)`, when given, is row $n$'s additive noise on every lane, shape
+    (dec/M, 1+k, M, 4) (lane 0 the primal's), in place of the drawn noise: with zero
+    `tangents` and lane 0 zero, lane $i$ is the linear response to noise lane $i$
+    (`noise_response.linear_realisations`).
 
     **Returns:** `(telemetry, derivatives)` as `closed_loop_jvp`. Not for a
     `time_varying_plant` (`closed_loop_jvp` falls back to `jax.jvp` there).
@@ -388,7 +394,9 @@ def closed_loop_lanes(params: LoopParams, config: LoopConfig, key, tangents: Loo
             lambda: kernel_operands(lane_apply(kernels, plant0, omega)),
             lambda: K,
         )
-        if config.noise:
+        if noise_lanes is not None:
+            noise = noise_lanes(n)
+        elif config.noise:
             if config.noise_generator == "threefry":
                 key_n = jax.random.fold_in(rc.key_rows, n)
             else:
