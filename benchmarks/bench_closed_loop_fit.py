@@ -2,16 +2,16 @@
 
 Usage::
 
-    python benchmarks/bench_closed_loop_fit.py [--seconds S] [--repeat N] [--cli N]
-        [--baseline DIR]
+    python benchmarks/bench_closed_loop_fit.py [--seconds S] [--repeat N] [--rounds R]
+        [--cli N] [--baseline DIR]
 
 On a `pf-sweep` recording it measures (medians of `--repeat` calls after a warm-up) the
 model's primal run, its Jacobian (four forward-mode tangents) and their ratio, simulated
 noise runs, the linearised covariance's sweeps, the first call of each, and `gyrojax fit
 REC.csv` as whole processes with an empty and then a warm compilation cache.
 `--baseline DIR` (a source tree of the code before) runs every measurement for both
-trees in one invocation, alternated round by round, so that the table compares them on
-a shared machine. Writes
+trees in one invocation, alternated round by round (`--rounds` worker processes each),
+so that the table compares them on a shared machine. Writes
 `benchmarks/results/closed_loop_fit.md`.
 """
 
@@ -137,6 +137,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=None, help="pf-sweep duration (24 s)")
     ap.add_argument("--repeat", type=int, default=3, help="timed calls per measurement")
+    ap.add_argument("--rounds", type=int, default=2, help="worker processes per tree")
     ap.add_argument("--cli", type=int, default=1, help="whole-process fits per cache state")
     ap.add_argument("--baseline", type=Path, default=None, help="source tree of the code before")
     ap.add_argument("--worker", type=Path, default=None, help=argparse.SUPPRESS)
@@ -153,7 +154,18 @@ def main(argv=None) -> int:
     trees = {"this": None}
     if args.baseline is not None:
         trees = {"before": args.baseline.resolve(), "this": None}
-    inproc = {name: worker(csv, args.repeat, tree) for name, tree in trees.items()}
+    # Worker processes alternated tree by tree, round by round (a shared machine's load
+    # drifts over minutes): per measurement the median over rounds.
+    rounds = {name: [] for name in trees}
+    for _ in range(args.rounds):
+        for name, tree in trees.items():
+            rounds[name].append(worker(csv, args.repeat, tree))
+    inproc = {
+        name: {
+            key: [statistics.median(r[key][i] for r in runs) for i in range(2)] for key in runs[0]
+        }
+        for name, runs in rounds.items()
+    }
     cold = {name: [] for name in trees}
     warm = {name: [] for name in trees}
     lines_fit = {}
@@ -175,7 +187,8 @@ def main(argv=None) -> int:
         f"Python {platform.python_version()}, "
         f"jax {jax.__version__}; load average {load0:.1f} -> {load1:.1f}. pf-sweep "
         f"{sc.config.duration_s:g} s at {sc.config.sample_rate_hz:g} Hz ({steps / 1e6:.1f} M "
-        f"controller steps, {sc.config.n_rows} rows). Medians of {args.repeat}"
+        f"controller steps, {sc.config.n_rows} rows). Medians of {args.repeat} calls in "
+        f"each of {args.rounds} worker processes per tree, alternated"
         + (f"; `before` is {args.baseline}, run in the same invocation." if args.baseline else "."),
         "",
         f"| what | {head} |",
