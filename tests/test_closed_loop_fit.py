@@ -195,8 +195,10 @@ def test_no_pf_sweep_is_not_identified(tmp_path):
     assert main(["fit", str(tmp_path / "flat.csv")]) == 6
 
 
+@pytest.mark.slow
 def test_fit_of_a_device_unlike_the_default(tmp_path, capsys):
-    """The issue's acceptance case, through the CLI as a user runs it.
+    """The issue's acceptance case, through the CLI as a user runs it (statistical, on
+    the scenario's 24 s: slow).
 
     fx +0.7 Hz, Q −20 %, delay +1.1 µs, a new seed, the truth stripped from the sidecar:
     f within 2 mHz, Q within 0.5 %, φe within 0.02°, each within 4 reported σ.
@@ -234,8 +236,10 @@ def test_fit_of_a_device_unlike_the_default(tmp_path, capsys):
     assert "closed-loop telemetry" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_device_far_from_the_controller_centre_fits_to_round_off(tmp_path):
-    """A device the controller was not designed for, noise off and an ideal ADC.
+    """A device the controller was not designed for, noise off and an ideal ADC (a fit
+    of the scenario's 24 s: slow).
 
     fx 5.4 Hz below the controller's centre, Q +48 %, delay 3.4 µs: the PLL pulls in
     through −85° of phase error with the AGC at its limit. The recording is the model's
