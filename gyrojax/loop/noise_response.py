@@ -102,13 +102,16 @@ def _shape(config: LoopConfig):
 
 def _probe_noise(config, variances, seed, n, probes):
     """Row `n`'s probe noise (probes, dec/M, M, 4): ±σ with equal odds (Rademacher, the
-    variances of `variances`; SplitMix64 words of `seed`, one per sample)."""
+    variances of `variances`), one sign per bit of the SplitMix64 words of `seed` (64
+    samples a word: the hash is most of the probes' cost otherwise)."""
     shape = _shape(config)
-    size = int(np.prod(shape))
-    counter = (jnp.asarray(n).astype(jnp.uint64) * np.uint64(probes * size)) + np.arange(
-        probes * size, dtype=np.uint64
+    size = probes * int(np.prod(shape))
+    words = -(-size // 64)
+    counter = jnp.asarray(n).astype(jnp.uint64) * np.uint64(words) + np.arange(
+        words, dtype=np.uint64
     )
-    sign = jnp.where((splitmix64(seed, counter) >> np.uint64(63)) == 1, 1.0, -1.0)
+    bits = (splitmix64(seed, counter)[:, None] >> np.arange(64, dtype=np.uint64)) & np.uint64(1)
+    sign = jnp.where(bits.reshape(-1)[:size] == 1, 1.0, -1.0)
     return jnp.sqrt(variances) * sign.reshape(probes, *shape)
 
 
