@@ -103,7 +103,7 @@ def _shape(config: LoopConfig):
 def _probe_noise(config, variances, seed, n, probes):
     """Row `n`'s probe noise (probes, dec/M, M, 4): ±σ with equal odds (Rademacher, the
     variances of `variances`), one sign per bit of the SplitMix64 words of `seed` (64
-    samples a word: the hash is most of the probes' cost otherwise)."""
+    samples a word, a 64th of the hashes of a word per sample)."""
     shape = _shape(config)
     size = probes * int(np.prod(shape))
     words = -(-size // 64)
