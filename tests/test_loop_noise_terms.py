@@ -59,6 +59,7 @@ def _generate(noise: NoiseParams, config: LoopConfig, step_s: float, n: int, see
 # --- (a) the terms at zero change nothing --------------------------------------------
 
 
+@pytest.mark.slow
 def test_terms_at_zero_are_bit_identical_to_the_loop_without_them():
     """Default params (terms 0) without and with the rate-noise state and the warm-up's
     code path (time-varying plant, noise on): every channel bit for bit. The rate noise
@@ -226,6 +227,7 @@ def batch():
     return cfg, ps, times, jax.tree.map(np.asarray, tel)
 
 
+@pytest.mark.slow
 def test_warmup_temperature_is_the_closed_form(batch):
     """The telemetry's temperature is $T_0 + A(1-e^{-t/\\tau_w})$ at each group's start
     (the plant is re-discretised per group): to round-off."""
@@ -237,6 +239,7 @@ def test_warmup_temperature_is_the_closed_form(batch):
     assert np.all(tel.temperature_c[0] == t0_c)
 
 
+@pytest.mark.slow
 def test_warmup_acts_through_the_thermal_coefficients(batch):
     """The warm-up run is the run whose `Environment` table holds the same temperatures:
     every channel to round-off (the tables' interpolation against the closed form,
@@ -259,6 +262,7 @@ def test_warmup_acts_through_the_thermal_coefficients(batch):
     assert (warm - cold) / WARM_C == pytest.approx(PAPER_ZRO_TEMPCO_RAW_DPS_PER_C, rel=0.01)
 
 
+@pytest.mark.slow
 def test_rate_noise_reads_as_an_equivalent_input_rate(batch):
     """The flicker enters where the FTR's rate feedback does, so the rate output reads
     $\\Omega + \\Omega_n$: the difference from the baseline (the same key, the same loop)
@@ -385,6 +389,7 @@ def test_sidecar_records_the_terms_and_older_sidecars_have_them_off():
         config_from_telemetry_sidecar(meta)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("generator", ["splitmix", "threefry"])
 def test_rate_noise_stream_is_standard_normal_and_apart_from_the_rows(generator):
     """Both generators' rate-noise draws over 4000 rows × 10: mean 0 and variance 1 within

@@ -44,7 +44,7 @@ def _run_tiny(name, tmp_path):
     [
         pytest.param("sweeps", marks=pytest.mark.slow),  # two fits: ~45 s
         "compensation",
-        "zro",
+        pytest.param("zro", marks=pytest.mark.slow),
         "scale-factor",
         pytest.param("temperature", marks=pytest.mark.slow),
     ],
@@ -105,6 +105,7 @@ def test_report_files(tmp_path):
     assert set(files) == {"compensation", "table"}
 
 
+@pytest.mark.slow
 def test_streamed_run_resumes_bit_for_bit(tmp_path):
     """A streamed run interrupted after a chunk resumes from the saved state and gives the
     same bins as one uninterrupted call of run_closed_loop; a finished run recomputes
@@ -138,6 +139,7 @@ def test_streamed_run_resumes_bit_for_bit(tmp_path):
     assert other.chunks_computed == 3
 
 
+@pytest.mark.slow
 def test_runner_resumes_an_interrupted_experiment(tmp_path):
     """The ZRO experiment killed part way: the rerun resumes its streamed runs from the
     saved chunks (computes only the rest) and writes NAME.json; a third run loads it and
