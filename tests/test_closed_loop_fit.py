@@ -111,6 +111,7 @@ def test_pf_start_from_settled_levels(exact_sweep, exact_recording):
     assert abs(float(dev.loop_delay_s) - truth.loop_delay_s) < 20e-9
 
 
+@pytest.mark.slow
 def test_jacobian_matches_finite_differences(short_recording, short_sweep):
     """Forward-mode tangents of the loop against central differences, per parameter.
 

@@ -97,6 +97,7 @@ def test_tangent_response_matches_central_differences(case):
     assert np.all(np.max(np.abs(lw - d2), axis=1) <= allowance), (lw - d2, allowance)
 
 
+@pytest.mark.slow
 def test_adjoint_gram_matches_reverse_mode_and_duality(case):
     """`noise_gram` against JAX's reverse mode of the whole run, and its probes' duality.
 
