@@ -149,12 +149,15 @@ def test_import_and_main_leave_a_host_process_alone(tmp_path):
     # A program (a test worker, a notebook) that imports gyrojax.cli or calls its `main`
     # keeps its own SIGINT/SIGALRM handling: only the gyrojax command installs its handler.
     script = (
+        # The handlers it had before (Python's own, or SIG_IGN inherited from a parent
+        # started in the background) are the ones it keeps.
         "import signal\n"
+        "before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGALRM)\n"
         "import gyrojax.cli as cli\n"
-        "assert signal.getsignal(signal.SIGINT) is signal.default_int_handler\n"
+        "assert signal.getsignal(signal.SIGINT) is before[0]\n"
         "code = cli.main(['fit', 'no-such-recording.csv'])\n"
-        "assert signal.getsignal(signal.SIGINT) is signal.default_int_handler\n"
-        "assert signal.getsignal(signal.SIGALRM) is signal.SIG_DFL\n"
+        "assert signal.getsignal(signal.SIGINT) is before[0]\n"
+        "assert signal.getsignal(signal.SIGALRM) is before[1]\n"
         "print(code)\n"
     )
     proc = subprocess.run(
