@@ -97,6 +97,7 @@ def test_lanes_match_jax_forward_mode(case, lanes):
         assert np.max(np.abs(p0 - p1)) <= 1e-9 * np.max(np.abs(p0)), c
 
 
+@pytest.mark.slow
 def test_jacfwd_through_run_closed_loop(case, lanes, through_run):
     """`jax.jacfwd` (`vmap` of `jvp`) of `run_closed_loop` itself, through its
     `custom_vmap` rule (where it failed before): the lanes' numbers, to round-off."""
@@ -109,6 +110,7 @@ def test_jacfwd_through_run_closed_loop(case, lanes, through_run):
             np.testing.assert_allclose(jac[ci, :, i], ref, rtol=0, atol=1e-9 * np.max(np.abs(ref)))
 
 
+@pytest.mark.slow
 def test_jacfwd_against_central_differences(through_run):
     """`jax.jacfwd` of `run_closed_loop` against central differences of it, from rest.
 

@@ -46,6 +46,7 @@ def case():
     return model, cfg, theta, params, key, drawn_noise(params, cfg, key)
 
 
+@pytest.mark.slow
 def test_driven_run_reproduces_the_simulated_noise(case):
     """The drawn noise re-injected as an input gives the simulated run's noise.
 
@@ -66,6 +67,7 @@ def test_driven_run_reproduces_the_simulated_noise(case):
     assert np.all(np.max(np.abs(e_lin - e_sim), axis=1) <= np.maximum(1e-2 * scale, 1e-9 * signal))
 
 
+@pytest.mark.slow
 def test_tangent_response_matches_central_differences(case):
     """$L w$ (forward tangents along the drawn noise) against central differences.
 
