@@ -110,22 +110,47 @@ def run_tiers(tiers: list[str]) -> None:
             wall = time.perf_counter() - t0
             out = log.read_text(encoding="utf-8")
             rows.append(
-                f"| `python3 -m pytest {' '.join(repr(a) if ' ' in a else a for a in TIERS[tier])}`"
-                f" | {wall / 60:.1f} | {proc.returncode} | {summary_counts(out)} |"
-                f" {slowest_files(out)} |"
+                f"| {tier_command(tier)} | {measured} | {wall / 60:.1f} | {proc.returncode} |"
+                f" {summary_counts(out)} | {slowest_files(out)} |"
             )
     command = f"python benchmarks/bench_suite.py --tiers {' '.join(tiers)}"
     lines = header("Test suite wall time", command, measured)
     lines += [
         f"A fresh clone installed with `pip install -e '.[dev]'` ({install_s:.0f} s, pip's cache "
-        "warm), then each tier in it, both cores used through pytest-xdist.",
+        "warm), then each tier in it, both cores used through pytest-xdist. A tier not "
+        "timed by this invocation keeps its row from the file's previous version (its "
+        "commit column says which tree it measured).",
         "",
-        "| command | wall (min) | exit | tests | slowest files (worker-seconds) |",
-        "|---|---:|---:|---|---|",
+        "| command | commit | wall (min) | exit | tests | slowest files (worker-seconds) |",
+        "|---|---|---:|---:|---|---|",
         *rows,
+        *kept_rows(RESULTS / "suite.md", tiers),
         "",
     ]
     write(RESULTS / "suite.md", "\n".join(lines))
+
+
+def tier_command(tier: str) -> str:
+    return f"`python3 -m pytest {' '.join(repr(a) if ' ' in a else a for a in TIERS[tier])}`"
+
+
+def kept_rows(path: Path, tiers: list[str]) -> list[str]:
+    """The rows of `path`'s table for tiers other than `tiers`, in the six-column form."""
+    if not path.exists():
+        return []
+    text = path.read_text(encoding="utf-8")
+    found = re.search(r"at commit (\w+)", text)
+    old_commit = found.group(1) if found else "?"
+    timed = {tier_command(t) for t in tiers}
+    kept = []
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if not line.startswith("| `python3 -m pytest") or cells[0] in timed:
+            continue
+        if len(cells) == 5:  # a row from before the commit column
+            cells.insert(1, old_commit)
+        kept.append("| " + " | ".join(cells) + " |")
+    return kept
 
 
 def run_once(files: list[str], shape_checks: bool) -> tuple[float, float]:
