@@ -60,11 +60,14 @@ RECORDINGS = {
 
 
 # Online-compensator telemetry of the same simulated gyro (the paper scenario: drive
-# from rest, compensator switched on at 20 s, 40 s in all, noise and delay drift on),
-# logged at 100 Hz: the input of `gyrojax compare` next to chirp_20s.
+# from rest, compensator switched on at 20 s, 40 s in all, noise and a 58 ns rms delay
+# drift on; the paper's instrument has none since the noise calibration of
+# docs/design.md §9, the log keeps it so the compensator has a drift to track), logged
+# at 100 Hz: the input of `gyrojax compare` next to chirp_20s.
 TELEMETRY = {
     "online_paper": [
         "--scenario", "paper",
+        "--delay-drift-s", "58e-9",
         "--duration-s", "40",
         "--seed", "1",
         "--decimation", "2000",
