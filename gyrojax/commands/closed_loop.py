@@ -22,6 +22,7 @@ from .options import (
     add_out_stem,
     add_progress,
     add_seed,
+    nonnegative_float,
     positive_float,
     show_progress,
 )
@@ -99,7 +100,7 @@ def register(subparsers) -> None:
     )
     terms.add_argument(
         "--bias-instability-dph",
-        type=_nonnegative_float,
+        type=nonnegative_float,
         default=None,
         metavar="B",
         help="flicker (1/f) rate noise of bias instability B, deg/h (Allan floor 0.664 B); "
@@ -115,7 +116,7 @@ def register(subparsers) -> None:
     )
     terms.add_argument(
         "--rate-random-walk-dph-rth",
-        type=_nonnegative_float,
+        type=nonnegative_float,
         default=None,
         metavar="K",
         help="rate random walk K, deg/h/sqrt(h); turns the rate-noise state on",
@@ -130,14 +131,14 @@ def register(subparsers) -> None:
     )
     terms.add_argument(
         "--warmup-time-s",
-        type=_nonnegative_float,
+        type=nonnegative_float,
         default=None,
         metavar="TAU_W",
         help="the warm-up's time constant tau_w, s (0: a step at switch-on)",
     )
     terms.add_argument(
         "--delay-drift-s",
-        type=_nonnegative_float,
+        type=nonnegative_float,
         default=None,
         metavar="S",
         help="stationary rms of the loop delay's Gauss-Markov drift, s (default 0); turns "
@@ -147,25 +148,14 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def _nonnegative_float(text: str) -> float:
-    """An argparse `type` for a finite value >= 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (value >= 0 and value < float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
-    return value
-
-
-NOISE_TERM_FLAGS = {
-    "bias_instability_dph": "bias_instability_dph",
-    "rate_random_walk_dph_rth": "rate_random_walk_dph_rth",
-    "warmup_c": "warmup_c",
-    "warmup_time_s": "warmup_time_s",
-    "delay_drift_s": "delay_drift_s",
-}
-"""`NoiseParams` fields by the argparse destination of their flag."""
+NOISE_TERM_FIELDS = (
+    "bias_instability_dph",
+    "rate_random_walk_dph_rth",
+    "warmup_c",
+    "warmup_time_s",
+    "delay_drift_s",
+)
+"""`NoiseParams` fields set by a flag of the same name (`--bias-instability-dph`, ...)."""
 
 
 def with_noise_terms(sc, args):
@@ -177,8 +167,7 @@ def with_noise_terms(sc, args):
     import equinox as eqx
     import jax.numpy as jnp
 
-    changes = {f: getattr(args, d) for d, f in NOISE_TERM_FLAGS.items()}
-    changes = {f: v for f, v in changes.items() if v is not None}
+    changes = {f: getattr(args, f) for f in NOISE_TERM_FIELDS if getattr(args, f) is not None}
     if args.flicker_corners_hz is not None:
         low, high = args.flicker_corners_hz
         changes["flicker_corner_low_hz"], changes["flicker_corner_high_hz"] = low, high

@@ -74,15 +74,24 @@ def seed(text: str) -> int:
     return value
 
 
-def positive_float(text: str) -> float:
-    """An argparse `type` for a finite value > 0."""
+def _finite_float(text: str, bound: str, ok) -> float:
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (value > 0 and value < float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    if not (ok(value) and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number {bound}, got {text}")
     return value
+
+
+def positive_float(text: str) -> float:
+    """An argparse `type` for a finite value > 0."""
+    return _finite_float(text, "> 0", lambda v: v > 0)
+
+
+def nonnegative_float(text: str) -> float:
+    """An argparse `type` for a finite value >= 0."""
+    return _finite_float(text, ">= 0", lambda v: v >= 0)
 
 
 def int_at_least(low: int):
