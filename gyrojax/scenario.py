@@ -520,6 +520,19 @@ def paper_warmup_c(sample_rate_hz: float = 200_000.0) -> float:
     return float(np.sqrt(paper.BIAS_STABILITY_RAW_DPH**2 - PAPER_ARW_DPH_RTHZ**2) / unit)
 
 
+def zro_allan_variance(taus, tempco_dps_per_c: float) -> np.ndarray:
+    r"""Closed-form Allan variance ((°/h)²) of the `zro` record: the ARW budget's white
+    noise, $N^2/\tau$, plus the warm-up (`paper_warmup_c`) seen through the ZRO tempco
+    `tempco_dps_per_c` (`gyrojax.noise.warmup_allan_variance`)."""
+    from .noise import warmup_allan_variance
+
+    taus = np.asarray(taus, dtype=float)
+    amp = paper_warmup_c() * abs(tempco_dps_per_c) * DPH_PER_DPS
+    return PAPER_ARW_DPH_RTHZ**2 / taus + warmup_allan_variance(
+        taus, amp, WARMUP_TIME_S, ZRO_WARMUP_S, ZRO_RECORD_S
+    )
+
+
 def delay_drift_allan_bound_s(sample_rate_hz: float = 200_000.0) -> float:
     r"""The largest stationary delay drift (rms, s; `DELAY_DRIFT_TIME_S`) Fig. 17 leaves room for.
 
@@ -532,18 +545,15 @@ def delay_drift_allan_bound_s(sample_rate_hz: float = 200_000.0) -> float:
     ($\nu$: Greenhall's white-noise edf of an hour of 0.1 s means).
     """
     from .allan import greenhall_edf
-    from .noise import gauss_markov_allan_variance, warmup_allan_variance
+    from .noise import gauss_markov_allan_variance
 
     cal = paper_calibration(sample_rate_hz)
     wx = 2.0 * np.pi * PAPER_FX_HZ
     d = cal.lock_phase_raw_deg * DEG
     slope = (cal.kxy * np.cos(d) - cal.dxy * wx * np.sin(d)) / (2.0 * wx)  # rad/s per rad
     per_s = abs(slope) / DPS_TO_RAD * DPH_PER_DPS * (2.0 * np.pi * PAPER_FX_HZ)  # °/h per s of τ
-    amp = paper_warmup_c(sample_rate_hz) * abs(PAPER_ZRO_TEMPCO_RAW_DPS_PER_C) * DPH_PER_DPS
     taus = np.logspace(0, 2, 201)
-    avar = PAPER_ARW_DPH_RTHZ**2 / taus + warmup_allan_variance(
-        taus, amp, WARMUP_TIME_S, ZRO_WARMUP_S, ZRO_RECORD_S
-    )
+    avar = zro_allan_variance(taus, PAPER_ZRO_TEMPCO_RAW_DPS_PER_C)
     i = int(np.argmin(avar))
     bins = int(round(ZRO_RECORD_S / 0.1))
     edf = greenhall_edf(0, int(round(taus[i] / 0.1)), bins)

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from gyrojax import allan, scenario
-from gyrojax.noise import warmup_allan_variance, warmup_bias_stability, warmup_rate_means
+from gyrojax.noise import DPH_PER_DPS, warmup_bias_stability, warmup_rate_means
 from gyrojax.scenario import WARMUP_TIME_S, build_scenario, paper_warmup_c
 
 from . import published as P
@@ -41,14 +41,15 @@ def closed_form(compensation: bool) -> dict:
     `warmup_allan_variance`; the bias instability is its minimum / 0.664.
     """
     tempco = P.ZRO_TEMPCO_COMPENSATED_DPS_PER_C if compensation else P.ZRO_TEMPCO_RAW_DPS_PER_C
-    amp = paper_warmup_c() * abs(tempco) * 3600.0
+    warmup_c = paper_warmup_c()
     start, record = scenario.ZRO_WARMUP_S, scenario.ZRO_RECORD_S
+    amp = warmup_c * abs(tempco) * DPH_PER_DPS
     n = scenario.PAPER_ARW_DPH_RTHZ
     bs = warmup_bias_stability(amp, WARMUP_TIME_S, start, record, P.ZRO_SAMPLE_S, n)
     taus = np.logspace(-1, np.log10(record / 4.0), 400)
-    avar = n**2 / taus + warmup_allan_variance(taus, amp, WARMUP_TIME_S, start, record)
+    avar = scenario.zro_allan_variance(taus, tempco)
     i = int(np.argmin(avar))
-    shift = warmup_rate_means(paper_warmup_c() * tempco, WARMUP_TIME_S, start, record, record)
+    shift = warmup_rate_means(warmup_c * tempco, WARMUP_TIME_S, start, record, record)
     return {
         "bs_dph": bs,
         "bi_dph": float(np.sqrt(avar[i])) / 0.664,
