@@ -9,16 +9,20 @@ means, frequency order) exceeds $4/\sqrt{2M}$ or `chi2_dof` its 0.1 % point: a N
 (HAC) covariance, Bartlett kernel, Andrews' AR(1) bandwidth, and for a residual above the
 noise (a deterministic misfit) the bias bound $\sqrt{1 + pE/\hat\sigma^2}$ of
 `fitting.quality.discrepancy_inflation` on the iid std; each std the largest, no cap.
+Also the fit's residual diagnostics: departures from the neighbours' median (spikes),
+lag-1 correlation, and the notes that report them.
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.stats
 
+from ..covariance import robust_sigma
 from ..interfaces import AbstractQuality
 
 __all__ = ["TableQuality", "assess", "point_noise"]
@@ -270,3 +274,111 @@ def assess(f, J, r, cov_theta, n_params: int, clip: float = float("inf")):
         bias_bound=bound,
     )
     return cov_theta, cov_w, quality, inflation
+
+
+# --- the residual's diagnostics in the fit's notes (`fitting.table.fit`) -----------
+
+
+def _local_departure(res: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Each residual (in frequency order) less the median of its four neighbours, per
+    real component, mirrored at the ends, the points `out` left out of the medians: near 0
+    where the residual is smooth (a line or a gentle curve across five points), the spike
+    itself at an isolated spike."""
+    n = res.size
+    if n < 5:
+        return res
+    j = np.abs(np.arange(n)[:, None] + np.array([-2, -1, 1, 2]))
+    j = np.where(j > n - 1, 2 * (n - 1) - j, j)
+    re, im = res.real.copy(), res.imag.copy()
+    if out is not None:
+        re[out], im[out] = np.nan, np.nan
+    with warnings.catch_warnings():  # all four neighbours out: no median, no flag
+        warnings.simplefilter("ignore", RuntimeWarning)
+        d = (res.real - np.nanmedian(re[j], axis=1)) + 1j * (res.imag - np.nanmedian(im[j], axis=1))
+    return np.where(np.isfinite(d), d, 0.0)
+
+
+LOCAL_WINDOW = 8
+"""The departures from the neighbours' median are read against their robust scale over
+this many points either side (as well as the whole table's): a steep smooth residual
+leaves departures of its own curvature all along it, a spike stands out of them."""
+
+
+def _local_scale(d: np.ndarray) -> np.ndarray:
+    """`robust_sigma` of the real components of `d` within `LOCAL_WINDOW` points of each."""
+    n, w = d.size, LOCAL_WINDOW
+    if n < 2 * w + 1:
+        return np.full(n, robust_sigma(np.r_[d.real, d.imag]))
+    j = np.abs(np.arange(n)[:, None] + np.arange(-w, w + 1))
+    j = np.where(j > n - 1, 2 * (n - 1) - j, j)
+    return robust_sigma(np.concatenate([d.real[j], d.imag[j]], axis=1), axis=1)
+
+
+def _clip(r: np.ndarray, limit: float) -> np.ndarray:
+    if not limit > 0:
+        return r
+    mag = np.abs(r)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        factor = np.where(mag > limit, limit / mag, 1.0)
+    return r * factor
+
+
+def _drift_notes(rho_rows, rho_freq, limit, monotone, quality) -> list[str]:
+    widened = _widened(quality) if quality.widened else "the std are not widened"
+
+    def stat(rho, order):
+        return f"lag-1 correlation {rho:.2f} in {order} order, above the {limit:.2f} of iid noise"
+
+    rows_hi, freq_hi = rho_rows > limit, rho_freq > limit
+    if monotone and rows_hi:
+        return [
+            f"the residuals are correlated from one row to the next ({stat(rho_rows, 'row')}): "
+            f"drift between points or a model that does not describe the table; {widened}"
+        ]
+    notes = []
+    if rows_hi:
+        notes.append(
+            f"the residuals are correlated in acquisition order ({stat(rho_rows, 'row')}): "
+            f"drift between points; {widened}"
+        )
+    if freq_hi:
+        notes.append(
+            f"the residuals are correlated in frequency order ({stat(rho_freq, 'frequency')})"
+            f": the model does not describe the table (a second mode nearby, a background "
+            f"that is not constant, a peak bent by a nonlinearity?); {widened}"
+        )
+    return notes
+
+
+def _level_notes(quality) -> list[str]:
+    """The note of a residual above its noise reference (`residual-exceeds-noise`)."""
+    if "residual-exceeds-noise" not in quality.flags:
+        return []
+    q = quality
+    what = (
+        "the means of the repeated frequencies scatter about the model by more than the "
+        "repeats scatter about their means (lack of fit)"
+        if q.reference == "repeated frequencies"
+        else "the residual exceeds the point-to-point scatter of the table (second "
+        "differences in frequency order, which a smooth misfit does not reach)"
+    )
+    return [
+        f"{what}: chi2/dof = {q.chi2_dof:.4g} above its {100 * (1 - CHI2_ALPHA):g} % point "
+        f"{q.chi2_limit:.3g}; {_widened(q)}"
+    ]
+
+
+def _widened(quality) -> str:
+    return (
+        f"every std is widened ×{quality.std_inflation:.3g} (f, Q, gain: the largest; "
+        f"{_widening_method(quality)}, the unwidened std kept as std_unwidened)"
+    )
+
+
+def _widening_method(quality) -> str:
+    if quality.bias_bound > 1.0:
+        return (
+            f"the larger of Newey–West in frequency order and the bias bound of a misfit above "
+            f"the noise, ×{quality.bias_bound:.3g} on the iid std"
+        )
+    return "Newey–West in frequency order"
