@@ -5,7 +5,8 @@ shipped data do: the bundled chirp and stepped sweeps, short chirps (plain, with
 robust with a spike), the two high-order-LPF recordings of `test_fit_robustness` (exact
 and floored whitener), the steady-state baseline, the lab table and the closed-loop P-F
 start. `python tests/solver_cases.py NAME...` records them into
-`tests/data/solver_reference.json`; `tests/test_solver_reference.py` refits and compares.
+`tests/data/solver_reference.json`; `assert_matches_reference` compares a refit with it
+(in `tests/test_solver_reference.py`, or in the test that already fits that case).
 """
 
 from __future__ import annotations
@@ -19,8 +20,32 @@ import numpy as np
 
 REFERENCE = pathlib.Path(__file__).parent / "data" / "solver_reference.json"
 
+SIGMA_TOL = 1e-3
+"""Largest |θ_new − θ_old| in reported standard deviations (issue 18's bound)."""
 
-def _summary(result) -> dict:
+START_RTOL = 1e-9
+"""The P-F start has no std; both solves end where their relative step is < 1e-12
+(scipy) or the Gauss–Newton step is far below the start's own scatter: 1e-9 relative."""
+
+
+def assert_matches_reference(name: str, new: dict) -> None:
+    """`new` (a `summary`) against the answer recorded for case `name`: every parameter
+    within `SIGMA_TOL` of its reported std (`START_RTOL` relative where there is none),
+    and the time-domain fits in the same number of evaluations (the iteration is the
+    same one, only its parts moved into optimistix's descent, search and termination)."""
+    old = json.loads(REFERENCE.read_text())[name]
+    assert new["names"] == old["names"]
+    values, ref = np.asarray(new["values"]), np.asarray(old["values"])
+    if old["std"] is None:
+        np.testing.assert_allclose(values, ref, rtol=START_RTOL, err_msg=name)
+        return
+    z = (values - ref) / np.asarray(old["std"])
+    assert np.all(np.abs(z) <= SIGMA_TOL), (name, dict(zip(old["names"], z, strict=True)))
+    if old["iterations"] is not None and name.startswith(("chirp", "stepped", "short")):
+        assert new["iterations"] == old["iterations"], name
+
+
+def summary(result) -> dict:
     return {
         "names": list(result.names),
         "values": [float(v) for v in result.values],
@@ -34,7 +59,7 @@ def _bundled(name, **kw):
     from gyrojax.datasets import bundled_path
     from gyrojax.io import read_sweep
 
-    return _summary(fitting.fit_sweep(read_sweep(bundled_path(name)), **kw))
+    return summary(fitting.fit_sweep(read_sweep(bundled_path(name)), **kw))
 
 
 def _short(seed, *, fit_offsets=False, spike=None, robust=False):
@@ -48,7 +73,7 @@ def _short(seed, *, fit_offsets=False, spike=None, robust=False):
         d_q = np.array(rec.d_q, dtype=np.float64)
         d_q[spike] += 400.0
         rec = dataclasses.replace(rec, d_q=d_q)
-    return _summary(fitting.fit_sweep(rec, fit_offsets=fit_offsets, robust=robust))
+    return summary(fitting.fit_sweep(rec, fit_offsets=fit_offsets, robust=robust))
 
 
 def _robustness(kind, whitener):
@@ -88,7 +113,7 @@ def _robustness(kind, whitener):
     fitter = eqx.tree_at(
         lambda f: f.whitener, fitter, fitting.RowNoiseWhitener.from_config(config, floor)
     )
-    return _summary(fitting.fit_sweep(rec, fitter=fitter, check=False))
+    return summary(fitting.fit_sweep(rec, fitter=fitter, check=False))
 
 
 def _steady_state():
@@ -97,7 +122,7 @@ def _steady_state():
     from gyrojax.io import read_sweep
 
     rec = read_sweep(bundled_path(DEFAULT_SWEEP))
-    return _summary(fitting.fit_sweep(rec, model="steady-state", check=False))
+    return summary(fitting.fit_sweep(rec, model="steady-state", check=False))
 
 
 def _lab_table(robust):
@@ -106,7 +131,7 @@ def _lab_table(robust):
     from gyrojax.table_io import read_response_table
 
     table = read_response_table(bundled_path("lab_table_example.csv"))
-    return _summary(fit_response_table(table, robust=robust))
+    return summary(fit_response_table(table, robust=robust))
 
 
 def _pf_start():
@@ -136,7 +161,7 @@ def _closed_loop():
         stem = pathlib.Path(tmp) / "pf"
         write_telemetry(stem, tel, sc.params, sc.config, seed=3, scenario=sc.name)
         rec = read_telemetry(f"{stem}.csv")
-        return _summary(fit_closed_loop(rec, noise_runs=8, covariance="simulated"))
+        return summary(fit_closed_loop(rec, noise_runs=8, covariance="simulated"))
 
 
 CASES = {

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.stats import binom
+from solver_cases import assert_matches_reference, summary
 
 from fitting.closed_loop.fit import autocorrelation, fit_closed_loop, long_run_covariance
 from fitting.closed_loop.model import ClosedLoopModel
@@ -290,6 +291,9 @@ def test_linearised_covariance_agrees_with_simulated_runs(short_recording):
     names = ("f_hz", "Q", "loop_delay_s", "gain")
     lin = fit_closed_loop(short_recording)
     assert lin.quality.covariance == "linearised" and lin.quality.noise_runs == 0
+    # The point estimate recorded before the solver moved onto optimistix (the case
+    # fitted this recording with simulated noise runs: the covariance does not move it).
+    assert_matches_reference("closed_loop_pf_8s", summary(lin))
     start = DriveMode(*(lin.value(n) for n in names))
     sim = fit_closed_loop(short_recording, covariance="simulated", start=start)
     assert sim.quality.covariance == "simulated" and sim.quality.noise_runs == 32

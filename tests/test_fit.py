@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from solver_cases import assert_matches_reference, summary
 
 import fitting
 from fitting.sweep.fit import TimeDomainFitter, solve_time_domain
@@ -70,6 +71,8 @@ def test_bundled_chirp_accuracy(bundled, bundled_fit):
     assert abs(bundled_fit.noise_lsb / expect - 1.0) <= 4.0 / np.sqrt(2.0 * n)
     # The solver's last Gauss-Newton step was well inside the noise.
     assert bundled_fit.final_step_sigma < 0.1
+    # The answer recorded before the solver moved onto optimistix (tests/solver_cases.py).
+    assert_matches_reference("chirp_20s", summary(bundled_fit))
 
 
 def test_steady_state_baseline_is_biased_on_the_chirp(bundled, bundled_fit):

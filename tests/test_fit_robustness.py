@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg
+from solver_cases import assert_matches_reference, summary
 
 import fitting
 from fitting.whitening import FIT_FLOOR, row_noise_covariance, whiten_rows
@@ -142,18 +143,29 @@ def chirp():
 # --- (a) the issue's recordings converge -----------------------------------------
 
 
+SOLVER_REFERENCE = {
+    ("stepped", "exact"): "stepped_6012_exact",
+    ("stepped", "floor"): "stepped_6012_floor",
+    ("chirp", "exact"): "chirp_4480_exact",
+    ("chirp", "floor"): "chirp_4480_floor",
+}
+"""The `solver_cases` recorded before the move onto optimistix that are these fits."""
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["exact", "floor"])
 @pytest.mark.parametrize("name", ["stepped", "chirp"])
 def test_issue_recordings_converge(name, kind, request):
     """Converged in a few evaluations (the envelope start is ~230 σ away; Gauss–Newton
-    from within 10 σ lands at the round-off floor), errors within 4 σ."""
+    from within 10 σ lands at the round-off floor), errors within 4 σ, and the answer
+    recorded before the solver moved onto optimistix (`tests/solver_cases.py`)."""
     case = request.getfixturevalue(name)
     result = case.fit(kind)  # fit_sweep raises FitNotConverged otherwise
     assert result.converged and result.iterations <= 8
     assert result.final_step_sigma < 0.1
     z = z_scores(result, case.rec.truth, case.fitter(kind).whitener)
     assert np.all(np.abs(z) <= MAX_Z), z
+    assert_matches_reference(SOLVER_REFERENCE[name, kind], summary(result))
 
 
 @pytest.mark.slow

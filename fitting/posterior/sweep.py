@@ -23,7 +23,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -135,7 +134,7 @@ class SweepPosterior:
         lo = jnp.asarray(self.lower)
         hi = jnp.asarray(self.upper)
         m = jnp.asarray(self.effective_residuals, dtype=jnp.float64)
-        return lambda x: _log_prob_batch(sur, lo, hi, jnp.asarray(x), m)
+        return lambda x: _log_prob_batch(sur, lo, hi, x, m)
 
     @property
     def effective_residuals(self) -> float:
@@ -215,7 +214,7 @@ def chain_fingerprint(post: SweepPosterior, n_walkers: int) -> str:
     return h.hexdigest()
 
 
-@eqx.filter_jit
+@jax.jit  # called once per half-ensemble step: jax.jit's dispatch, not filter_jit's
 def _log_prob_batch(sur: QuadraticSurrogate, lo, hi, x, m):
 
     def one(x):
