@@ -173,9 +173,14 @@ def test_runner_resumes_an_interrupted_experiment(tmp_path):
 
 
 @pytest.mark.slow
-def test_command_quick_only_one_experiment(tmp_path, capsys):
+def test_command_quick_only_one_experiment(tmp_path, capsys, monkeypatch):
     """`gyrojax reproduce --quick --only compensation --out DIR` writes reproduction.md and
-    its PNG, prints the table; a rerun loads the saved result."""
+    its PNG, prints the table; a rerun loads the saved result. The command's plumbing is
+    what is tested: `--quick` reads the tiny sizes here (the experiment at those sizes is
+    `test_experiment_at_tiny_size`'s)."""
+    import fitting.reproduce.sizes as sizes
+
+    monkeypatch.setattr(sizes, "QUICK", TINY)
     out = tmp_path / "rep"
     argv = ["reproduce", "--quick", "--only", "compensation", "--out", str(out), "--no-progress"]
     assert main(argv) == 0
