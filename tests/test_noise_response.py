@@ -2,7 +2,8 @@
 
 Oracles: the simulator itself (the noise a run draws, re-injected), central differences
 along that noise (the tangent-linear response), JAX's own reverse mode of the whole
-run (the row-by-row adjoint sweep and its Gram sum), duality $\\langle U, Lw\\rangle =
+run (the row-by-row adjoint sweep and its Gram sum) and of a few blocks (the block's
+hand-written transpose), duality $\\langle U, Lw\\rangle =
 \\langle L^\\top U, w\\rangle$ (the adjoint against the forward tangents).
 """
 
@@ -15,6 +16,7 @@ import pytest
 
 from fitting.closed_loop.model import ClosedLoopModel, noise_realisations
 from fitting.parameters import RESONATOR, ParameterReference
+from gyrojax.loop.adjoint import control_block_adjoint, phase_pullback
 from gyrojax.loop.noise_response import (
     drawn_noise,
     driven_channels,
@@ -23,6 +25,9 @@ from gyrojax.loop.noise_response import (
     noise_gram,
     noise_variances,
 )
+from gyrojax.loop.run import row_inputs, run_constants, start_groups
+from gyrojax.loop.step import BlockInputs, control_block, initial_state
+from gyrojax.loop.tangent import combined_kernels
 from gyrojax.params import DriveMode
 from gyrojax.scenario import build_scenario
 from gyrojax.telemetry import truth_block
@@ -158,3 +163,67 @@ def test_noise_the_linear_response_does_not_carry_is_named():
     v16 = np.asarray(noise_variances(p, sc.config))
     ideal = np.asarray(noise_variances(p, sc.config.with_(adc_bits=None)))
     np.testing.assert_allclose(v16 - ideal, [0, 0, 1 / 12, 1 / 12], rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("adc_bits", [None, 16])
+def test_block_adjoint_matches_reverse_mode(adc_bits):
+    """`control_block_adjoint`, block by block, against `jax.vjp` of 5 `control_block`s.
+
+    At a state 0.3 s into the pf-sweep (locked, the AGC at work) with random
+    cotangents on the last state (none on its carriers: no channel reads them), the
+    pullbacks to the first state and to every block's noise. The same products summed
+    in other orders: 1e-9 of each field's scale. The carriers' cotangent is compared in
+    the phase form the sweep carries (`phase_pullback` of $\\bar S C - \\bar C S$).
+    """
+    sc = build_scenario("pf-sweep")
+    cfg = sc.config.with_(duration_s=0.3, noise=False, adc_bits=adc_bits)
+    rc = run_constants(sc.params, cfg, jax.random.PRNGKey(0))
+    g0 = start_groups(rc, cfg, initial_state(sc.params, cfg))
+    ref_amp, comp_gate, _, setpoint = row_inputs(sc.params, cfg, 0.3)
+    inputs = BlockInputs(g0.kernels, ref_amp, comp_gate, setpoint, None)
+    M, blocks, m = cfg.control_decimation, 5, 3
+
+    @jax.jit
+    def advance(s):
+        return jax.lax.scan(
+            lambda s, _: (control_block(s, inputs, rc.step, cfg), None), s, None, length=3000
+        )[0]
+
+    st = advance(g0.state)
+
+    def chain(s, w):
+        for k in range(blocks):
+            s = control_block(s, inputs._replace(noise=w[k]), rc.step, cfg)
+        return s
+
+    keys = iter(jax.random.split(jax.random.PRNGKey(4), 8))
+    bar = jax.tree.map(lambda a: jax.random.normal(next(keys), (m, *a.shape)), st)
+    bar = bar._replace(carrier=jnp.zeros_like(bar.carrier))
+    _, pullback = jax.vjp(chain, st, jnp.zeros((blocks, M, 4)))
+    ref_state, ref_noise = jax.vmap(pullback)(bar)
+
+    step = jax.jit(lambda s: control_block(s, inputs, rc.step, cfg))
+    K = combined_kernels(g0.kernels)
+    adjoint = jax.jit(
+        lambda s, integ, b: control_block_adjoint(
+            s, integ, b, K, ref_amp, comp_gate, setpoint, rc.step, cfg
+        )
+    )
+    starts = [st]
+    for _ in range(blocks):
+        starts.append(step(starts[-1]))
+    b = bar._replace(carrier=jnp.zeros((m, 4)))
+    noise = []
+    for k in reversed(range(blocks)):
+        b, w = adjoint(starts[k], starts[k + 1].integ, b)
+        noise.insert(0, w)
+    S, C = st.carrier[0], st.carrier[1]
+    psi = (ref_state.carrier[:, 0] * C - ref_state.carrier[:, 1] * S).reshape(m, -1)
+    pairs = [(getattr(ref_state, f), getattr(b, f)) for f in st._fields if f != "carrier"]
+    pairs += [(psi @ phase_pullback(cfg), b.carrier), (ref_noise, jnp.stack(noise, axis=1))]
+    for ref, mine in pairs:
+        if ref is None:
+            continue
+        scale = np.max(np.abs(np.asarray(ref)))
+        assert np.max(np.abs(np.asarray(ref) - np.asarray(mine))) <= 1e-9 * scale
+    assert np.max(np.abs(np.asarray(ref_noise))) > 0

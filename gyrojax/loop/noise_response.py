@@ -18,11 +18,22 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import _x64  # noqa: F401
+from .adjoint import control_block_adjoint
 from .config import LoopConfig
 from .params import DEG, LoopParams
 from .plant import block_kernels_at_rate, effective_resonator, environment_rate_dps
-from .run import RowCarry, noise_sigma, row_step, run_constants, splitmix64, start_groups
-from .step import initial_state
+from .run import (
+    RowCarry,
+    noise_sigma,
+    row_inputs,
+    row_step,
+    row_telemetry,
+    run_constants,
+    splitmix64,
+    start_groups,
+)
+from .step import BlockInputs, control_block, initial_state
+from .tangent import combined_kernels
 
 ROUNDING_VARIANCE_LSB2 = 1.0 / 12.0
 """Variance of rounding to integer LSB, the error uniform on ±½ LSB."""
@@ -152,31 +163,78 @@ def noise_gram(params: LoopParams, config: LoopConfig, channels, cotangents, var
     `probes` > 0 also returns $\langle L^\top U, w_k\rangle$ (m, probes) for the $w_k$
     of `linear_realisations(..., seed, probes)`: equal to $U L w_k$ (duality, a check of
     the adjoint against the forward tangents).
+
+    A primal sweep stores each row's starting state; the reverse sweep reruns the row's
+    blocks from it (their states) and pulls the $m$ cotangents back through them with
+    `adjoint.control_block_adjoint`, accumulating the Gram sum row by row.
     """
-    row, state0 = _rows(params, config, channels, ADJOINT_UNROLL)
-    zero = jnp.zeros(_shape(config))
+    _check_noise_free(config)
+    rc = run_constants(params, config, jax.random.PRNGKey(0))
+    g0 = start_groups(rc, config, initial_state(params, config))
+    env = params.environment
+    row_s = config.decimation * config.sample_period_s
+    n_blocks = config.decimation // config.control_decimation
+
+    def blocks(state, n):
+        """Row `n` from `state`: each block's starting state, the row's end and inputs."""
+        t0 = n * row_s
+        rate_dps = environment_rate_dps(env, config, t0)
+        omega = rate_dps * DEG
+        kern = jax.lax.cond(
+            omega == g0.omega,
+            lambda: g0.kernels,
+            lambda: block_kernels_at_rate(rc.plant0, omega, config),
+        )
+        ref_amp, comp_gate, setpoint_deg, setpoint = row_inputs(params, config, t0)
+        inputs = BlockInputs(kern, ref_amp, comp_gate, setpoint, None)
+
+        def body(s, _):
+            return control_block(s, inputs, rc.step, config), s
+
+        end, starts = jax.lax.scan(body, state, None, length=n_blocks)
+
+        def telemetry(reg):
+            tel = row_telemetry(
+                params, config, end._replace(reg=reg), n, setpoint_deg, rate_dps,
+                rc.loop_delay0_s, rc.temperature0_c,
+            )  # fmt: skip
+            return jnp.stack([getattr(tel, c) for c in channels])
+
+        return starts, end, (kern, ref_amp, comp_gate, setpoint), telemetry
+
     n_idx = jnp.arange(config.n_rows)
-
-    def forward(state, n):
-        return row(state, zero, n)[0], state
-
-    _, states = jax.lax.scan(forward, state0, n_idx)  # each row's starting state
+    _, states = jax.lax.scan(lambda s, n: (blocks(s, n)[1], s), g0.state, n_idx)
     m = cotangents.shape[0]
     sd = jnp.sqrt(variances)
 
     def backward(carry, x):
-        ct_state, gram, cross = carry
+        bar, gram, cross = carry
         n, state, u = x
-        _, pullback = jax.vjp(lambda s, w: row(s, w, n), state, zero)
-        ct_prev, ct_w = jax.vmap(pullback)((ct_state, u))
-        a = (ct_w * sd).reshape(m, -1)
+        starts, end, (kern, ref_amp, comp_gate, setpoint), telemetry = blocks(state, n)
+        _, pullback = jax.vjp(telemetry, end.reg)
+        bar = bar._replace(reg=bar.reg + jax.vmap(pullback)(u)[0])
+        integ_next = jnp.concatenate([starts.integ[1:], end.integ[None]])
+        K = combined_kernels(kern)
+
+        def body(b, x):
+            s, integ = x
+            return control_block_adjoint(
+                s, integ, b, K, ref_amp, comp_gate, setpoint, rc.step, config
+            )
+
+        bar, ct_w = jax.lax.scan(
+            body, bar, (starts, integ_next), reverse=True, unroll=ADJOINT_UNROLL
+        )
+        ct_w = jnp.moveaxis(ct_w, 1, 0).reshape(m, -1)  # (m, dec/M * M * 4), as the probes
+        a = ct_w * jnp.tile(sd, ct_w.shape[1] // 4)
         if probes:
             w = _probe_noise(config, variances, seed, n, probes).reshape(probes, -1)
-            cross = cross + ct_w.reshape(m, -1) @ w.T
-        return (ct_prev, gram + a @ a.T, cross), None
+            cross = cross + ct_w @ w.T
+        return (bar, gram + a @ a.T, cross), None
 
-    ct0 = jax.tree.map(lambda a: jnp.zeros((m, *a.shape), a.dtype), state0)
-    init = (ct0, jnp.zeros((m, m)), jnp.zeros((m, probes)))
+    bar0 = jax.tree.map(lambda a: jnp.zeros((m, *a.shape), a.dtype), g0.state)
+    bar0 = bar0._replace(carrier=jnp.zeros((m, 4)))  # in phase (`adjoint.phase_pullback`)
+    init = (bar0, jnp.zeros((m, m)), jnp.zeros((m, probes)))
     u_rows = jnp.moveaxis(cotangents, 2, 0)  # (rows, m, C)
     (_, gram, cross), _ = jax.lax.scan(backward, init, (n_idx, states, u_rows), reverse=True)
     gram = 0.5 * (gram + gram.T)
