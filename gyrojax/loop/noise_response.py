@@ -4,9 +4,9 @@ About a noise-free run the channels move by $e = L w$, $w$ the per-sample additi
 noise (force per unit mass on x, y; measurement LSB on x, y; `noise_variances`, the
 ADC's rounding as uniform noise of LSB²/12). `noise_gram` gives the Gram matrix
 $U L \Sigma_w L^\top U^\top$ of cotangents $U$ on the channels exactly, by an adjoint
-sweep (a `jax.vjp` of each row at the row states a primal sweep stored: memory
-O(rows)); `linear_realisations` gives $L w_k$ for random $w_k$ at $\Sigma_w$, by
-forward tangents. docs/design.md §15.
+sweep (each row's blocks rerun from the row states a primal sweep stored, memory
+O(rows), and pulled back by `adjoint.control_block_adjoint`); `linear_realisations`
+gives $L w_k$ for random $w_k$ at $\Sigma_w$, by forward tangents. docs/design.md §15.
 """
 
 from __future__ import annotations
@@ -39,8 +39,8 @@ ROUNDING_VARIANCE_LSB2 = 1.0 / 12.0
 """Variance of rounding to integer LSB, the error uniform on ±½ LSB."""
 
 ADJOINT_UNROLL = True
-"""The row's block scan fully unrolled under the adjoint sweep's `vjp` (XLA:CPU pays per
-operation of a loop body: measured 1.5x faster; the forward tangents were slower so)."""
+"""The adjoint sweep's scan of a row's block transposes fully unrolled (XLA:CPU pays per
+operation of a loop body; the forward tangents were slower so)."""
 
 
 def linear_noise_supported(config: LoopConfig) -> str | None:
