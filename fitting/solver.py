@@ -271,6 +271,10 @@ class StatisticalSearch(optx.AbstractSearch):
         return 1.0 / damping, accept, optx.RESULTS.successful, _SearchState(damping, accepted)
 
 
+def _quiet(**kw) -> None:
+    """The solver's `verbose` hook: prints nothing."""
+
+
 class StatisticalLevenbergMarquardt(optx.AbstractGaussNewton):
     r"""Levenberg–Marquardt with statistical acceptance and termination.
 
@@ -319,7 +323,9 @@ class StatisticalLevenbergMarquardt(optx.AbstractGaussNewton):
             noise=noise,
             noise_floor=noise_floor,
         )
-        self.verbose = lambda **kw: None
+        # One function for every instance: the solver is a static argument of the
+        # stepwise programs, and a fresh lambda per instance would recompile them per fit.
+        self.verbose = _quiet
 
     def terminate(self, fn, y, args, options, state, tags):
         del fn, y, args, options, tags

@@ -23,6 +23,7 @@ from fitting.solver import (
     StatisticalLevenbergMarquardt,
     problem_residual,
     solve,
+    solve_stepwise,
 )
 
 T = np.linspace(0.0, 4.0, 200)
@@ -176,3 +177,28 @@ def test_stops_at_the_stated_step_length(atol):
     )
     assert sol.result == optx.RESULTS.successful
     assert float(sol.stats["final_step_sigma"]) < atol
+
+
+def test_stepwise_solves_of_new_problems_reuse_one_compilation():
+    """Each `solve_stepwise` makes its own solver, a static argument of its programs: two
+    instances must be equal, or every fit of a new recording compiles them again (the
+    closed-loop fit's three programs, seconds each). Oracle: JAX's own count of traces of
+    the residual, once for the first solve and not again for a second problem."""
+    a = StatisticalLevenbergMarquardt(1e-3, noise=1.0)
+    assert eqx.tree_equal(a, StatisticalLevenbergMarquardt(1e-3, noise=1.0))
+    traces = []
+
+    class Counted(Decay):
+        def residual_theta(self, theta):
+            traces.append(1)  # runs when traced, not when a compiled program runs
+            return super().residual_theta(theta)
+
+    def counted(seed):
+        p = _decay(seed)
+        return Counted(p.theta0, p.scale, p.t, p.data)
+
+    first = solve_stepwise(counted(1), max_steps=30)
+    n_first = len(traces)
+    second = solve_stepwise(counted(2), max_steps=30)
+    assert bool(first.successful) and bool(second.successful)
+    assert n_first > 0 and len(traces) == n_first
