@@ -165,7 +165,7 @@ def test_noise_the_linear_response_does_not_carry_is_named():
     np.testing.assert_allclose(v16 - ideal, [0, 0, 1 / 12, 1 / 12], rtol=1e-12, atol=0)
 
 
-@pytest.mark.parametrize("adc_bits", [None, 16])
+@pytest.mark.parametrize("adc_bits", [None, pytest.param(16, marks=pytest.mark.slow)])
 def test_block_adjoint_matches_reverse_mode(adc_bits):
     """`control_block_adjoint`, block by block, against `jax.vjp` of 5 `control_block`s.
 
