@@ -165,21 +165,32 @@ def test_noise_the_linear_response_does_not_carry_is_named():
     np.testing.assert_allclose(v16 - ideal, [0, 0, 1 / 12, 1 / 12], rtol=1e-12, atol=0)
 
 
-@pytest.mark.parametrize("adc_bits", [None, pytest.param(16, marks=pytest.mark.slow)])
-def test_block_adjoint_matches_reverse_mode(adc_bits):
+@pytest.mark.parametrize(
+    ("scenario", "adc_bits", "inputs_at_s"),
+    [
+        ("pf-sweep", None, 0.3),
+        pytest.param("pf-sweep", 16, 0.3, marks=pytest.mark.slow),
+        # The compensator's path (its gate open: the row inputs of t = 25 s, after its
+        # switch-on at 20 s), which a constant-plant recording with compensation on
+        # sends through the linearised covariance.
+        pytest.param("paper", None, 25.0, marks=pytest.mark.slow),
+    ],
+)
+def test_block_adjoint_matches_reverse_mode(scenario, adc_bits, inputs_at_s):
     """`control_block_adjoint`, block by block, against `jax.vjp` of 5 `control_block`s.
 
-    At a state 0.3 s into the pf-sweep (locked, the AGC at work) with random
-    cotangents on the last state (none on its carriers: no channel reads them), the
-    pullbacks to the first state and to every block's noise. The same products summed
-    in other orders: 1e-9 of each field's scale. The carriers' cotangent is compared in
-    the phase form the sweep carries (`phase_pullback` of $\\bar S C - \\bar C S$).
+    At a state 0.3 s into the run (locked, the AGC at work) with random cotangents on
+    the last state (none on its carriers: no channel reads them), the pullbacks to the
+    first state and to every block's noise. The same products summed in other orders:
+    1e-9 of each field's scale. The carriers' cotangent is compared in the phase form
+    the sweep carries (`phase_pullback` of $\\bar S C - \\bar C S$).
     """
-    sc = build_scenario("pf-sweep")
+    sc = build_scenario(scenario)
     cfg = sc.config.with_(duration_s=0.3, noise=False, adc_bits=adc_bits)
     rc = run_constants(sc.params, cfg, jax.random.PRNGKey(0))
     g0 = start_groups(rc, cfg, initial_state(sc.params, cfg))
-    ref_amp, comp_gate, _, setpoint = row_inputs(sc.params, cfg, 0.3)
+    ref_amp, comp_gate, _, setpoint = row_inputs(sc.params, cfg, inputs_at_s)
+    assert float(comp_gate) == (1.0 if scenario == "paper" else 0.0)
     inputs = BlockInputs(g0.kernels, ref_amp, comp_gate, setpoint, None)
     M, blocks, m = cfg.control_decimation, 5, 3
 
