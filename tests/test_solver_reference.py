@@ -12,7 +12,7 @@ from __future__ import annotations
 import pathlib
 
 import pytest
-from solver_cases import CASES
+from solver_cases import CASES, assert_matches_reference
 
 ELSEWHERE = {
     "chirp_20s": "test_fit.py",
@@ -30,8 +30,6 @@ HERE = tuple(n for n in CASES if n not in ELSEWHERE)
 @pytest.mark.slow
 @pytest.mark.parametrize("name", HERE)
 def test_same_answers_as_before(name):
-    from solver_cases import assert_matches_reference
-
     assert_matches_reference(name, CASES[name]())
 
 

@@ -78,29 +78,30 @@ def _check_noise_free(config: LoopConfig) -> None:
         raise ValueError("the linear noise response needs a noise-free, constant-plant config")
 
 
-def _rows(params, config, channels, unroll=1):
+def _row_kernels(rc, g0, omega, config):
+    """The block kernels of a row at rate `omega`: the start's, unless the rate moved."""
+    return jax.lax.cond(
+        omega == g0.omega,
+        lambda: g0.kernels,
+        lambda: block_kernels_at_rate(rc.plant0, omega, config),
+    )
+
+
+def _rows(params, config, channels):
     """The constant-plant run as `row(state, noise, n) -> (state, channels)` and its start."""
     _check_noise_free(config)
     rc = run_constants(params, config, jax.random.PRNGKey(0))
     g0 = start_groups(rc, config, initial_state(params, config))
-    kern0, omega0 = g0.kernels, g0.omega
     env = params.environment
     row_s = config.decimation * config.sample_period_s
-
-    def kernels(omega):
-        return jax.lax.cond(
-            omega == omega0,
-            lambda: kern0,
-            lambda: block_kernels_at_rate(rc.plant0, omega, config),
-        )
 
     def row(state, noise, n):
         omega = environment_rate_dps(env, config, n * row_s) * DEG
         carry = RowCarry(
-            state, rc.plant0, kernels(omega), omega, rc.loop_delay0_s, rc.resonator0,
-            rc.temperature0_c,
+            state, rc.plant0, _row_kernels(rc, g0, omega, config), omega, rc.loop_delay0_s,
+            rc.resonator0, rc.temperature0_c,
         )  # fmt: skip
-        new, tel = row_step(rc, config, False, carry, (n, jnp.zeros(()), noise), unroll)
+        new, tel = row_step(rc, config, False, carry, (n, jnp.zeros(()), noise))
         return new.state, jnp.stack([getattr(tel, c) for c in channels])
 
     return row, g0.state
@@ -180,11 +181,7 @@ def noise_gram(params: LoopParams, config: LoopConfig, channels, cotangents, var
         t0 = n * row_s
         rate_dps = environment_rate_dps(env, config, t0)
         omega = rate_dps * DEG
-        kern = jax.lax.cond(
-            omega == g0.omega,
-            lambda: g0.kernels,
-            lambda: block_kernels_at_rate(rc.plant0, omega, config),
-        )
+        kern = _row_kernels(rc, g0, omega, config)
         ref_amp, comp_gate, setpoint_deg, setpoint = row_inputs(params, config, t0)
         inputs = BlockInputs(kern, ref_amp, comp_gate, setpoint, None)
 
