@@ -3,8 +3,9 @@
 `--tiers`: clones this checkout's HEAD into a scratch folder, installs it into a fresh
 virtual environment as the README says, and times `python3 -m pytest` (the full suite,
 what `.ci/run` runs) and/or `python3 -m pytest -m "not slow"` (the quick check), with
-the counts of tests and the slowest files from the suite's own summary. Writes
-`benchmarks/results/suite.md`.
+the counts of tests and the slowest files from the suite's own summary, and the seconds
+the pytest processes spent tracing, lowering and compiling JAX programs
+(`compile_seconds.py`, a listener plugin). Writes `benchmarks/results/suite.md`.
 
 `--jaxtyping FILE ...`: runs those test files on one core with the shape checks on (the
 suite's default) and off, alternated, and reports the medians of wall and CPU time.
@@ -27,6 +28,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from compile_seconds import totals
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -99,19 +102,26 @@ def run_tiers(tiers: list[str]) -> None:
             print(f"pytest, {tier} ...", flush=True)
             log = Path(tempfile.gettempdir()) / f"gyrojax-suite-{tier}.log"
             print(f"  its output: {log}", flush=True)
+            seconds_dir = Path(tmp) / f"compile-{tier}"
+            seconds_dir.mkdir()
+            env = dict(os.environ, GYROJAX_COMPILE_SECONDS_DIR=str(seconds_dir))
+            env["PYTHONPATH"] = os.pathsep.join(
+                p for p in (str(python.parents[2] / "benchmarks"), env.get("PYTHONPATH")) if p
+            )
             t0 = time.perf_counter()
             with log.open("w", encoding="utf-8") as sink:
                 proc = subprocess.run(
-                    [str(python), "-m", "pytest", *TIERS[tier]],
+                    [str(python), "-m", "pytest", "-p", "compile_seconds", *TIERS[tier]],
                     cwd=python.parents[2],
                     stdout=sink,
                     stderr=subprocess.STDOUT,
+                    env=env,
                 )
             wall = time.perf_counter() - t0
             out = log.read_text(encoding="utf-8")
             rows.append(
                 f"| {tier_command(tier)} | {measured} | {wall / 60:.1f} | {proc.returncode} |"
-                f" {summary_counts(out)} | {slowest_files(out)} |"
+                f" {summary_counts(out)} | {compile_cell(seconds_dir)} | {slowest_files(out)} |"
             )
     command = f"python benchmarks/bench_suite.py --tiers {' '.join(tiers)}"
     lines = header("Test suite wall time", command, measured)
@@ -119,10 +129,14 @@ def run_tiers(tiers: list[str]) -> None:
         f"A fresh clone installed with `pip install -e '.[dev]'` ({install_s:.0f} s, pip's cache "
         "warm), then each tier in it, both cores used through pytest-xdist. A tier not "
         "timed by this invocation keeps its row from the file's previous version (its "
-        "commit column says which tree it measured).",
+        "commit column says which tree it measured). JAX compilation: the seconds all "
+        "pytest processes spent tracing + lowering + XLA-compiling (a `jax.monitoring` "
+        "listener, `compile_seconds.py`; subprocesses and notebook kernels not counted), "
+        "and the files that spent most.",
         "",
-        "| command | commit | wall (min) | exit | tests | slowest files (worker-seconds) |",
-        "|---|---|---:|---:|---|---|",
+        "| command | commit | wall (min) | exit | tests | JAX compilation (worker-s) |"
+        " slowest files (worker-seconds) |",
+        "|---|---|---:|---:|---|---|---|",
         *rows,
         *kept_rows(RESULTS / "suite.md", tiers),
         "",
@@ -130,12 +144,20 @@ def run_tiers(tiers: list[str]) -> None:
     write(RESULTS / "suite.md", "\n".join(lines))
 
 
+def compile_cell(folder: Path) -> str:
+    stages, per_file = totals(folder)
+    top = sorted(per_file.items(), key=lambda kv: -kv[1])[:4]
+    files = "; ".join(f"{s:.0f} s {f}" for f, s in top)
+    parts = " + ".join(f"{stages[k]:.0f}" for k in ("trace", "lower", "compile"))
+    return f"{sum(stages.values()):.0f} s ({parts}); {files}"
+
+
 def tier_command(tier: str) -> str:
     return f"`python3 -m pytest {' '.join(repr(a) if ' ' in a else a for a in TIERS[tier])}`"
 
 
 def kept_rows(path: Path, tiers: list[str]) -> list[str]:
-    """The rows of `path`'s table for tiers other than `tiers`, in the six-column form."""
+    """The rows of `path`'s table for tiers other than `tiers`, in the seven-column form."""
     if not path.exists():
         return []
     text = path.read_text(encoding="utf-8")
@@ -149,6 +171,8 @@ def kept_rows(path: Path, tiers: list[str]) -> list[str]:
             continue
         if len(cells) == 5:  # a row from before the commit column
             cells.insert(1, old_commit)
+        if len(cells) == 6:  # a row from before the compilation column
+            cells.insert(5, "(not measured)")
         kept.append("| " + " | ".join(cells) + " |")
     return kept
 

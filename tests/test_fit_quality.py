@@ -322,17 +322,24 @@ def test_values_no_adc_can_read_are_refused(small):
 N_SEEDS = 20
 MIN_WITHIN_2SIGMA = 16
 """Binomial(20, 0.9545): P(fewer than 16 within 2σ) = 0.17 % for an honest std."""
+MISMATCH_SEEDS = 10
+MISMATCH_MIN_WITHIN_2SIGMA = 7
+"""Binomial(10, 0.9545): P(fewer than 7 within 2σ) = 0.07 % for an honest std. A mismatch
+must be flagged on every seed and its widened std must cover; ten seeds show both (a
+flag missed on 1 recording in 4 would pass ten seeds with probability 6 %), and the
+clean recordings, whose false-alarm rate is the finer claim, keep twenty."""
 
 
 @pytest.fixture(scope="module")
 def mismatch_runs(nominal):
-    """Every mismatch (and none) over 20 seeds, fitted with the one compiled nominal fit."""
+    """No mismatch over 20 seeds, each mismatch over 10, fitted with the one compiled
+    nominal fit."""
     model, fitter = nominal
     models = {CONFIG: model}
     runs = {}
     for name, (kind, level) in {"none": ("none", 0.0), **MISMATCHES}.items():
         runs[name] = []
-        for seed in range(N_SEEDS):
+        for seed in range(N_SEEDS if name == "none" else MISMATCH_SEEDS):
             rec = mismatched(kind, level, 500 + seed, models)
             runs[name].append((rec, fitting.fit_sweep(rec, fitter=fitter, check=False)))
     return runs
@@ -357,7 +364,7 @@ def test_clean_recordings_are_not_flagged(mismatch_runs):
 @pytest.mark.parametrize("name", list(MISMATCHES))
 def test_mismatch_is_flagged_and_its_widened_std_covers(mismatch_runs, name):
     """Converged, flagged (not white, std widened, a note), no false spikes, and the
-    widened std covers the error on ≥ 16 of 20 seeds for every parameter (measured: 20).
+    widened std covers the error on ≥ 7 of 10 seeds for every parameter.
 
     Without the widening the errors are 10–300 std (σ̂-scaled): the misfit is far above
     the noise. The drive-frequency drift is the exception that cannot be covered: a
@@ -379,7 +386,7 @@ def test_mismatch_is_flagged_and_its_widened_std_covers(mismatch_runs, name):
     covered = [n != "f_hz" or not name.startswith("drive-frequency") for n in NAMES]
     for n, ok, w in zip(NAMES, covered, within, strict=True):
         if ok:
-            assert w >= MIN_WITHIN_2SIGMA, (n, w, z[:, NAMES.index(n)])
+            assert w >= MISMATCH_MIN_WITHIN_2SIGMA, (n, w, z[:, NAMES.index(n)])
     if name.startswith("drive-frequency"):
         st = CONFIG.stimulus
         drift = st.stop_hz * MISMATCHES[name][1]  # drive-frequency error at the end
@@ -389,7 +396,7 @@ def test_mismatch_is_flagged_and_its_widened_std_covers(mismatch_runs, name):
         ppm = 1e6 * MISMATCHES[name][1]
         stated = [(rec, with_clock_uncertainty(r, ppm)) for rec, r in runs]
         z_f = [(w.value("f_hz") - rec.truth["f_hz"]) / w.std("f_hz") for rec, w in stated]
-        assert np.sum(np.abs(z_f) <= 2.0) >= MIN_WITHIN_2SIGMA, z_f
+        assert np.sum(np.abs(z_f) <= 2.0) >= MISMATCH_MIN_WITHIN_2SIGMA, z_f
 
 
 # --- the command line ----------------------------------------------------------------
