@@ -87,14 +87,20 @@ def _balancing_scale(M, sweeps: int = 3):
     return s
 
 
+@jax.jit
 def _expm(M):
-    """`expm` of a badly scaled matrix through a balancing similarity."""
+    """`expm` of a badly scaled matrix through a balancing similarity.
+
+    Jitted, so that the fit's programs, which discretise the plant several times over
+    under `jvp` and `vmap`, trace it once per shape instead of once per call.
+    """
     s = _balancing_scale(M)
     return jsl.expm(M * s[None, :] / s[:, None]) * s[:, None] / s[None, :]
 
 
+@jax.jit
 def _expm_frechet(M, E):
-    """`expm_frechet` through the same balancing similarity as `_expm`."""
+    """`expm_frechet` through the same balancing similarity as `_expm` (jitted likewise)."""
     s = _balancing_scale(M)
     fwd = lambda X: X * s[None, :] / s[:, None]
     back = lambda X: X * s[:, None] / s[None, :]
