@@ -364,7 +364,7 @@ def test_clean_recordings_are_not_flagged(mismatch_runs):
 @pytest.mark.parametrize("name", list(MISMATCHES))
 def test_mismatch_is_flagged_and_its_widened_std_covers(mismatch_runs, name):
     """Converged, flagged (not white, std widened, a note), no false spikes, and the
-    widened std covers the error on ≥ 7 of 10 seeds for every parameter.
+    widened std covers the error on ≥ 7 of 10 seeds for every parameter (measured: 10).
 
     Without the widening the errors are 10–300 std (σ̂-scaled): the misfit is far above
     the noise. The drive-frequency drift is the exception that cannot be covered: a
