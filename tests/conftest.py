@@ -3,7 +3,6 @@
 import faulthandler
 import gc
 import os
-import shutil
 import tempfile
 from pathlib import Path
 
@@ -18,35 +17,15 @@ import gyrojax  # noqa: F401  (turns on x64)
 def pytest_configure(config):
     _record_crashes(config)
     assert jax.config.jax_enable_x64, "gyrojax must enable float64 on import"
-    _share_compilation_cache(config)
-
-
-def _share_compilation_cache(config):
-    """One fresh JAX persistent compilation cache for the whole run.
-
-    The controller makes the folder and names it in the environment, so the xdist
-    workers, every CLI call and notebook kernel they start, and a worker that replaces a
-    crashed one load what another process already compiled (a CLI test compiles the same
-    fit programs as the in-process test beside it). It starts empty, so no result depends
-    on an earlier run, and is removed at the end. Every compilation is cached, as the CLI
-    caches them. (It was off in the suite after workers crashed inside its serialisation,
-    before the crashes were traced to workers running out of memory mappings, which
-    `_release_compiled_programs` now prevents; a crash is still rerun and reported.)
-    """
-    if getattr(config, "workerinput", None) is None and "GYROJAX_SUITE_CACHE" not in os.environ:
-        folder = tempfile.mkdtemp(prefix="gyrojax-jax-cache-")
-        os.environ["GYROJAX_SUITE_CACHE"] = os.environ["JAX_COMPILATION_CACHE_DIR"] = folder
-        config.add_cleanup(lambda: shutil.rmtree(folder, ignore_errors=True))
-    folder = os.environ["GYROJAX_SUITE_CACHE"]
-    settings = {
-        "jax_enable_compilation_cache": True,
-        "jax_compilation_cache_dir": folder,
-        "jax_persistent_cache_min_compile_time_secs": 0.0,
-        "jax_persistent_cache_min_entry_size_bytes": 0,
-    }
-    for name, value in settings.items():
-        os.environ[name.upper()] = str(value).lower() if isinstance(value, bool) else str(value)
-        jax.config.update(name, value)
+    # JAX's persistent compilation cache is off in the suite (for this process, the xdist
+    # workers and every CLI call or notebook kernel they start, through the environment).
+    # With it on, workers crashed inside JAX's serialisation of compiled closed-loop
+    # programs: a segmentation fault reading an entry and an abort writing one, in three
+    # full runs (tests/test_closed_loop_fit.py coverage, tests/test_loop_noise.py); the
+    # cause is not found. The CLI's own cache (`gyrojax.cli.enable_compilation_cache`) is
+    # unchanged for users.
+    os.environ["JAX_ENABLE_COMPILATION_CACHE"] = "false"
+    jax.config.update("jax_enable_compilation_cache", False)
 
 
 # A worker that dies of a fatal signal is reported by xdist only as "crashed"; the stack
