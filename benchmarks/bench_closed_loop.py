@@ -308,15 +308,15 @@ def main(argv=None) -> int:
 
     import jax
 
+    from gyrojax.calibration import paper_params
     from gyrojax.loop import LoopConfig, run_closed_loop, with_drive_mode
-    from gyrojax.scenario import paper_params
 
     cfg = LoopConfig(duration_s=args.seconds, noise=False, compensation=True)
     params = paper_params(cfg)
     steps = cfg.n_steps
     rows = []
     problem = (
-        f"closed loop of the paper-calibrated gyro (`gyrojax.scenario.paper_params`), "
+        f"closed loop of the paper-calibrated gyro (`gyrojax.calibration.paper_params`), "
         f"{args.seconds:g} s at {cfg.sample_rate_hz:g} Hz = {steps} steps, control block "
         f"M = {cfg.control_decimation}, compensator on, noise off unless stated"
     )

@@ -23,7 +23,7 @@ PHASE_DELAY_DEG = -5.56
 """Loop phase delay $\\varphi_e$ at the drive resonance that the paper's compensator finds."""
 
 # Measured figures of Sec. 5 (the simulated instrument is calibrated to some of these:
-# `gyrojax.scenario` says which).
+# `gyrojax.calibration` says which).
 ZRO_RAW_DPS = -0.71
 """Zero-rate output without compensation, °/s (Fig. 16)."""
 ZRO_COMPENSATED_DPS = -0.21

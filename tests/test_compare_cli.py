@@ -14,9 +14,9 @@ from pathlib import Path
 import jax
 import pytest
 
+from gyrojax.calibration import paper_params
 from gyrojax.cli import main
 from gyrojax.loop import LoopConfig, simulate_closed_loop
-from gyrojax.scenario import paper_params
 from gyrojax.telemetry import write_telemetry
 
 DATA = Path(__file__).resolve().parents[1] / "data"

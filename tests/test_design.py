@@ -22,10 +22,10 @@ import pytest
 import xarray as xr
 
 from gyrojax import analytic
+from gyrojax.calibration import paper_params
 from gyrojax.cli import main
 from gyrojax.errors import ConfigError
 from gyrojax.loop import LoopConfig, Telemetry, design_controller, run_closed_loop
-from gyrojax.scenario import paper_params
 from gyrojax.studies.batch import group_trajectories, take
 from gyrojax.studies.metrics import (
     WindowSpec,

@@ -15,6 +15,7 @@ import pytest
 import scipy.signal
 
 from gyrojax import analytic
+from gyrojax.calibration import paper_electronics, paper_params, paper_resonator
 from gyrojax.loop import (
     Environment,
     LoopConfig,
@@ -29,7 +30,6 @@ from gyrojax.loop import (
 from gyrojax.loop.controller import ftr_baseband
 from gyrojax.loop.plant import environment_rate_dps, environment_temperature_c
 from gyrojax.params import DriveMode, Resonator, phase_delay_deg
-from gyrojax.scenario import paper_electronics, paper_params, paper_resonator
 
 FX, QX = 3436.88, 8129.82
 KEY = jax.random.PRNGKey(0)
@@ -494,7 +494,7 @@ def test_paper_calibration_numbers():
     """The couplings and coefficients `gyrojax.scenario` documents, and that they give the
     paper's ZRO through Eq. 17 (the closed-form check of what the simulation then meets in
     `test_compensation_removes_quadrature_leakage`)."""
-    from gyrojax.scenario import paper_calibration
+    from gyrojax.calibration import paper_calibration
 
     cal = paper_calibration()
     assert cal.kxy == pytest.approx(-3.914e3, rel=1e-3)

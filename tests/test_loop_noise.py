@@ -10,8 +10,7 @@ import pytest
 import scipy.signal
 
 from gyrojax import analytic
-from gyrojax.loop import LoopConfig, run_closed_loop
-from gyrojax.scenario import (
+from gyrojax.calibration import (
     PAPER_ARW_DPH_RTHZ,
     PAPER_ZRO_COMPENSATED_DPS,
     PAPER_ZRO_RAW_DPS,
@@ -19,6 +18,7 @@ from gyrojax.scenario import (
     paper_params,
     predicted_arw_dph_rthz,
 )
+from gyrojax.loop import LoopConfig, run_closed_loop
 
 FX, QX = 3436.88, 8129.82
 T_ON = 4.0  # compensator switch-on: drive and FTR settled (slowest pole 2.3 rad/s)
@@ -114,7 +114,8 @@ def test_zro_record_reads_the_budget_arw_and_the_warmup_trend():
     (σ = N√(12/T³) for 1 s means of white density N).
     """
     from gyrojax import allan
-    from gyrojax.scenario import WARMUP_TIME_S, build_scenario, paper_warmup_c
+    from gyrojax.calibration import WARMUP_TIME_S, paper_warmup_c
+    from gyrojax.scenario import build_scenario
 
     settle, record = 20.0, 100.0
     sc = build_scenario("zro", duration_s=settle + record, compensation=False)

@@ -16,6 +16,7 @@ import pytest
 import scipy.signal
 
 from gyrojax.allan import greenhall_edf, overlapping_adev
+from gyrojax.calibration import PAPER_ZRO_TEMPCO_RAW_DPS_PER_C, paper_params
 from gyrojax.errors import ConfigError, RecordingError
 from gyrojax.loop import Environment, LoopConfig, NoiseParams, closed_loop_jvp, run_closed_loop
 from gyrojax.loop.run import _run, check_noise_terms, rate_noise_normals, run_constants
@@ -30,7 +31,6 @@ from gyrojax.noise import (
     warmup_bias_stability,
     warmup_offset_c,
 )
-from gyrojax.scenario import PAPER_ZRO_TEMPCO_RAW_DPS_PER_C, paper_params
 
 KEY = jax.random.PRNGKey(21)
 
@@ -503,14 +503,14 @@ def test_paper_warmup_is_calibrated_to_the_raw_bias_stability_only():
     The `zro` scenario carries that warm-up; `paper` (short runs, already warm) none."""
     from fitting.reproduce import zro
     from gyrojax import paper
-    from gyrojax.scenario import (
+    from gyrojax.calibration import (
         PAPER_ARW_DPH_RTHZ,
         WARMUP_TIME_S,
         ZRO_RECORD_S,
         ZRO_WARMUP_S,
-        build_scenario,
         paper_warmup_c,
     )
+    from gyrojax.scenario import build_scenario
 
     a = paper_warmup_c() * abs(PAPER_ZRO_TEMPCO_RAW_DPS_PER_C) * DPH_PER_DPS
     y = _sampled_warmup(a, WARMUP_TIME_S, ZRO_WARMUP_S, ZRO_RECORD_S, 1e-3)

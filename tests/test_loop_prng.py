@@ -15,10 +15,10 @@ import scipy.signal
 import scipy.special
 import scipy.stats
 
+from gyrojax.calibration import paper_params
 from gyrojax.errors import ConfigError
 from gyrojax.loop import LoopConfig, run_closed_loop
 from gyrojax.loop.run import normals_from_bits, row_normals, run_constants, splitmix64
-from gyrojax.scenario import paper_params
 from gyrojax.telemetry import config_from_telemetry_sidecar, telemetry_sidecar
 
 

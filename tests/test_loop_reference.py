@@ -17,8 +17,8 @@ import jax
 import numpy as np
 import pytest
 
+from gyrojax.calibration import paper_params
 from gyrojax.loop import LoopConfig, run_closed_loop_jit
-from gyrojax.scenario import paper_params
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_closed_loop.py"
 
@@ -29,7 +29,7 @@ _REFERENCE_SCRIPT = """
 import sys, importlib.util
 import numpy as np
 from gyrojax.loop import LoopConfig
-from gyrojax.scenario import paper_params
+from gyrojax.calibration import paper_params
 spec = importlib.util.spec_from_file_location("bench_closed_loop", sys.argv[1])
 bench = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(bench)

@@ -233,8 +233,8 @@ def test_fig15_loop_is_linear_and_the_tone_leak_is_a_line():
     more than 3× asserted) and stays below 1e-6 of the rate (measured 1.9e-7): of zero
     mean over a dwell, and even fully rectified below 1 ppm, against the paper's 126.
     """
+    from gyrojax.calibration import constant_environment, paper_params
     from gyrojax.loop import Environment, LoopConfig
-    from gyrojax.scenario import constant_environment, paper_params
 
     start, dwell, rates = 6.0, 5.0, [0.0, 50.0, -50.0, 200.0, -200.0]
     times = [0.0] + [start + i * dwell for i in range(len(rates) - 1)]

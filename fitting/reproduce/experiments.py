@@ -21,14 +21,10 @@ import jax
 import numpy as np
 
 from gyrojax import analytic
+from gyrojax.calibration import paper_params
 from gyrojax.loop import run_closed_loop
 from gyrojax.params import DriveMode
-from gyrojax.scenario import (
-    SCALE_FACTOR_RATES_DPS,
-    SCALE_FACTOR_START_S,
-    build_scenario,
-    paper_params,
-)
+from gyrojax.scenario import SCALE_FACTOR_RATES_DPS, SCALE_FACTOR_START_S, build_scenario
 from gyrojax.stimulus import Stepped
 from gyrojax.sweep import SweepConfig, paper_chirp_config
 

@@ -82,7 +82,7 @@ def reproduction_markdown(rep: Reproduction) -> str:
     lines = [
         "# Reproduction of the paper's Sec. 5 figures",
         "",
-        f"Paper: {TITLE}. Simulated instrument: `gyrojax.scenario` (Table 1 with the constants "
+        f"Paper: {TITLE}. Simulated instrument: `gyrojax.calibration` (Table 1 with the constants "
         "`paper_calibration` derives from the paper's figures). Made by "
         f"`gyrojax reproduce{' --quick' if rep.sizes.mode == 'quick' else ''}` "
         f"({rep.sizes.mode} sizes, seed {rep.seed}).",
@@ -118,7 +118,7 @@ def reproduction_markdown(rep: Reproduction) -> str:
         )
     lines += [
         "",
-        "Calibrated constants (`gyrojax.scenario`, docs/design.md §9): loop delay from "
+        "Calibrated constants (`gyrojax.calibration`, docs/design.md §9): loop delay from "
         "Fig. 5's φe; couplings k, d from Fig. 16's ZRO through Eq. 17; the warm-up's "
         "amplitude from Fig. 16's raw bias stability (through Fig. 18's raw ZRO tempco; its "
         "time constant chosen); the pick-off noise from Fig. 17's ARW; the "

@@ -15,9 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from gyrojax import allan, scenario
+from gyrojax import allan, calibration, scenario
+from gyrojax.calibration import WARMUP_TIME_S, paper_warmup_c
 from gyrojax.noise import DPH_PER_DPS, warmup_bias_stability, warmup_rate_means
-from gyrojax.scenario import WARMUP_TIME_S, build_scenario, paper_warmup_c
+from gyrojax.scenario import build_scenario
 
 from . import published as P
 from .results import ExperimentResult, Row
@@ -42,12 +43,12 @@ def closed_form(compensation: bool) -> dict:
     """
     tempco = P.ZRO_TEMPCO_COMPENSATED_DPS_PER_C if compensation else P.ZRO_TEMPCO_RAW_DPS_PER_C
     warmup_c = paper_warmup_c()
-    start, record = scenario.ZRO_WARMUP_S, scenario.ZRO_RECORD_S
+    start, record = calibration.ZRO_WARMUP_S, calibration.ZRO_RECORD_S
     amp = warmup_c * abs(tempco) * DPH_PER_DPS
-    n = scenario.PAPER_ARW_DPH_RTHZ
+    n = calibration.PAPER_ARW_DPH_RTHZ
     bs = warmup_bias_stability(amp, WARMUP_TIME_S, start, record, P.ZRO_SAMPLE_S, n)
     taus = np.logspace(-1, np.log10(record / 4.0), 400)
-    avar = scenario.zro_allan_variance(taus, tempco)
+    avar = calibration.zro_allan_variance(taus, tempco)
     i = int(np.argmin(avar))
     shift = warmup_rate_means(warmup_c * tempco, WARMUP_TIME_S, start, record, record)
     return {

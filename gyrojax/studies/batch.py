@@ -21,9 +21,9 @@ import jax
 import numpy as np
 
 from ..analytic import compensator_fixed_point_deg, locked_drive_frequency_hz
+from ..calibration import constant_environment, paper_params
 from ..loop import LoopConfig, LoopParams, design_controller
 from ..params import phase_delay_deg
-from ..scenario import constant_environment, paper_params
 from .devices import Device, device_table, draw_devices
 from .study import STATIC_AXES, Study
 

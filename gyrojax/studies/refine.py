@@ -22,8 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..calibration import paper_params
 from ..loop import TWO_PI, LoopConfig, LoopParams, run_closed_loop
-from ..scenario import paper_params
 from .batch import setting_design, study_config
 from .study import STATIC_AXES, Study
 

@@ -105,7 +105,7 @@ class Axis:
 class Tolerances:
     r"""Production spread of the device, one standard deviation of a Gaussian each.
 
-    Draws are about the paper's calibrated instrument (`gyrojax.scenario`); the
+    Draws are about the paper's calibrated instrument (`gyrojax.calibration`); the
     controller stays the one designed for the nominal device (one design per line).
 
     - `fx_hz_std`: drive frequency $f_x$ (Hz).
