@@ -241,6 +241,56 @@ def test_telemetry_recording(capsys):
     assert f"{rec.columns['rate_dps'].size} samples at {rec.config.output_rate_hz:g} Hz" in out
 
 
+def test_tau_min_fits_a_filtered_record_above_its_filter(tmp_path, capsys):
+    """White rate noise (N = 0.5 °/√h) through a first-order low-pass of unit DC gain and
+    time constant T = 0.05 s, as a rate output's filter leaves it: its Allan variance
+    falls short of N²/τ by ≈ 3T/2τ. Fitted from one sample the terms cannot follow the
+    filtered start: χ²/dof far above `CHI2_WARNING`, a warning, the JSON says so. From
+    `--tau-min` 100T = 5 s the shortfall is ≤ 1.5 % of the variance (≤ 0.75 % of N, at
+    the first point; less after weighting), so N is the truth within 3σ + 0.0075 N."""
+    import scipy.signal
+
+    from gyrojax.commands.allan import CHI2_WARNING
+
+    fs, T, truth = 100.0, 0.05, 0.5
+    rng = np.random.default_rng(4)
+    white = truth / TO_REPORTED["N"] * np.sqrt(fs) * rng.normal(size=2**17)
+    a = np.exp(-1.0 / (fs * T))
+    y = scipy.signal.lfilter([1.0 - a], [1.0, -a], white)
+    csv = write_csv(tmp_path / "lp.csv", {"time_s": np.arange(y.size) / fs, "rate_dps": y})
+    runs = {}
+    for name, extra in (("all", []), ("above", ["--tau-min", "5"])):
+        out = tmp_path / f"{name}.json"
+        assert main(["allan", str(csv), "--json", str(out), *extra]) == 0
+        runs[name] = (json.loads(out.read_text()), capsys.readouterr().err)
+    doc, err = runs["all"]
+    assert doc["fit"]["chi2_per_dof"] > CHI2_WARNING and not doc["fit"]["describes_curve"]
+    assert "--tau-min" in err
+    doc, err = runs["above"]
+    assert doc["fit"]["describes_curve"] and "warning" not in err
+    assert doc["input"]["tau_min_s"] == 5.0 and min(doc["curve"]["tau_s"]) >= 5.0
+    n = doc["coefficients"]["N"]
+    assert n["present"] and abs(n["value"] - truth) <= 3 * n["std"] + 0.0075 * truth, n
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--tau-min", "1e6"], "--tau-min 1e\\+06 leaves no averaging time"),
+        (["--tau-min", "1", "--taus", "1,2"], "give --taus or --tau-min"),
+    ],
+    ids=["beyond-the-grid", "with-taus"],
+)
+def test_tau_min_usage_errors(tmp_path, capsys, extra, message):
+    import re
+
+    y = synth(4096, 10.0, 5, N=0.2)
+    csv = write_csv(tmp_path / "r.csv", {"time_s": np.arange(y.size) / 10.0, "rate_dps": y})
+    assert main(["allan", str(csv), *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and re.search(message, err), err
+
+
 @pytest.mark.parametrize(
     "columns, extra, message",
     [

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 import textwrap
 
 from .exit_codes import exit_code_help
@@ -19,6 +20,9 @@ from .options import UsageError, add_json, add_plot, int_at_least, positive_floa
 ALLAN_FORMAT = "gyrojax-allan/1"
 DEFAULT_TERMS = ("N", "B", "K", "R")
 ALL_TERMS = ("Q", "N", "B", "K", "R")
+CHI2_WARNING = 4.0
+"""A fit whose χ²/dof exceeds this is reported as not describing the curve. χ²/dof of a
+right model scatters by √(2/ν); on grids of ν ≥ 8 points 4 is ≥ 6 of that above 1."""
 TIME_STEP_TOLERANCE = 0.01
 """A time step more than this fraction of the record's median step away from it (a
 dropped or repeated sample, or jitter) makes the record non-uniform."""
@@ -110,6 +114,15 @@ def register(subparsers) -> None:
         help="averaging times, s (default: 4 per octave from one sample to a quarter record)",
     )
     p.add_argument(
+        "--tau-min",
+        type=positive_float,
+        metavar="S",
+        help="start the default grid at S seconds (default: one sample). Set it above the "
+        "rate output's own filtering: a record low-pass filtered with time constant T falls "
+        "short of the white-noise line by about 3T/2tau in variance, which no IEEE 952 term "
+        "describes, so a fit from one sample misreads every term (100 T: 1.5 %%)",
+    )
+    p.add_argument(
         "--per-octave",
         type=int_at_least(1),
         default=4,
@@ -195,14 +208,33 @@ def sample_rate_of(time_s, path, column: str) -> float:
     return (time_s.size - 1) / float(time_s[-1] - time_s[0])
 
 
+def default_taus(args, n_samples: int, fs: float):
+    """The octave grid (`--per-octave`), from `--tau-min` when given (`UsageError` when
+    that leaves no averaging time)."""
+    from ..allan import octave_taus
+
+    taus = octave_taus(n_samples, 1.0 / fs, args.per_octave)
+    if args.tau_min is None:
+        return taus
+    kept = taus[taus >= args.tau_min * (1.0 - 1e-9)]
+    if kept.size == 0:
+        raise UsageError(
+            f"--tau-min {args.tau_min:g} leaves no averaging time: the default grid ends at "
+            f"{taus[-1]:g} s (a quarter of the record)"
+        )
+    return kept
+
+
 def run(args) -> int:
     """Read, compute the deviation, fit the terms, print the table, write JSON and plot."""
-    from ..allan import chi2_interval, fit_noise_terms, octave_taus, overlapping_adev
+    from ..allan import chi2_interval, fit_noise_terms, overlapping_adev
     from ..errors import RecordingError
     from ..io import write_json
 
+    if args.taus is not None and args.tau_min is not None:
+        raise UsageError("--tau-min sets the default grid's start: give --taus or --tau-min")
     rate, fs, source, file = read_rate(args)
-    taus = args.taus or octave_taus(rate.size, 1.0 / fs, args.per_octave)
+    taus = default_taus(args, rate.size, fs) if args.taus is None else args.taus
     try:
         adev = overlapping_adev(rate, fs, taus)
         fit = fit_noise_terms(adev, args.terms)
@@ -220,6 +252,7 @@ def run(args) -> int:
             "n_samples": int(rate.size),
             "sample_rate_hz": fs,
             "duration_s": rate.size / fs,
+            "tau_min_s": args.tau_min,
         },
         "coefficients": {
             name: {
@@ -235,6 +268,7 @@ def run(args) -> int:
             "method": "non-negative weighted least squares on the Allan variance; "
             "sandwich covariance with the model's correlated point covariance",
             "chi2_per_dof": fit.chi2_per_dof,
+            "describes_curve": bool(fit.chi2_per_dof <= CHI2_WARNING),
             "iterations": fit.iterations,
         },
         "curve": {
@@ -254,6 +288,13 @@ def run(args) -> int:
         f"{adev.taus.size} averaging times {adev.taus[0]:g}..{adev.taus[-1]:g} s"
     )
     print("\n".join(table_lines(fit)))
+    if fit.chi2_per_dof > CHI2_WARNING:
+        print(
+            f"warning: chi2/dof {fit.chi2_per_dof:.3g} > {CHI2_WARNING:g}: the fitted terms do "
+            "not describe this curve (the rate output's own filter at short tau: start the "
+            "grid above it with --tau-min; or a noise term not in --terms)",
+            file=sys.stderr,
+        )
     if args.json:
         write_json(args.json, result)
         print(f"wrote {args.json}")
