@@ -26,7 +26,7 @@ EPILOG = textwrap.fill(exit_code_help(), 88) + textwrap.dedent(
     experiments: sweeps (Figs. 5, 14), compensation (Fig. 13), zro (Figs. 16, 17),
     scale-factor (Fig. 15), temperature (Fig. 18). --quick: about 3-5 minutes on 2
     cores (2 min ZRO records); without it the paper's durations (60 min ZRO records,
-    three compensated tests: about an hour). A rerun loads finished experiments from
+    three compensated tests: about half an hour). A rerun loads finished experiments from
     DIR/experiments and resumes a streamed run from DIR/chunks.
     """
 )
