@@ -22,7 +22,8 @@ DEFAULT_TERMS = ("N", "B", "K", "R")
 ALL_TERMS = ("Q", "N", "B", "K", "R")
 CHI2_WARNING = 4.0
 """A fit whose χ²/dof exceeds this is reported as not describing the curve. χ²/dof of a
-right model scatters by √(2/ν); on grids of ν ≥ 8 points 4 is ≥ 6 of that above 1."""
+right model scatters by √(2/ν): for ν ≥ 8 degrees of freedom 4 is ≥ 6 of that above 1
+(a short grid's warning is weaker evidence)."""
 TIME_STEP_TOLERANCE = 0.01
 """A time step more than this fraction of the record's median step away from it (a
 dropped or repeated sample, or jitter) makes the record non-uniform."""
