@@ -22,6 +22,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from gyrojax.io import atomic_write_text
+
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 RUN_LINE = re.compile(r"^- \*\*(?P<name>[\w-]+)\*\* \(.*; computed in (?P<s>\d+) s", re.M)
@@ -87,9 +89,7 @@ def main(argv=None) -> int:
         wall, code, report = run(args.quick, work)
         text = table(args.quick, head, wall, code, report, (before, os.getloadavg()[0]))
         name = "reproduce_quick.md" if args.quick else "reproduce.md"
-        path = RESULTS / name
-        path.with_name(name + ".tmp").write_text(text, encoding="utf-8")
-        path.with_name(name + ".tmp").replace(path)
+        atomic_write_text(RESULTS / name, text)
         sys.stdout.write(text)
         if code == 0 and args.publish is not None:
             args.publish.mkdir(parents=True, exist_ok=True)
