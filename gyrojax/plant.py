@@ -3,8 +3,8 @@ r"""Exact discretisation of the resonator with a fractional transport delay.
 The DAC holds code $u_k$ from $kT_s+\tau$ to $(k+1)T_s+\tau$; with $\tau = (d+\alpha)T_s$
 the modified z-transform gives
 $s_{k+1} = A_d s_k + \Gamma_1(\alpha) u_{k-d-1} + \Gamma_0(\alpha) u_{k-d}$, all from Van
-Loan's augmented exponential (balanced before `expm`), exact for the held input and
-smooth in $\alpha$. A rotation rate enters the state matrix, and
+Loan's augmented exponential (balanced, then scaling and squaring of a Taylor series),
+exact for the held input and smooth in $\alpha$. A rotation rate enters the state matrix, and
 `discretize_rate_expansion` returns $A_d(0) + \Omega\,\partial A_d/\partial\Omega$ from the
 Fréchet derivative of the exponential, never a held Coriolis input.
 
@@ -20,7 +20,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 from jaxtyping import Array, Float
 
 from . import _x64  # noqa: F401
@@ -68,44 +67,130 @@ def _blocks(E, n):
 def _balancing_scale(M, sweeps: int = 3):
     r"""Powers of two $s$ with $S^{-1}MS$ balanced, $S = \mathrm{diag}(s)$ (Osborne sweeps).
 
-    The oscillator's $AT_s$ holds $\omega^2T_s \approx 2\times10^3$ next to $T_s$, and
-    `jax.scipy.linalg.expm` (no balancing) then loses ~9 digits in $e^{AT_s}[0,1]$;
-    balanced, every entry is exact to ~1e-15 relative (`tests/test_plant.py`). Powers of
-    two make the similarity exact in floating point; the scale carries no derivative.
+    The oscillator's $AT_s$ holds $\omega^2T_s \approx 2\times10^3$ next to $T_s$, and an
+    unbalanced exponential then loses ~9 digits in $e^{AT_s}[0,1]$; balanced, every entry
+    is exact to ~1e-15 relative (`tests/test_plant.py`). Powers of two make the
+    similarity exact in floating point; the scale carries no derivative. The sweeps are
+    one `fori_loop` over (sweep, index), so the program holds one copy of the update.
     """
     Ma = jnp.abs(jax.lax.stop_gradient(M))
     n = M.shape[0]
-    s = jnp.ones(n, M.dtype)
-    for _ in range(sweeps):
-        for i in range(n):
-            B = (Ma * s[None, :] / s[:, None]).at[i, i].set(0.0)
-            c = jnp.sum(B[:, i])
-            r = jnp.sum(B[i, :])
-            ok = (c > 0) & (r > 0)
-            ratio = jnp.where(ok, r, 1.0) / jnp.where(ok, c, 1.0)
-            s = s.at[i].multiply(jnp.exp2(jnp.round(0.5 * jnp.log2(ratio))))
-    return s
+
+    def update(k, s):
+        i = k % n
+        B = Ma * s[None, :] / s[:, None]
+        off = jnp.arange(n) != i
+        c = jnp.sum(jnp.where(off, B[:, i], 0.0))
+        r = jnp.sum(jnp.where(off, B[i, :], 0.0))
+        ok = (c > 0) & (r > 0)
+        ratio = jnp.where(ok, r, 1.0) / jnp.where(ok, c, 1.0)
+        return s.at[i].multiply(jnp.exp2(jnp.round(0.5 * jnp.log2(ratio))))
+
+    return jax.lax.fori_loop(0, sweeps * n, update, jnp.ones(n, M.dtype))
+
+
+TAYLOR_DEGREE = 18
+r"""Degree $m$ of the truncated Taylor series: at $\|X\|_1 \le 1$ the remainder is below
+$e/19! \approx 2\times10^{-17}$, under the unit roundoff $2^{-53} = 1.1\times10^{-16}$."""
+
+MAX_SQUARINGS = 32
+r"""Squarings the exponential allows: 1-norms up to $2^{32} \approx 4\times10^9$ (a plant
+sampled far below its resonance would need more; it gets NaN, not a wrong number)."""
+
+
+def _taylor_expm(M):
+    r"""$e^M$ by scaling and squaring of the degree-`TAYLOR_DEGREE` Taylor series, one loop.
+
+    $s = \max(0, \lceil\log_2\|M\|_1\rceil)$, $X = M/2^s$, Horner's
+    $R \leftarrow I + XR/k$ for $k = m \ldots 1$, then $R \leftarrow R^2$ $s$ times: one
+    `scan` whose step is one matrix product (a select picks Horner or squaring), so
+    the program holds one product and no solve, whatever the transformations around it.
+    `jax.scipy.linalg.expm` compiles five Padé degrees, an LU solve and their selection
+    into every program. At $\|X\|_1 \le 1$ Horner's partial sums are bounded by $e$ and
+    the terms fall monotonically, so rounding stays a few units of $e^{\|X\|}/\|e^X\|
+    \le e^2$ roundoffs per step (`tests/test_plant.py` measures it against extended
+    precision).
+    """
+    n = M.shape[-1]
+    m = TAYLOR_DEGREE
+    norm = _one_norm(M)
+    s = jnp.ceil(jnp.log2(jnp.where(norm > 0, norm, 1.0)))
+    s = jnp.clip(s, 0, None).astype(jnp.int32)
+    X = M * jnp.exp2(-s.astype(M.dtype))
+    eye = jnp.eye(n, dtype=M.dtype)
+
+    def step(R, j):
+        horner = j < m
+        Y = jnp.where(horner, X, R) @ R
+        k = jnp.maximum(m - j, 1).astype(M.dtype)
+        return jnp.where(horner, eye + Y / k, jnp.where(j - m < s, Y, R)), None
+
+    R, _ = jax.lax.scan(step, eye, jnp.arange(m + MAX_SQUARINGS))
+    return jnp.where(s <= MAX_SQUARINGS, R, jnp.nan)
+
+
+def _one_norm(M):
+    return jnp.max(jnp.sum(jnp.abs(jax.lax.stop_gradient(M)), axis=-2), axis=-1)
+
+
+@jax.custom_jvp
+def _balanced_expm(M):
+    s = _balancing_scale(M)
+    return _taylor_expm(M * s[None, :] / s[:, None]) * s[:, None] / s[None, :]
+
+
+@_balanced_expm.defjvp
+def _balanced_expm_jvp(primals, tangents):
+    r"""Forward mode by the block-triangular identity (Van Loan; Higham 2008, Thm 3.6):
+    $\exp\begin{bmatrix}M & E\\ 0 & M\end{bmatrix} = \begin{bmatrix}e^M & L(M, E)\\
+    0 & e^M\end{bmatrix}$, one exponential of twice the size instead of the product rule
+    through every step of the series. Nested forward modes (the fit's lanes of the rate
+    expansion) nest the blocks, so each order is again one exponential. Forward mode
+    only: the tangent is not built from linear operations on $E$, so reverse mode through
+    it is refused (nothing in gyrojax reverses through the plant)."""
+    (M,), (E,) = primals, tangents
+    return _balanced_expm(M), _frechet_block(M, E)[1]
+
+
+def _frechet_block(M, E):
+    """$(e^M, L(M, E))$ from the exponential of the block matrix (`_balanced_expm_jvp`).
+
+    $L$ is linear in $E$: $E$ enters scaled by a power of two to the 1-norm of $M$, so
+    the block's norm, and with it the squarings, are those of $M$.
+    """
+    n = M.shape[-1]
+    nm, ne = _one_norm(M), _one_norm(E)
+    c = jnp.where(
+        (nm > 0) & (ne > 0),
+        jnp.exp2(jnp.round(jnp.log2(jnp.where(ne > 0, nm / jnp.where(ne > 0, ne, 1.0), 1.0)))),
+        1.0,
+    )
+    Z = jnp.block([[M, c * E], [jnp.zeros_like(M), M]])
+    X = _balanced_expm(Z)
+    return X[:n, :n], X[:n, n:] / c
+
+
+def _batched(f, ndim):
+    for _ in range(ndim - 2):
+        f = jax.vmap(f)
+    return f
 
 
 @jax.jit
 def _expm(M):
-    """`expm` of a badly scaled matrix through a balancing similarity.
+    """`expm` of badly scaled matrices (..., n, n) through a balancing similarity.
 
     Jitted, so that the fit's programs, which discretise the plant several times over
     under `jvp` and `vmap`, trace it once per shape instead of once per call.
     """
-    s = _balancing_scale(M)
-    return jsl.expm(M * s[None, :] / s[:, None]) * s[:, None] / s[None, :]
+    return _batched(_balanced_expm, M.ndim)(M)
 
 
 @jax.jit
 def _expm_frechet(M, E):
-    """`expm_frechet` through the same balancing similarity as `_expm` (jitted likewise)."""
-    s = _balancing_scale(M)
-    fwd = lambda X: X * s[None, :] / s[:, None]
-    back = lambda X: X * s[:, None] / s[None, :]
-    eM, dE = jsl.expm_frechet(fwd(M), fwd(E))
-    return back(eM), back(dE)
+    """$e^M$ and its Fréchet derivative in the direction $E$ (..., n, n), balanced as `_expm`,
+    both from one exponential of the block matrix (`_frechet_block`)."""
+    return _batched(_frechet_block, M.ndim)(M, E)
 
 
 def discretize(A, B, sample_period_s: float, alpha) -> DiscretePlant:
@@ -113,8 +198,8 @@ def discretize(A, B, sample_period_s: float, alpha) -> DiscretePlant:
     n = A.shape[0]
     t0 = (1.0 - alpha) * sample_period_s
     t1 = alpha * sample_period_s
-    E0 = _expm(_augmented(A, B, t0))
-    E1 = _expm(_augmented(A, B, t1))
+    # Both exponentials in one batched call: the program holds one exponential.
+    E0, E1 = _expm(jnp.stack([_augmented(A, B, t0), _augmented(A, B, t1)]))
     Phi0, G0 = _blocks(E0, n)
     Phi1, G1 = _blocks(E1, n)
     return DiscretePlant(Ad=Phi0 @ Phi1, gamma0=G0, gamma1=Phi0 @ G1)
@@ -130,8 +215,10 @@ def discretize_rate_expansion(A0, A_rate, B, sample_period_s: float, alpha):
     t0 = (1.0 - alpha) * sample_period_s
     t1 = alpha * sample_period_s
     zeros_B = jnp.zeros_like(B)
-    E0, dE0 = _expm_frechet(_augmented(A0, B, t0), _augmented(A_rate, zeros_B, t0))
-    E1, dE1 = _expm_frechet(_augmented(A0, B, t1), _augmented(A_rate, zeros_B, t1))
+    (E0, E1), (dE0, dE1) = _expm_frechet(
+        jnp.stack([_augmented(A0, B, t0), _augmented(A0, B, t1)]),
+        jnp.stack([_augmented(A_rate, zeros_B, t0), _augmented(A_rate, zeros_B, t1)]),
+    )
     Phi0, G0 = _blocks(E0, n)
     Phi1, G1 = _blocks(E1, n)
     dPhi0, dG0 = _blocks(dE0, n)

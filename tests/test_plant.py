@@ -232,3 +232,57 @@ def test_rate_derivative_matches_scipy_frechet_and_finite_difference(alpha):
     # Oracle 3: jax forward-mode through the (balanced) expm agrees with the Frechet form.
     jvp = jax.jvp(lambda o: _exact_at_rate(A0, Ar, B, o, alpha).Ad, (0.0,), (1.0,))[1]
     assert _balanced_err(dp.dAd, jvp, D) < 1e-12
+
+
+def _expm_extended(A):
+    """$e^A$ in x87 extended precision (eps 1.1e-19): degree-30 Taylor of $A/2^k$ with
+    $\\|A/2^k\\|_1 \\le 0.1$ (truncation $0.1^{31}/31! \\approx 10^{-65}$), then $k$
+    squarings, each at most doubling the relative error: $2^k \\cdot 1.1\\times10^{-19}$, under
+    $10^{-16}$ for the norms below ($k \\le 9$)."""
+    A = np.asarray(A, np.longdouble)
+    norm = float(np.max(np.sum(np.abs(A), axis=0)))
+    k = max(0, int(np.ceil(np.log2(max(norm, 1e-300) / 0.1))))
+    X = A / np.longdouble(2) ** k
+    R = np.eye(len(A), dtype=np.longdouble)
+    term = R.copy()
+    for j in range(1, 31):
+        term = term @ X / j
+        R = R + term
+    for _ in range(k):
+        R = R @ R
+    return R
+
+
+@pytest.mark.parametrize("norm", [1e-3, 0.3, 3.0, 10.0, 40.0])
+def test_expm_and_frechet_match_an_extended_precision_reference(norm):
+    # `plant._expm` is scaling and squaring of a Taylor series (s = 0..6 over these norms).
+    # Oracle: `_expm_extended`, and for the Frechet derivative the same of the block
+    # matrix [[A, E], [0, A]], whose upper-right block is L(A, E) exactly. A backward
+    # stable exponential has normwise forward error ~ kappa_exp(A) u, kappa_exp ~ 1 + |A|
+    # for these matrices (Higham 2008, Sec. 10.2); the measured worst over 8 draws is
+    # 2 (1 + |A|_1) eps (scipy's expm: 32), so 10 (1 + |A|_1) eps allows the constant.
+    rng = np.random.default_rng(int(norm * 1000))
+    A = rng.standard_normal((8, 6, 6))
+    A *= norm / np.max(np.sum(np.abs(A), axis=1), axis=1)[:, None, None]
+    E = rng.standard_normal((8, 6, 6))
+    got = np.asarray(plant._expm(jnp.asarray(A)))
+    got2, L = (np.asarray(x) for x in plant._expm_frechet(jnp.asarray(A), jnp.asarray(E)))
+    tol = 10 * (1 + norm) * EPS
+    for a, e, g, g2, lg in zip(A, E, got, got2, L, strict=True):
+        ref = _expm_extended(a).astype(float)
+        assert np.linalg.norm(g - ref, 1) / np.linalg.norm(ref, 1) < tol
+        assert np.linalg.norm(g2 - ref, 1) / np.linalg.norm(ref, 1) < tol
+        big = np.block([[a, e], [np.zeros_like(a), a]])
+        lref = _expm_extended(big)[:6, 6:].astype(float)
+        assert np.linalg.norm(lg - lref, 1) / np.linalg.norm(lref, 1) < tol
+
+
+def test_expm_beyond_its_squarings_is_nan_not_wrong():
+    # 1-norm 3 * 2^32: s = 34 squarings, more than `MAX_SQUARINGS` allows.
+    big = jnp.diag(jnp.array([-1.0, -2.0, -3.0])) * 2.0**32
+    assert np.all(np.isnan(np.asarray(plant._expm(big))))
+    # Within them it squares (s = 6 here): e^x of a diagonal, whose relative error is
+    # ~|x| eps = 8e-15 at |x| = 38; 1e-13 allows 12x that.
+    ok = jnp.diag(jnp.array([-1.0, 0.5])) * 38.0
+    x = np.diag(np.asarray(ok))
+    np.testing.assert_allclose(np.diag(np.asarray(plant._expm(ok))), np.exp(x), rtol=1e-13)
