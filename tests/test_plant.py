@@ -260,7 +260,8 @@ def test_expm_and_frechet_match_an_extended_precision_reference(norm):
     # matrix [[A, E], [0, A]], whose upper-right block is L(A, E) exactly. A backward
     # stable exponential has normwise forward error ~ kappa_exp(A) u, kappa_exp ~ 1 + |A|
     # for these matrices (Higham 2008, Sec. 10.2); the measured worst over 8 draws is
-    # 2 (1 + |A|_1) eps (scipy's expm: 32), so 10 (1 + |A|_1) eps allows the constant.
+    # 2.1 (1 + |A|_1) eps (e^A alone 0.9; scipy's expm 32), so 10 (1 + |A|_1) eps allows
+    # the constant.
     rng = np.random.default_rng(int(norm * 1000))
     A = rng.standard_normal((8, 6, 6))
     A *= norm / np.max(np.sum(np.abs(A), axis=1), axis=1)[:, None, None]
@@ -286,3 +287,24 @@ def test_expm_beyond_its_squarings_is_nan_not_wrong():
     ok = jnp.diag(jnp.array([-1.0, 0.5])) * 38.0
     x = np.diag(np.asarray(ok))
     np.testing.assert_allclose(np.diag(np.asarray(plant._expm(ok))), np.exp(x), rtol=1e-13)
+
+
+def test_second_derivative_of_the_exponential_matches_extended_precision():
+    # The fit's tangent lanes take jvp of `_expm_frechet` (the rate expansion's Frechet
+    # derivative, differentiated in theta): d/de L(A + e D, E). Oracle: the same identity
+    # one level up in extended precision, the upper-right n x n of the (0, 1) block of
+    # exp([[Z, dZ], [0, Z]]), Z = [[A, E], [0, A]], dZ = diag(D, D). Norms ~1, so the
+    # tolerance of the test above at |A|_1 = 1 (20 eps) holds; 100 eps for the two nested
+    # block exponentials' constants.
+    rng = np.random.default_rng(7)
+    A, E, D = (rng.standard_normal((6, 6)) / 6 for _ in range(3))
+    _, (dX, dL) = jax.jvp(
+        lambda a: plant._expm_frechet(a, jnp.asarray(E)), (jnp.asarray(A),), (jnp.asarray(D),)
+    )
+    z = np.zeros((6, 6))
+    Z = np.block([[A, E], [z, A]])
+    dZ = np.block([[D, z], [z, D]])
+    big = _expm_extended(np.block([[Z, dZ], [np.zeros_like(Z), Z]])).astype(float)
+    ref_dX, ref_dL = big[:6, 12:18], big[:6, 18:]
+    for got, ref in ((dX, ref_dX), (dL, ref_dL)):
+        assert np.linalg.norm(np.asarray(got) - ref, 1) / np.linalg.norm(ref, 1) < 100 * EPS
