@@ -167,6 +167,20 @@ def block_kernels(Ad, G, M: int, L: int) -> BlockKernels:
     )
 
 
+def placeholder_kernels(config: LoopConfig) -> BlockKernels:
+    """Zeros of `block_kernels_at_rate`'s shapes: a carry that the first row replaces.
+
+    A run starts its row scan with these and a NaN rate, so the row's rebuild (a `cond`
+    on a changed rate) builds the first kernels too: one copy of `block_kernels` in the
+    program instead of two.
+    """
+    M, L = config.control_decimation, config.delay_taps
+    nf = 2 * (M + L - 1)
+    return BlockKernels(
+        jnp.zeros((2 * M, 4)), jnp.zeros((2 * M, nf)), jnp.zeros((4, 4)), jnp.zeros((4, nf))
+    )
+
+
 def block_kernels_at_rate(plant: DelayedPlant, omega, config: LoopConfig) -> BlockKernels:
     """`block_kernels` of `plant` at the rate `omega` (rad/s), blocks of `control_decimation`."""
     return block_kernels(

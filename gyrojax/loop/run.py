@@ -45,6 +45,7 @@ from .plant import (
     effective_resonator,
     environment_phase_setpoint_deg,
     environment_rate_dps,
+    placeholder_kernels,
 )
 from .step import (
     BlockInputs,
@@ -395,13 +396,22 @@ def group_step(
     return GroupCarry(row_carry.state, row_carry.kernels, row_carry.omega), tel
 
 
-def start_groups(rc: RunConstants, config: LoopConfig, st: LoopState) -> GroupCarry:
-    """The group carry at the start of a run (or chunk): kernels, carriers."""
+def start_groups(
+    rc: RunConstants, config: LoopConfig, st: LoopState, build_kernels: bool = True
+) -> GroupCarry:
+    """The group carry at the start of a run (or chunk): kernels, carriers.
+
+    `build_kernels=False` carries `placeholder_kernels` and a NaN rate instead, for the
+    row scan: its first row's rebuild (or, with `time_varying_plant`, its first group's)
+    makes them, so the program builds them in one place.
+    """
     params, env = rc.params, rc.params.environment
     st = st._replace(
         carrier=block_carriers(rc.step, config, st.dds, st.drive_freq_hz, st.demod_phase_rad)
     )
     omega0 = environment_rate_dps(env, config, 0.0) * DEG
+    if not build_kernels:
+        return GroupCarry(st, placeholder_kernels(config), jnp.full_like(omega0, jnp.nan))
     if config.time_varying_plant:
         res = effective_resonator(params, rc.temperature0_c)
         tau = effective_loop_delay_s(params, config, rc.temperature0_c, st.drift)
@@ -416,7 +426,7 @@ def scan_rows(params, config, key, state, group0, n_groups, batched=False):
     rc = run_constants(params, config, key)
     group = functools.partial(group_step, rc, config, batched)
     (state, *_), tel = jax.lax.scan(
-        group, start_groups(rc, config, state), group0 + jnp.arange(n_groups)
+        group, start_groups(rc, config, state, False), group0 + jnp.arange(n_groups)
     )
     rows = n_groups * config.rows_per_group
     return state, jax.tree.map(lambda a: a.reshape(rows), tel)

@@ -31,6 +31,7 @@ from .plant import (
     effective_loop_delay_s,
     effective_resonator,
     environment_rate_dps,
+    placeholder_kernels,
 )
 from .step import (
     AGC,
@@ -341,9 +342,6 @@ def closed_loop_lanes(params: LoopParams, config: LoopConfig, key, tangents: Loo
     def kernels(plant, omega):
         return combined_kernels(block_kernels_at_rate(plant, omega, config))
 
-    def omega_at(p, t0):
-        return environment_rate_dps(p.environment, config, t0) * DEG
-
     # The rate noise does not depend on the loop's state: all rows' offsets up front.
     st0 = lanes_of(lambda p: initial_state(p, config)._replace(rate_noise=None), params, tangents)
 
@@ -355,8 +353,11 @@ def closed_loop_lanes(params: LoopParams, config: LoopConfig, key, tangents: Loo
         )
 
     st0 = lane_apply(start, st0, P)
-    omega0 = lane_apply(lambda p: omega_at(p, 0.0), P)
-    K0 = kernel_operands(lane_apply(kernels, plant0, omega0))
+    # The first row's rebuild makes the kernels (its rate differs from NaN): one copy of
+    # `block_kernels` in the program (`plant.placeholder_kernels`).
+    lanes = st0.reg.shape[0]
+    K0 = kernel_operands(jnp.zeros((lanes, *combined_kernels(placeholder_kernels(config)).shape)))
+    omega0 = jnp.full((lanes,), jnp.nan)
 
     def noise_of(p, res, temperature, n):
         rcp = rc._replace(params=p, step=rc.step._replace(adc_gain=_adc_gain(p)))
