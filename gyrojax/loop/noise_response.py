@@ -38,9 +38,10 @@ from .tangent import combined_kernels
 ROUNDING_VARIANCE_LSB2 = 1.0 / 12.0
 """Variance of rounding to integer LSB, the error uniform on ±½ LSB."""
 
-ADJOINT_UNROLL = True
-"""The adjoint sweep's scan of a row's block transposes fully unrolled (XLA:CPU pays per
-operation of a loop body; the forward tangents were slower so)."""
+ADJOINT_UNROLL = 1
+"""The adjoint sweep's scan of a row's block transposes, not unrolled: unrolled, the
+program holds a copy of the block adjoint per block of the row (half its kernels, twice
+its compile time) and runs no faster (docs/design.md §15)."""
 
 
 def linear_noise_supported(config: LoopConfig) -> str | None:
@@ -135,21 +136,21 @@ def linear_realisations(params: LoopParams, config: LoopConfig, channels, varian
 
     $w_k$ has the per-sample `variances` (4,) (`noise_variances`), ±σ with equal odds
     (second moments are what the covariance reads); `seed` a uint64. Lane $k$ of
-    `tangent.closed_loop_lanes` carries zero parameter tangents and the additive noise
-    $w_k$, so it is the tangent-linear response at the noise-free run (lane 0). `params`,
-    `config`: the noise-free run (`config.noise` False, constant plant); `channels`:
-    `Telemetry` names (static).
+    `tangent.closed_loop_lanes` carries zero parameter tangents (`tangents=probes`: the
+    plant and row inputs built for the primal only) and the additive noise $w_k$, so it
+    is the tangent-linear response at the noise-free run (lane 0). `params`, `config`:
+    the noise-free run (`config.noise` False, constant plant); `channels`: `Telemetry`
+    names (static).
     """
     from .tangent import closed_loop_lanes
 
     _check_noise_free(config)
-    zero = jax.tree.map(lambda a: jnp.zeros((probes, *jnp.shape(a)), jnp.result_type(a)), params)
 
     def noise_lanes(n):
         w = _probe_noise(config, variances, seed, n, probes)
         return jnp.moveaxis(jnp.concatenate([jnp.zeros_like(w[:1]), w]), 1, 0)
 
-    tel, d = closed_loop_lanes(params, config, jax.random.PRNGKey(0), zero, noise_lanes)
+    tel, d = closed_loop_lanes(params, config, jax.random.PRNGKey(0), probes, noise_lanes)
     mean = jnp.stack([getattr(tel, c) for c in channels])
     return mean, jnp.stack([getattr(d, c) for c in channels], axis=1)
 

@@ -66,6 +66,11 @@ from .step import (
 # --- lanes ---------------------------------------------------------------------------
 
 
+def _zeros(tree, k: int):
+    """`k` lanes of zeros shaped as the leaves of `tree`."""
+    return jax.tree.map(lambda a: jnp.zeros((k, *jnp.shape(a)), jnp.result_type(a)), tree)
+
+
 def _first(tree):
     return jax.tree.map(lambda a: a[0], tree)
 
@@ -106,13 +111,14 @@ def combined_kernels(kern: BlockKernels) -> Array:
     return jnp.concatenate([top, bottom], axis=0)
 
 
-def kernel_operands(K) -> tuple[Array, Array]:
-    """Lanes of `combined_kernels` as the block multiplies them: `(K_0^T, [K_1; ...; K_k])`.
+def kernel_operands(K) -> tuple[Array, Array | None]:
+    """Lanes of `combined_kernels` as the block multiplies them: `(K_0^T, [K_1; ...; K_k])`
+    (`None` for the tangents when `K` holds lane 0 alone: zero parameter tangents).
 
     Laid out once per rebuild, outside the block scan (slicing or transposing them
     inside it costs a copy per block).
     """
-    return K[0].T, K[1:].reshape(-1, K.shape[-1])
+    return K[0].T, (K[1:].reshape(-1, K.shape[-1]) if K.shape[0] > 1 else None)
 
 
 # --- one control block on lanes ------------------------------------------------------
@@ -149,8 +155,9 @@ def control_block_lanes(
     # Lane i: K_0 X_i + K_i X_0 (K_i the kernels' tangent), one GEMM and one GEMV.
     K0T, dK = K
     out = X @ K0T
-    dKX = (dK @ X[0]).reshape(lanes - 1, -1)
-    out = out + jnp.concatenate([jnp.zeros_like(out[:1]), dKX])
+    if dK is not None:
+        dKX = (dK @ X[0]).reshape(lanes - 1, -1)
+        out = out + jnp.concatenate([jnp.zeros_like(out[:1]), dKX])
     pos = out[:, : 2 * M].reshape(lanes, M, 2)
     s_next = out[:, 2 * M :]
     meas = _mul(pos, adc_gain[:, None, :])
@@ -307,14 +314,16 @@ def _carrier_tangent(c0, dc, config, dds, f, phi0, ddds, df, dphi0):
 # --- the run on lanes ----------------------------------------------------------------
 
 
-def closed_loop_lanes(params: LoopParams, config: LoopConfig, key, tangents: LoopParams,
+def closed_loop_lanes(params: LoopParams, config: LoopConfig, key, tangents: LoopParams | int,
                       noise_lanes=None):  # fmt: skip
     """`run_closed_loop` and its derivatives along `tangents` (leading axis k), on lanes.
 
     `noise_lanes(n)`, when given, is row $n$'s additive noise on every lane, shape
     (dec/M, 1+k, M, 4) (lane 0 the primal's), in place of the drawn noise: with zero
-    `tangents` and lane 0 zero, lane $i$ is the linear response to noise lane $i$
-    (`noise_response.linear_realisations`).
+    parameter tangents and lane 0 zero, lane $i$ is the linear response to noise lane $i$
+    (`noise_response.linear_realisations`). `tangents` an int $k$ means $k$ lanes of zero
+    parameter tangents: what depends on θ alone (the plant, its block kernels, the row
+    inputs) is then built for the primal only, its tangent lanes zeros.
 
     **Returns:** `(telemetry, derivatives)` as `closed_loop_jvp`. Not for a
     `time_varying_plant` (`closed_loop_jvp` falls back to `jax.jvp` there).
@@ -325,10 +334,21 @@ def closed_loop_lanes(params: LoopParams, config: LoopConfig, key, tangents: Loo
         raise ValueError("closed_loop_lanes: a time-varying plant is not supported")
     ts = config.sample_period_s
     dec, M = config.decimation, config.control_decimation
+    zero = isinstance(tangents, int)
+    if zero:
+        k, tangents = tangents, _zeros(params, tangents)
+
+    def theta_lanes(fn):
+        """`fn(params)` as lanes: its derivatives along `tangents` (zeros when `zero`)."""
+        if zero:
+            out = fn(params)
+            return _join(out, _zeros(out, k))
+        return lanes_of(fn, params, tangents)
+
     P = _join(params, tangents)
     rc = R.run_constants(params, config, key)
     filt = rc.step.filters
-    consts = lanes_of(lambda p: step_constants(p, config)._replace(filters=None), params, tangents)
+    consts = theta_lanes(lambda p: step_constants(p, config)._replace(filters=None))
     consts = (_first(consts), _rest(consts))
 
     def device(p):
@@ -337,13 +357,19 @@ def closed_loop_lanes(params: LoopParams, config: LoopConfig, key, tangents: Loo
         tau0 = effective_loop_delay_s(p, config, temperature0, 0.0)
         return temperature0, res0, tau0, delayed_plant(res0, tau0, config)
 
-    temperature0, res0, tau0, plant0 = lanes_of(device, params, tangents)
+    temperature0, res0, tau0, plant0 = theta_lanes(device)
 
     def kernels(plant, omega):
         return combined_kernels(block_kernels_at_rate(plant, omega, config))
 
+    def kernel_lanes(plant, omega):
+        """`kernel_operands` of the kernels' lanes; without tangents, no tangent rows."""
+        if zero:
+            return kernel_operands(kernels(_first(plant), omega[0])[None])
+        return kernel_operands(lane_apply(kernels, plant, omega))
+
     # The rate noise does not depend on the loop's state: all rows' offsets up front.
-    st0 = lanes_of(lambda p: initial_state(p, config)._replace(rate_noise=None), params, tangents)
+    st0 = theta_lanes(lambda p: initial_state(p, config)._replace(rate_noise=None))
 
     def start(st, p):
         return st._replace(
@@ -356,7 +382,8 @@ def closed_loop_lanes(params: LoopParams, config: LoopConfig, key, tangents: Loo
     # The first row's rebuild makes the kernels (its rate differs from NaN): one copy of
     # `block_kernels` in the program (`plant.placeholder_kernels`).
     lanes = st0.reg.shape[0]
-    K0 = kernel_operands(jnp.zeros((lanes, *combined_kernels(placeholder_kernels(config)).shape)))
+    shape = combined_kernels(placeholder_kernels(config)).shape
+    K0 = kernel_operands(jnp.zeros((1 if zero else lanes, *shape)))
     omega0 = jnp.full((lanes,), jnp.nan)
 
     def noise_of(p, res, temperature, n):
@@ -376,11 +403,9 @@ def closed_loop_lanes(params: LoopParams, config: LoopConfig, key, tangents: Loo
         return jax.vmap(one)(rows)
 
     # Hoisted out of the scan: (Λ, rows, ...) each, scanned with the rows below.
-    rate_dps, omega, ref_amp, comp_gate, setpoint_deg, setpoint = lanes_of(
-        row_program, params, tangents
-    )
+    rate_dps, omega, ref_amp, comp_gate, setpoint_deg, setpoint = theta_lanes(row_program)
     if rate_noise_on(config):
-        rate_offset = lanes_of(lambda p: _rate_offsets(rc, config, p, rows), params, tangents)
+        rate_offset = theta_lanes(lambda p: _rate_offsets(rc, config, p, rows))
     else:
         rate_offset = None
     xs = jax.tree.map(
@@ -392,7 +417,7 @@ def closed_loop_lanes(params: LoopParams, config: LoopConfig, key, tangents: Loo
         n, (omega, ref_amp, comp_gate, setpoint, rate_offset) = x
         K = jax.lax.cond(
             jnp.any(omega != omega_prev),
-            lambda: kernel_operands(lane_apply(kernels, plant0, omega)),
+            lambda: kernel_lanes(plant0, omega),
             lambda: K,
         )
         if noise_lanes is not None:
