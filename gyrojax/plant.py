@@ -149,6 +149,8 @@ def _balanced_expm_jvp(primals, tangents):
     only: the tangent is not built from linear operations on $E$, so reverse mode through
     it is refused (nothing in gyrojax reverses through the plant)."""
     (M,), (E,) = primals, tangents
+    # The primal is not the block's corner: that would depend on E, and `vmap` over the
+    # tangents (the lanes) would batch the primal too.
     return _balanced_expm(M), _frechet_block(M, E)[1]
 
 
@@ -160,11 +162,8 @@ def _frechet_block(M, E):
     """
     n = M.shape[-1]
     nm, ne = _one_norm(M), _one_norm(E)
-    c = jnp.where(
-        (nm > 0) & (ne > 0),
-        jnp.exp2(jnp.round(jnp.log2(jnp.where(ne > 0, nm / jnp.where(ne > 0, ne, 1.0), 1.0)))),
-        1.0,
-    )
+    ok = (nm > 0) & (ne > 0)
+    c = jnp.exp2(jnp.round(jnp.log2(jnp.where(ok, nm, 1.0) / jnp.where(ok, ne, 1.0))))
     Z = jnp.block([[M, c * E], [jnp.zeros_like(M), M]])
     X = _balanced_expm(Z)
     return X[:n, :n], X[:n, n:] / c
