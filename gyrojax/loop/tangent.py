@@ -59,7 +59,6 @@ from .step import (
     block_update,
     initial_state,
     rate_noise_on,
-    small_angle_cos_sin,
     step_constants,
 )
 
@@ -262,15 +261,7 @@ def block_update_lanes(dem, integ, dds, f, comp_gate, setpoint, consts, config):
     dfreqs = jnp.stack([df, df + dc.reference_offset_hz], axis=1)
     ddds = dds[1:] + (M * ts) * dfreqs
     dcarrier = _carrier_tangent(
-        c0,
-        dc,
-        config,
-        dds1,
-        reg1[REG_FREQ],
-        reg1[REG_PHASE],
-        ddds,
-        dreg[:, REG_FREQ],
-        dreg[:, REG_PHASE],
+        c0, dc, config, carrier1, ddds, dreg[:, REG_FREQ], dreg[:, REG_PHASE]
     )
     return (
         _join(integ1, dinteg1),
@@ -280,35 +271,29 @@ def block_update_lanes(dem, integ, dds, f, comp_gate, setpoint, consts, config):
     )
 
 
-def _carrier_tangent(c0, dc, config, dds, f, phi0, ddds, df, dphi0):
-    """The tangent of `step.block_carriers` (k, 2, 4, M) along `(ddds, df, dphi0)` and `dc`."""
+def _carrier_tangent(c0, dc, config, carrier, ddds, df, dphi0):
+    r"""The tangent of `step.block_carriers` (k, 2, 4, M) along `(ddds, df, dphi0)` and `dc`.
+
+    Carrier $(d, s)$ at step $j$ is $\sin$/$\cos$ of the angle $2\pi\,\mathrm{dds}_d +
+    \mathrm{shift}_s + j\,2\pi T_s (f - f_c) + \arg(\mathrm{table}_d(j))$, so its tangent
+    is the other carrier (`carrier`, the primal's) times the angle's tangent:
+    $dS = C\,d\alpha$, $dC = -S\,d\alpha$. The table's angle has the tangent
+    $c\,ds - s\,dc$. Equal to the product rule through `small_angle_cos_sin` to within its
+    truncation ($x^{13}/13!$), as the derivative of the series of one order less is.
+    """
     M = config.control_decimation
-    ts = config.sample_period_s
+    w = TWO_PI * config.sample_period_s
     j = c0.block_steps
-    w = TWO_PI * ts
-    x = j * (w * (f - c0.f_center_hz))
-    dx = j[None, :] * (w * (df - dc.f_center_hz))[:, None]  # (k, M)
-    rc, rs = small_angle_cos_sin(x)
-    # d/dx of the series is the series of one order less: -sin, cos to within x^13/13!.
-    drc, drs = -rs * dx, rc * dx
     tc, tsn = c0.table_cos, c0.table_sin  # (2, M)
-    dtc, dtsn = dc.table_cos, dc.table_sin  # (k, 2, M)
-    drc, drs = drc[:, None, :], drs[:, None, :]
-    e_cos = tc * rc - tsn * rs
-    e_sin = tsn * rc + tc * rs
-    de_cos = dtc * rc + tc * drc - dtsn * rs - tsn * drs  # (k, 2, M)
-    de_sin = dtsn * rc + tsn * drc + dtc * rs + tc * drs
-    start = TWO_PI * dds[:, None] + jnp.stack([phi0, c0.trim_rad])[None, :]  # (2, 2)
-    dstart = TWO_PI * ddds[:, :, None] + jnp.stack([dphi0, dc.trim_rad], axis=1)[:, None, :]
-    sc = jnp.sin(jnp.stack([start, start + 0.5 * jnp.pi]))
-    s0, co = sc[0][..., None], sc[1][..., None]  # (2, 2, 1)
-    ds0, dco = co * dstart[..., None], -s0 * dstart[..., None]  # (k, 2, 2, 1)
-    ec, es = e_cos[:, None, :], e_sin[:, None, :]  # (2, 1, M)
-    dec_, des = de_cos[:, :, None, :], de_sin[:, :, None, :]
-    dS = ds0 * ec + s0 * dec_ + dco * es + co * des  # (k, 2, 2, M)
-    dC = dco * ec + co * dec_ - ds0 * es - s0 * des
-    k = dS.shape[0]
-    return jnp.stack([dS.reshape(k, 4, M), dC.reshape(k, 4, M)], axis=1)
+    dtable = tc * dc.table_sin - tsn * dc.table_cos  # (k, 2, M)
+    dstep = dtable + (w * (df - dc.f_center_hz))[:, None, None] * j  # (k, 2, M)
+    dshift = jnp.stack([dphi0, dc.trim_rad], axis=1)  # (k, 2)
+    dstart = TWO_PI * ddds[:, :, None] + dshift[:, None, :]  # (k, 2 dds, 2 shift)
+    dangle = (dstart[..., None] + dstep[:, :, None, :]).reshape(-1, 4, M)  # (k, 4, M)
+    # The primal's carriers as computed (fused in, XLA would recompute them per entry).
+    carrier = jax.lax.optimization_barrier(carrier)
+    S, C = carrier[SIN], carrier[COS]  # (4, M)
+    return jnp.stack([C * dangle, -S * dangle], axis=1)
 
 
 # --- the run on lanes ----------------------------------------------------------------
