@@ -97,6 +97,48 @@ def test_lanes_match_jax_forward_mode(case, lanes):
         assert np.max(np.abs(p0 - p1)) <= 1e-9 * np.max(np.abs(p0)), c
 
 
+CARRIER = (
+    lambda q: q.controller.f_center_hz,
+    lambda q: q.controller.reference_offset_hz,
+    lambda q: q.electronics.carrier_phase_deg,
+)
+"""Leaves that move the carriers' tables and trim: the terms of the carriers' tangent that
+the fitted leaves leave at zero (`tangent._carrier_tangent`)."""
+
+
+def test_carrier_tangent_matches_jax_forward_mode(case):
+    """The lanes along the DDS centre, the reference offset and the carrier trim against
+    `vmap(jax.jvp)` of the primal scan, the reference tone and the compensator on from
+    the start (so the reference DDS is read). The lanes take the carriers' tangent from
+    the angle identity, JAX from the product rule through the small-angle series: equal
+    to within the series' truncation (~1e-26 here), so to round-off grown over the run,
+    as in `test_lanes_match_jax_forward_mode` (measured up to 4e-9 of each size, along the
+    reference offset). Not the compensator's channels: along the DDS frequencies JAX's
+    forward mode and the lanes part there by up to 4e-8 of the size with this tangent,
+    9e-8 with the product rule it replaced: a worse-conditioned derivative, not this
+    identity."""
+    params, cfg, key = case
+    cfg = cfg.with_(compensation=True)
+    params = eqx.tree_at(
+        lambda q: (q.controller.reference_on_s, q.controller.compensation_on_s),
+        params,
+        (jnp.zeros(()), jnp.zeros(())),
+    )
+    T = _basis(params, CARRIER, (1e-3, 1e-3, 1e-2))
+
+    def plain(p, t):
+        run = lambda q: _run(q, cfg, key, batched=False)  # noqa: E731
+        return jax.vmap(lambda x: jax.jvp(run, (p,), (x,)), out_axes=(None, 0))(t)
+
+    _, d0 = jax.jit(plain)(params, T)
+    _, d1 = jax.jit(lambda p, t: closed_loop_jvp(p, cfg, key, t))(params, T)
+    for c in CHANNELS:
+        a, b = np.asarray(getattr(d0, c)), np.asarray(getattr(d1, c))
+        size = np.max(np.abs(a), axis=1, keepdims=True)
+        assert np.all(size > 0), c
+        assert np.max(np.abs(a - b) / size) < 1e-8, c
+
+
 @pytest.mark.slow
 def test_jacfwd_through_run_closed_loop(case, lanes, through_run):
     """`jax.jacfwd` (`vmap` of `jvp`) of `run_closed_loop` itself, through its
