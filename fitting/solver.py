@@ -141,7 +141,31 @@ def _equilibrated_solve(hess, rhs, diag, damping):
     """
     scaled = hess / (diag[:, None] * diag[None, :])
     eye = jnp.eye(hess.shape[0], dtype=hess.dtype)
-    return jnp.linalg.solve(scaled + damping * eye, rhs / diag) / diag
+    return spd_solve(scaled + damping * eye, rhs / diag) / diag
+
+
+def spd_solve(A, b):
+    r"""$A^{-1}b$ for a small symmetric positive definite $A$ (p, p), $b$ (p,).
+
+    Gaussian elimination without pivoting, then back substitution, both unrolled over
+    the p columns: for a positive definite matrix the pivots are positive and the growth
+    factor is 1, so no pivoting is needed (the backward error is Cholesky's, a few
+    $p\varepsilon\lVert A\rVert$). The program is a few fused kernels per column;
+    `jnp.linalg.solve` compiles an LU library call, its row permutation and two
+    triangular solves into every solver program. A singular $A$ gives inf or NaN, as LU
+    does.
+    """
+    p = A.shape[-1]
+    M = jnp.concatenate([A, b[:, None]], axis=1)  # [A | b]
+    idx = jnp.arange(p)
+    for k in range(p):
+        row = M[k] / M[k, k]
+        M = M - ((idx > k) * M[:, k])[:, None] * row[None, :]
+        M = M.at[k].set(row)
+    x = M[:, p]  # the unit upper triangle's right-hand side
+    for k in range(p - 1, 0, -1):
+        x = x - (idx < k) * M[:, k] * x[k]
+    return x
 
 
 def _safe_diag(hess):

@@ -24,6 +24,7 @@ from fitting.solver import (
     problem_residual,
     solve,
     solve_stepwise,
+    spd_solve,
 )
 
 T = np.linspace(0.0, 4.0, 200)
@@ -202,3 +203,26 @@ def test_stepwise_solves_of_new_problems_reuse_one_compilation():
     second = solve_stepwise(counted(2), max_steps=30)
     assert bool(first.successful) and bool(second.successful)
     assert n_first > 0 and len(traces) == n_first
+
+
+@pytest.mark.parametrize("p", [1, 2, 4, 7])
+def test_spd_solve_matches_scipy(p):
+    """`spd_solve` (elimination without pivoting) against LAPACK's `scipy.linalg.solve`,
+    on equilibrated SPD matrices (unit diagonal, as the solver passes them) of condition
+    1 to 1e8. Each solver's normwise backward error is a few p·eps, so each forward error
+    is at most cond(A)·3p·eps (Wilkinson's bound for elimination with growth factor 1);
+    the two differ by at most the sum."""
+    import scipy.linalg
+
+    rng = np.random.default_rng(p)
+    solve = jax.jit(spd_solve)
+    for log_cond in (0.0, 3.0, 8.0):
+        q = np.linalg.qr(rng.standard_normal((p, p)))[0]
+        a = q @ np.diag(np.logspace(0.0, -log_cond, p)) @ q.T
+        d = np.sqrt(np.diag(a))
+        a = a / np.outer(d, d)
+        b = rng.standard_normal(p)
+        x = np.asarray(solve(jnp.asarray(a), jnp.asarray(b)))
+        ref = scipy.linalg.solve(a, b, assume_a="pos")
+        bound = 2 * np.linalg.cond(a) * 3 * p * np.finfo(float).eps
+        assert np.linalg.norm(x - ref) <= bound * np.linalg.norm(ref), (p, log_cond)
