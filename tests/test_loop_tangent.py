@@ -73,6 +73,16 @@ def through_run(case):
     return run, x0, np.asarray(jax.jit(jax.jacfwd(run))(x0))
 
 
+def _jax_forward(params, cfg, key, T):
+    """`vmap(jax.jvp)` of the primal scan `run._run` along the tangents `T` (the oracle)."""
+
+    def plain(p, t):
+        run = lambda q: _run(q, cfg, key, batched=False)  # noqa: E731
+        return jax.vmap(lambda x: jax.jvp(run, (p,), (x,)), out_axes=(None, 0))(t)
+
+    return jax.jit(plain)(params, T)
+
+
 def test_lanes_match_jax_forward_mode(case, lanes):
     """`closed_loop_jvp` (lanes) against `vmap(jax.jvp)` of the primal scan, 4 directions.
 
@@ -82,12 +92,7 @@ def test_lanes_match_jax_forward_mode(case, lanes):
     """
     params, cfg, key = case
     T, (tel1, d1) = lanes
-
-    def plain(p, t):
-        run = lambda q: _run(q, cfg, key, batched=False)  # noqa: E731
-        return jax.vmap(lambda x: jax.jvp(run, (p,), (x,)), out_axes=(None, 0))(t)
-
-    tel0, d0 = jax.jit(plain)(params, T)
+    tel0, d0 = _jax_forward(params, cfg, key, T)
     for c in CHANNELS:
         a, b = np.asarray(getattr(d0, c)), np.asarray(getattr(d1, c))
         size = np.max(np.abs(a), axis=1, keepdims=True)
@@ -125,12 +130,7 @@ def test_carrier_tangent_matches_jax_forward_mode(case):
         (jnp.zeros(()), jnp.zeros(())),
     )
     T = _basis(params, CARRIER, (1e-3, 1e-3, 1e-2))
-
-    def plain(p, t):
-        run = lambda q: _run(q, cfg, key, batched=False)  # noqa: E731
-        return jax.vmap(lambda x: jax.jvp(run, (p,), (x,)), out_axes=(None, 0))(t)
-
-    _, d0 = jax.jit(plain)(params, T)
+    _, d0 = _jax_forward(params, cfg, key, T)
     _, d1 = jax.jit(lambda p, t: closed_loop_jvp(p, cfg, key, t))(params, T)
     for c in CHANNELS:
         a, b = np.asarray(getattr(d0, c)), np.asarray(getattr(d1, c))
