@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import host_devices_env
 
 from gyrojax.cli import main
 from gyrojax.datasets import bundled_path
@@ -175,7 +176,7 @@ def _free_port() -> int:
 def _launch(args: list[str], n: int, cwd: Path, devices: int = 1) -> list[subprocess.Popen]:
     """`gyrojax ARGS` as n cooperating processes on 127.0.0.1 (each its own session)."""
     port = _free_port()
-    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+    env = host_devices_env(devices)
     env.pop("GYROJAX_DISTRIBUTED", None)
     env["GYROJAX_HEARTBEAT_TIMEOUT_S"] = "20"  # a killed peer stops the others in ~20 s
     procs = []
@@ -240,7 +241,7 @@ def test_two_processes_give_the_one_process_study_bit_for_bit(tiny, tmp_path):
 
     toml, reference = tiny
     four = tmp_path / "four"
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    env = host_devices_env(4)
     cmd = [sys.executable, "-m", "gyrojax.cli", "design", "--config", str(toml), "--out",
            str(four), "--no-progress"]  # fmt: skip
     subprocess.run(cmd, env=env, cwd=ROOT, timeout=TIMEOUT_S, check=True, capture_output=True)
