@@ -1,9 +1,8 @@
 """The test suite's wall time, and what jaxtyping's runtime shape checks cost it.
 
 `--tiers`: clones this checkout's HEAD into a scratch folder, installs it into a fresh
-virtual environment as the README says, and times `python3 -m pytest` (`full`, what
-`.ci/run` runs), `python3 -m pytest -m "not slow"` (`quick`, the quick check) and/or the
-full suite with Eigen's thread pools on (`full-threads`; the suite turns them off), with
+virtual environment as the README says, and times `python3 -m pytest` (the full suite,
+what `.ci/run` runs) and/or `python3 -m pytest -m "not slow"` (the quick check), with
 the counts of tests and the slowest files from the suite's own summary, and the seconds
 the pytest processes spent tracing, lowering and compiling JAX programs
 (`compile_seconds.py`, a listener plugin). Writes `benchmarks/results/suite.md`.
@@ -34,10 +33,7 @@ from compile_seconds import totals
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
-TIERS = {"full": [], "quick": ["-m", "not slow"], "full-threads": []}
-# Environment a tier adds: "full-threads" is the full suite with Eigen's thread pools,
-# which `tests/conftest.py` turns off unless `XLA_FLAGS` already decides (the comparison).
-TIER_ENV = {"full-threads": {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=true"}}
+TIERS = {"full": [], "quick": ["-m", "not slow"]}
 # The suite's addopts without `--jaxtyping-packages`: the same run, shape checks off.
 NO_SHAPE_CHECKS = "-ra --strict-markers"
 
@@ -109,7 +105,6 @@ def run_tiers(tiers: list[str]) -> None:
             seconds_dir = Path(tmp) / f"compile-{tier}"
             seconds_dir.mkdir()
             env = dict(os.environ, GYROJAX_COMPILE_SECONDS_DIR=str(seconds_dir))
-            env.update(TIER_ENV.get(tier, {}))
             env["PYTHONPATH"] = os.pathsep.join(
                 p for p in (str(python.parents[2] / "benchmarks"), env.get("PYTHONPATH")) if p
             )
@@ -158,8 +153,7 @@ def compile_cell(folder: Path) -> str:
 
 
 def tier_command(tier: str) -> str:
-    env = "".join(f"{k}={v} " for k, v in TIER_ENV.get(tier, {}).items())
-    return f"`{env}python3 -m pytest {' '.join(repr(a) if ' ' in a else a for a in TIERS[tier])}`"
+    return f"`python3 -m pytest {' '.join(repr(a) if ' ' in a else a for a in TIERS[tier])}`"
 
 
 def kept_rows(path: Path, tiers: list[str]) -> list[str]:
@@ -173,7 +167,7 @@ def kept_rows(path: Path, tiers: list[str]) -> list[str]:
     kept = []
     for line in text.splitlines():
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
-        if not (line.startswith("| `") and "python3 -m pytest" in cells[0]) or cells[0] in timed:
+        if not line.startswith("| `python3 -m pytest") or cells[0] in timed:
             continue
         if len(cells) == 5:  # a row from before the commit column
             cells.insert(1, old_commit)

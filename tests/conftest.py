@@ -9,13 +9,12 @@ from pathlib import Path
 # One compute thread per test process. The suite runs one pytest-xdist worker per core,
 # and each JAX process would otherwise start a thread pool the width of the machine for
 # Eigen's kernels: on 2 cores, two workers' pools oversubscribe the cores and their idle
-# threads spin (the suite's time with and without it: `benchmarks/results/suite.md`). Set
-# before JAX starts its CPU backend; inherited by the xdist workers and by every CLI call
-# or notebook kernel the tests start.
-# An `XLA_FLAGS` that already sets the flag decides (`benchmarks/bench_suite.py` times both).
-if "--xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_cpu_multi_thread_eigen=false"
-    os.environ["XLA_FLAGS"] = flags.strip()
+# threads spin, which cost the suite about a third of its wall time
+# (`benchmarks/results/suite.md`). Set before JAX starts its CPU backend; inherited by the
+# xdist workers and by every CLI call or notebook kernel the tests start.
+_ONE_THREAD = "--xla_cpu_multi_thread_eigen=false"
+if _ONE_THREAD not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_ONE_THREAD}".strip()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
