@@ -6,21 +6,11 @@ import os
 import tempfile
 from pathlib import Path
 
-# One compute thread per test process. The suite runs one pytest-xdist worker per core,
-# and each JAX process would otherwise start a thread pool the width of the machine for
-# Eigen's kernels: on 2 cores, two workers' pools oversubscribe the cores and their idle
-# threads spin, which cost the suite about a third of its wall time
-# (`benchmarks/results/suite.md`). Set before JAX starts its CPU backend; inherited by the
-# xdist workers and by every CLI call or notebook kernel the tests start.
-_ONE_THREAD = "--xla_cpu_multi_thread_eigen=false"
-if _ONE_THREAD not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_ONE_THREAD}".strip()
+import jax
+import numpy as np
+import pytest
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-
-import gyrojax  # noqa: E402, F401  (turns on x64)
+import gyrojax  # noqa: F401  (turns on x64)
 
 
 @pytest.hookimpl(trylast=True)  # after pytest's faulthandler plugin: see `_record_crashes`

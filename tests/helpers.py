@@ -11,12 +11,9 @@ simulators is evidence, not tautology.
 - `scipy_sweep`: the whole sweep chain with `scipy.signal.lfilter` (plant),
   `scipy.signal.sosfilt` (LPFs) and numpy (DDS, mixers).
 - `relative_error`: $\\max|a-b| / \\max|b|$.
-- `host_devices_env`: the environment of a subprocess with forced XLA host devices.
 """
 
 from __future__ import annotations
-
-import os
 
 import numpy as np
 import scipy.linalg
@@ -159,16 +156,3 @@ def scipy_sweep(device, config, return_displacement: bool = False):
     rows = (np.arange(n_steps // config.decimation) + 1) * config.decimation - 1
     out = (yi[rows], yq[rows])
     return (*out, x) if return_displacement else out
-
-
-HOST_DEVICES_FLAG = "--xla_force_host_platform_device_count"
-
-
-def host_devices_env(devices: int, **extra: str) -> dict[str, str]:
-    """`os.environ` for a subprocess on `devices` forced XLA host devices, the suite's other
-    XLA flags kept: the one-thread flag `conftest.py` sets decides the order of Eigen's
-    sums, so a bit-for-bit comparison with an in-process run needs it in both."""
-    flags = os.environ.get("XLA_FLAGS", "").split()
-    kept = [f for f in flags if not f.startswith(HOST_DEVICES_FLAG)]
-    flags = " ".join([*kept, f"{HOST_DEVICES_FLAG}={devices}"])
-    return dict(os.environ, XLA_FLAGS=flags, **extra)

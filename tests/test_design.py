@@ -20,7 +20,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import xarray as xr
-from helpers import host_devices_env
 
 from gyrojax import analytic
 from gyrojax.calibration import paper_params
@@ -358,7 +357,11 @@ def test_sharded_over_four_devices_is_bit_identical(small, small_toml, tmp_path)
     devices, the second padded with copies.
     """
     out = tmp_path / "four"
-    env = host_devices_env(4, JAX_COMPILATION_CACHE_DIR=str(tmp_path / "cache"))
+    env = dict(
+        os.environ,
+        XLA_FLAGS="--xla_force_host_platform_device_count=4",
+        JAX_COMPILATION_CACHE_DIR=str(tmp_path / "cache"),
+    )
     proc = subprocess.run(
         [sys.executable, "-m", "gyrojax.cli", "design", "--config", str(small_toml), "--out",
          str(out), "--no-progress"],

@@ -22,7 +22,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import host_devices_env
 
 from gyrojax.cli import main
 from gyrojax.datasets import bundled_path
@@ -176,7 +175,7 @@ def _free_port() -> int:
 def _launch(args: list[str], n: int, cwd: Path, devices: int = 1) -> list[subprocess.Popen]:
     """`gyrojax ARGS` as n cooperating processes on 127.0.0.1 (each its own session)."""
     port = _free_port()
-    env = host_devices_env(devices)
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
     env.pop("GYROJAX_DISTRIBUTED", None)
     env["GYROJAX_HEARTBEAT_TIMEOUT_S"] = "20"  # a killed peer stops the others in ~20 s
     procs = []
@@ -241,7 +240,7 @@ def test_two_processes_give_the_one_process_study_bit_for_bit(tiny, tmp_path):
 
     toml, reference = tiny
     four = tmp_path / "four"
-    env = host_devices_env(4)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
     cmd = [sys.executable, "-m", "gyrojax.cli", "design", "--config", str(toml), "--out",
            str(four), "--no-progress"]  # fmt: skip
     subprocess.run(cmd, env=env, cwd=ROOT, timeout=TIMEOUT_S, check=True, capture_output=True)

@@ -13,7 +13,6 @@ import math
 import numpy as np
 import pytest
 import scipy.stats
-from helpers import host_devices_env
 
 from fitting.plan.design import (
     FIT_NAMES,
@@ -229,11 +228,12 @@ def test_bank_sharded_over_host_devices_gives_the_same_covariances():
     7.9e-12), so the same covariances to that times the Jacobian's conditioning
     (measured 1.2e-10 relative; bounded at 1e-8)."""
     import json
+    import os
     import subprocess
     import sys
     from pathlib import Path
 
-    env = host_devices_env(2)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     proc = subprocess.run(
         [sys.executable, "-c", SHARDED_SCRIPT],
         capture_output=True,
