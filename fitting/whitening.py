@@ -181,9 +181,11 @@ class RowNoiseWhitener(eqx.Module):
     c: Float[Array, " q"]
     gains: Float[Array, "rows q"]
     inv_std: Float[Array, " rows"]
-    log_var_sum: float = eqx.field(static=True)
-    floor: float = eqx.field(static=True)
-    effective_rows: float = eqx.field(static=True)
+    # Numbers as data, not static fields: the exact and a floored whitener of one
+    # configuration then share a fit's compiled programs.
+    log_var_sum: Float[Array, ""]
+    floor: Float[Array, ""]
+    effective_rows: Float[Array, ""]
 
     def __init__(self, A, c, gains, variances, floor: float = 0.0, effective_rows=None):
         variances = np.asarray(variances, dtype=np.float64)
@@ -193,10 +195,10 @@ class RowNoiseWhitener(eqx.Module):
         self.c = jnp.asarray(c)
         self.gains = jnp.asarray(gains)
         self.inv_std = jnp.asarray(1.0 / np.sqrt(variances))
-        self.log_var_sum = float(np.sum(np.log(variances)))
-        self.floor = float(floor)
+        self.log_var_sum = jnp.asarray(np.sum(np.log(variances)))
+        self.floor = jnp.asarray(float(floor))
         rows = variances.shape[0]
-        self.effective_rows = float(rows if effective_rows is None else effective_rows)
+        self.effective_rows = jnp.asarray(float(rows if effective_rows is None else effective_rows))
 
     @classmethod
     def from_config(cls, config: SweepConfig, floor: float = 0.0) -> RowNoiseWhitener:
@@ -230,7 +232,7 @@ class RowNoiseWhitener(eqx.Module):
             )
         return math.sqrt(energy / self.n_rows) if math.isfinite(energy) else math.inf
 
-    def degrees_of_freedom(self, n_channels: int = 2, n_params: int = 0) -> float:
+    def degrees_of_freedom(self, n_channels: int = 2, n_params: int = 0) -> Float[Array, ""]:
         r"""Expected $\sum w^2/\sigma^2$ of a fit's whitened residual: $N_\mathrm{eff}$ per
         channel, less the fitted parameters. Equal to the entry count less `n_params`
         without a floor."""

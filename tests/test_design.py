@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -85,10 +86,15 @@ def small_toml(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def small(small_toml, tmp_path_factory):
-    """The small study run in-process on one device, with resume files."""
-    out = tmp_path_factory.mktemp("small_run")
-    run = run_study(load_study(small_toml), out)
+def small_dir(tmp_path_factory) -> Path:
+    """The folder of the small study's resume files (`small`)."""
+    return tmp_path_factory.mktemp("small_run")
+
+
+@pytest.fixture(scope="module")
+def small(small_toml, small_dir):
+    """The small study run in-process on one device, with resume files in `small_dir`."""
+    run = run_study(load_study(small_toml), small_dir)
     assert run.complete and run.devices == 1
     return run
 
@@ -485,12 +491,22 @@ def test_cli_quick_writes_dataset_table_summary_and_plots(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_cli_refine_improves_the_recommended_setting(small_toml, tmp_path, capsys):
-    """`--refine`: gradient steps from the recommended grid point, then its evaluation."""
+def test_cli_refine_improves_the_recommended_setting(
+    small, small_dir, small_toml, tmp_path, capsys
+):
+    """`--refine`: gradient steps from the recommended grid point, then its evaluation.
+
+    The grid is the small study's: its finished chunks are copied in, so the command
+    resumes with nothing left to simulate (a resume gives the same numbers:
+    `test_interrupted_study_resumes_from_its_finished_chunks`) and what runs is the
+    refinement and its evaluation."""
     out = tmp_path / "refined"
+    shutil.copytree(small_dir / "chunks", out / "chunks")
     assert main(["design", "--config", str(small_toml), "--refine", "--out", str(out)]) == 0
     assert "refined (" in capsys.readouterr().out
-    ref = json.loads((out / "summary.json").read_text())["refinement"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["run"]["chunks_computed"] == 0  # the grid came from the copied chunks
+    ref = summary["refinement"]
     assert ref["end"]["objective"] <= ref["start"]["objective"]
     assert set(ref["end"]["theta"]) == set(ref["variables"])
     assert ref["evaluated"]["yield"] == 1.0  # the refined setting locks on every device

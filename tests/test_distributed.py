@@ -4,7 +4,7 @@ Quick: the launch options and the environment, and `gyrojax fit --summary` split
 `--shard K/N` into partial summaries merged by `--merge`: the one-process summary row
 for row. Slow (real `jax.distributed` runs of 2 processes on 127.0.0.1, a coordinator
 on a free port from the OS, every subprocess bounded in time and killed on failure): a
-small design study bit for bit equal to the one-process and the 4-forced-device runs;
+small design study bit for bit equal to the one-process run;
 a study whose second process is killed resumes to the same numbers; a fit batch over
 2 processes gives the one-process summary.
 """
@@ -172,12 +172,15 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _launch(args: list[str], n: int, cwd: Path, devices: int = 1) -> list[subprocess.Popen]:
-    """`gyrojax ARGS` as n cooperating processes on 127.0.0.1 (each its own session)."""
+def _launch(
+    args: list[str], n: int, cwd: Path, devices: int = 1, heartbeat_s: int = 20
+) -> list[subprocess.Popen]:
+    """`gyrojax ARGS` as n cooperating processes on 127.0.0.1 (each its own session); a
+    killed peer stops the others in ~`heartbeat_s`."""
     port = _free_port()
     env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
     env.pop("GYROJAX_DISTRIBUTED", None)
-    env["GYROJAX_HEARTBEAT_TIMEOUT_S"] = "20"  # a killed peer stops the others in ~20 s
+    env["GYROJAX_HEARTBEAT_TIMEOUT_S"] = str(heartbeat_s)
     procs = []
     for k in range(n):
         dist = ["--coordinator", f"127.0.0.1:{port}", "--num-processes", str(n)]
@@ -235,15 +238,12 @@ def _assert_same(ds, reference) -> None:
 @pytest.mark.slow
 def test_two_processes_give_the_one_process_study_bit_for_bit(tiny, tmp_path):
     """2 processes x 2 host devices (one call of 4 slots: 3 blocks and a padded one, two
-    on each process) against one process on 1 device and on 4 forced devices."""
+    on each process) against one process on 1 device. (One process on 4 forced devices,
+    padded calls included, gives the 1-device numbers bit for bit too:
+    tests/test_design.py::test_sharded_over_four_devices_is_bit_identical.)"""
     from gyrojax.studies.results import read_dataset
 
     toml, reference = tiny
-    four = tmp_path / "four"
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
-    cmd = [sys.executable, "-m", "gyrojax.cli", "design", "--config", str(toml), "--out",
-           str(four), "--no-progress"]  # fmt: skip
-    subprocess.run(cmd, env=env, cwd=ROOT, timeout=TIMEOUT_S, check=True, capture_output=True)
     out = tmp_path / "two"
     args = ["design", "--config", str(toml), "--out", str(out), "--no-progress"]
     args += ["--cpu-devices", "2"]
@@ -251,7 +251,6 @@ def test_two_processes_give_the_one_process_study_bit_for_bit(tiny, tmp_path):
     two = read_dataset(out / "study.nc")
     assert two.attrs["processes"] == 2 and two.attrs["devices"] == 4
     _assert_same(two, reference)
-    _assert_same(read_dataset(four / "study.nc"), reference)
     assert "on 4 device(s)" in (tmp_path / "process0.log").read_text()
     assert not (tmp_path / "process1.log").read_text().count("wrote")  # process 0 writes
     # Each process saved the chunks of its own blocks: all 3 blocks, all 3 chunks.

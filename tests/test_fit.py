@@ -449,9 +449,13 @@ def test_weak_signal_does_not_identify_q(coverage_fitter):
 
 
 @pytest.mark.slow
-def test_fit_that_does_not_converge_is_refused(coverage_fitter):
-    """No signal at all (gain 0): the solver chases noise and runs out of steps."""
+def test_fit_that_does_not_converge_is_refused(small):
+    """No signal at all (gain 0): the solver chases noise and runs out of steps.
+
+    On the 1 s chirp of `small` (its compiled fit; 200 k steps, a fifth of the coverage
+    chirp's, for each of the 64 steps the solver takes before it gives up)."""
+    config, _, model, _ = small
     device = DriveMode(PAPER.f_hz, PAPER.Q, PAPER.loop_delay_s, 0.0)
-    rec = synthesize_sweep(device, COVERAGE_CONFIG, 3.0, 3)
-    with pytest.raises(fitting.FitNotConverged, match="did not converge"):
-        fitting.fit_sweep(rec, fitter=coverage_fitter)
+    rec = synthesize_sweep(device, config, 3.0, 3, model=model)
+    with pytest.raises(fitting.FitNotConverged, match="did not converge in 64 steps"):
+        fitting.fit_sweep(rec, fitter=TimeDomainFitter(config, model))

@@ -115,7 +115,11 @@ def nominal():
 
 
 def mismatched(kind: str, level: float, seed: int, models: dict) -> SweepRecording:
-    """A recording of `DEVICE` on `CONFIG` made by the chain with one mismatch."""
+    """A recording of `DEVICE` on `CONFIG` made by the chain with one mismatch.
+
+    `models` maps each simulated configuration to its `SweepModel` and the peak noise-free
+    displacement of `DEVICE` on it (the same for every seed: computed once per
+    configuration, not once per recording)."""
     sim_cfg = CONFIG
     if kind == "lpf":
         sim_cfg = dataclasses.replace(CONFIG, lpf_cutoff_hz=CONFIG.lpf_cutoff_hz * (1 + level))
@@ -124,9 +128,9 @@ def mismatched(kind: str, level: float, seed: int, models: dict) -> SweepRecordi
         drifted = dataclasses.replace(st, stop_hz=st.stop_hz * (1 + level))
         sim_cfg = dataclasses.replace(CONFIG, stimulus=drifted)
     if sim_cfg not in models:
-        models[sim_cfg] = SweepModel(sim_cfg)
-    model = models[sim_cfg]
-    x_pk = _peak_displacement(model, DEVICE)
+        sim_model = SweepModel(sim_cfg)
+        models[sim_cfg] = sim_model, _peak_displacement(sim_model, DEVICE)
+    model, x_pk = models[sim_cfg]
     feed = level * float(DEVICE.gain) * x_pk if kind == "feedthrough" else None
     cubic = (level / 0.375) / x_pk**2 if kind == "cubic" else None
     noise = adc_noise(jax.random.PRNGKey(seed), sim_cfg, NOISE_LSB)
@@ -335,7 +339,7 @@ def mismatch_runs(nominal):
     """No mismatch over 20 seeds, each mismatch over 10, fitted with the one compiled
     nominal fit."""
     model, fitter = nominal
-    models = {CONFIG: model}
+    models = {CONFIG: (model, _peak_displacement(model, DEVICE))}
     runs = {}
     for name, (kind, level) in {"none": ("none", 0.0), **MISMATCHES}.items():
         runs[name] = []

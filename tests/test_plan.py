@@ -129,8 +129,9 @@ def test_recommended_design_meets_the_target_in_simulation():
     devices = DeviceClass(
         1000.0, 500.0, 20e-6, 1e7, NOISE, spread_f_hz=0.5, spread_Q=0.05, spread_gain=0.05
     )
-    # The grid's nominal sigma(phi_e) runs 0.048 deg (0.5 s) to 0.013 deg (4 s) at 2 LSB:
-    # 0.025 deg is met between 1 s and 2 s, so the duration refinement acts too.
+    # The grid's nominal sigma(phi_e) runs 0.048 deg (0.5 s) to 0.019 deg (2 s) at 2 LSB:
+    # 0.025 deg is met between 1 s and 2 s, so the duration refinement acts too. (With a 4 s
+    # column too, longer than the shortest feasible design, the same design: measured.)
     target = 0.025  # deg
     study = PlanStudy(
         SweepConfig(Chirp(990.0, 1010.0, 1.0), **BASE),
@@ -139,7 +140,7 @@ def test_recommended_design_meets_the_target_in_simulation():
         {
             "chirp": {
                 "half_span_hz": [5.0, 10.0],
-                "duration_s": [0.5, 1.0, 2.0, 4.0],
+                "duration_s": [0.5, 1.0, 2.0],
                 "amplitude": 1.0,
             }
         },

@@ -1,7 +1,8 @@
 """Gradient refinement of a design's band (`fitting.plan.refine`) and the best-σ objective.
 
 Oracles: the numpy stimulus arrays of `fitting.sweep.model.TimeDomainModel`,
-`fitting.plan.design.predict` (an independent path: numpy arrays, no band tracing),
+`fitting.plan.design.predict` (an independent path: numpy arrays, no band tracing; its
+batched form `JacobianBank.predict_many`),
 central finite differences of it,
 and the grid's own evaluations. The small chain of tests/test_plan.py.
 """
@@ -20,7 +21,6 @@ from fitting.plan.design import (
     Targets,
     check_constraints,
     family_candidates,
-    predict,
     search,
 )
 from fitting.plan.refine import band_std, refine_band, stimulus_arrays
@@ -64,23 +64,25 @@ def test_band_gradient_agrees_with_finite_differences(name, bank):
     st = cfg.stimulus
     band = np.array([st.start_hz, st.stop_hz])
     std, jac = band_std(bank, cfg, DEVICE, NOISE, gradient=True)
-    pred = predict(cfg, DEVICE, NOISE, bank)
+    # `predict` of the design and of its 8 shifted bands (steps h in {0.02, 0.01} Hz on
+    # either edge, plus and minus), in one `predict_many`: 3 batches, not 9 of one each.
+    steps = [(h, j) for j in range(2) for h in (0.02, 0.01)]
+    shifted = [(band + sign * h * np.eye(2)[j]) for h, j in steps for sign in (1, -1)]
+    preds = bank.predict_many([(cfg, DEVICE), *((_banded(cfg, b), DEVICE) for b in shifted)], NOISE)
+    pred = preds[0]
     # The same covariance by another route (QR of the normalised Jacobian vs of J itself):
     # measured 3e-13 relative.
     np.testing.assert_allclose(std, [pred.std(n) for n in FIT_NAMES], rtol=1e-9)
-
-    def fd(h, j):
-        e = np.zeros(2)
-        e[j] = h
-        plus = predict(_banded(cfg, band + e), DEVICE, NOISE, bank).stds()
-        minus = predict(_banded(cfg, band - e), DEVICE, NOISE, bank).stds()
-        return np.array([(plus[n] - minus[n]) / (2 * h) for n in FIT_NAMES])
+    fd = {}
+    for k, (h, j) in enumerate(steps):
+        plus, minus = preds[1 + 2 * k].stds(), preds[2 + 2 * k].stds()
+        fd[h, j] = np.array([(plus[n] - minus[n]) / (2 * h) for n in FIT_NAMES])
 
     for j in range(2):
         # Central differences err by O(h^2): the difference between steps h and h/2 is
         # 3/4 of the error at h, so twice it bounds the error at h/2 (rounding: 1e-13 of
         # sigma over h = 0.01 Hz, far below).
-        coarse, fine = fd(0.02, j), fd(0.01, j)
+        coarse, fine = fd[0.02, j], fd[0.01, j]
         bound = 2.0 * np.abs(coarse - fine) + 1e-9 * np.abs(fine)
         assert np.all(np.abs(jac[:, j] - fine) <= bound), (j, jac[:, j], fine, bound)
         # The test is not vacuous: the bound is far below the derivative itself.

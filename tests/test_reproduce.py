@@ -143,8 +143,13 @@ def test_streamed_run_resumes_bit_for_bit(tmp_path):
 def test_runner_resumes_an_interrupted_experiment(tmp_path):
     """The ZRO experiment killed part way: the rerun resumes its streamed runs from the
     saved chunks (computes only the rest) and writes NAME.json; a third run loads it and
-    computes nothing (same file, same mtime)."""
-    sizes = TINY.with_(zro_record_s=2.0, zro_warmup_s=2.0, chunk_s=1.0)
+    computes nothing (same file, same mtime); other sizes recompute it, resuming the runs
+    they share from their chunks.
+
+    At the tiny sizes of `test_experiment_at_tiny_size[zro]` (4 + 6 s in 2 s chunks: 5
+    chunks a run), so the chunk programs it compiled are reused here."""
+    sizes = TINY
+    assert (sizes.zro_warmup_s + sizes.zro_record_s) / sizes.chunk_s == 5
 
     def interrupt(c):
         if c == 1:
@@ -156,7 +161,7 @@ def test_runner_resumes_an_interrupted_experiment(tmp_path):
     before = stream.CHUNK_COUNTER["computed"]
     rep = run_reproduction(tmp_path, sizes, only=("zro",))
     assert rep.computed == ["zro"]
-    assert stream.CHUNK_COUNTER["computed"] - before == 2 + 4  # raw: 2 of 4 left; comp: 4
+    assert stream.CHUNK_COUNTER["computed"] - before == 3 + 5  # raw: 3 of 5 left; comp: 5
     path = tmp_path / "experiments" / "zro.json"
     mtime = path.stat().st_mtime_ns
     before = stream.CHUNK_COUNTER["computed"]
@@ -167,9 +172,12 @@ def test_runner_resumes_an_interrupted_experiment(tmp_path):
     assert [r.simulated for r in rep2.results["zro"].rows] == [
         r.simulated for r in rep.results["zro"].rows
     ]
-    # other sizes: recomputed, not loaded
-    rep3 = run_reproduction(tmp_path, sizes.with_(zro_record_s=3.0), only=("zro",))
+    # other sizes: recomputed, not loaded; of its runs only the second compensated one is
+    # new (the raw and the first compensated run resume from their 5 saved chunks each)
+    before = stream.CHUNK_COUNTER["computed"]
+    rep3 = run_reproduction(tmp_path, sizes.with_(zro_compensated_runs=2), only=("zro",))
     assert rep3.computed == ["zro"]
+    assert stream.CHUNK_COUNTER["computed"] - before == 5
 
 
 @pytest.mark.slow

@@ -206,17 +206,22 @@ def test_modes_given_fits_that_many_and_notes_one_left(tmp_path):
 
 
 @pytest.mark.slow
-def test_cli_modes(tmp_path):
+def test_cli_modes(tmp_path, capsys):
+    # The fit runs in this process (`main`, as the other CLI tests do), reusing the table
+    # solves this file compiled; the refusal (an argument error, before any JAX import)
+    # runs as `python -m gyrojax.cli`.
+    from gyrojax.cli import main
+
     table, truth = two_modes(4.0, 0.5)
     path = tmp_path / "two.csv"
     path.write_text(format_response_table(table.freq_hz, table.response))
     out = tmp_path / "two.json"
-    cmd = [sys.executable, "-m", "gyrojax.cli", "fit", str(path), "--json", str(out)]
-    done = subprocess.run([*cmd, "--modes", "2"], capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr
-    assert "f_hz_2" in done.stdout
+    argv = ["fit", str(path), "--json", str(out)]
+    assert main([*argv, "--modes", "2"]) == 0, capsys.readouterr().err
+    assert "f_hz_2" in capsys.readouterr().out
     modes = json.loads(out.read_text())["modes"]
     got = sorted(m["f_hz"]["value"] for m in modes)
     assert abs(got[1] - truth[1]["f_hz"]) < Z_LIMIT * max(m["f_hz"]["std"] for m in modes)
+    cmd = [sys.executable, "-m", "gyrojax.cli", *argv]
     bad = subprocess.run([*cmd, "--modes", "0"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "--modes" in bad.stderr
