@@ -172,15 +172,12 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _launch(
-    args: list[str], n: int, cwd: Path, devices: int = 1, heartbeat_s: int = 20
-) -> list[subprocess.Popen]:
-    """`gyrojax ARGS` as n cooperating processes on 127.0.0.1 (each its own session); a
-    killed peer stops the others in ~`heartbeat_s`."""
+def _launch(args: list[str], n: int, cwd: Path, devices: int = 1) -> list[subprocess.Popen]:
+    """`gyrojax ARGS` as n cooperating processes on 127.0.0.1 (each its own session)."""
     port = _free_port()
     env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
     env.pop("GYROJAX_DISTRIBUTED", None)
-    env["GYROJAX_HEARTBEAT_TIMEOUT_S"] = str(heartbeat_s)
+    env["GYROJAX_HEARTBEAT_TIMEOUT_S"] = "20"  # a killed peer stops the others in ~20 s
     procs = []
     for k in range(n):
         dist = ["--coordinator", f"127.0.0.1:{port}", "--num-processes", str(n)]
