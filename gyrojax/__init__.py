@@ -1,8 +1,8 @@
 """gyrojax: a differentiable JAX model of a MEMS Coriolis vibratory gyroscope.
 
-Importing the package turns on float64 in JAX; the names below load on first use, so
-`import gyrojax` (and `gyrojax --help`) imports no JAX until one is needed
-(docs/design.md §6, §10). The public API:
+Importing it turns on float64 and adds its XLA:CPU flags (`gyrojax._xla_flags`); the
+names below load on first use, so `import gyrojax` (and `gyrojax --help`) imports no JAX
+until one is needed (docs/design.md §6, §7, §10). The public API:
 
 - parameters: `DriveMode`, `Resonator`, `phase_delay_deg`, `loop_delay_from_phase`
 - sweeps: `AbstractStimulus`, `Chirp`, `Stepped`, `Multisine`, `SweepConfig`, `SweepModel`,
@@ -26,6 +26,10 @@ from .errors import GyrojaxError as GyrojaxError
 from .errors import RecordingError as RecordingError
 
 __version__ = "0.1.0"
+
+from ._xla_flags import apply_cpu_flags  # noqa: E402  (XLA's CPU flags, before JAX starts)
+
+apply_cpu_flags()
 
 if "jax" in sys.modules:  # already imported: switch it now
     from . import _x64  # noqa: F401
