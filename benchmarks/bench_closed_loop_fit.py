@@ -28,6 +28,10 @@ import tempfile
 import time
 from pathlib import Path
 
+# The environment as the caller gave it, before this process imports gyrojax (which adds
+# its XLA flags to `XLA_FLAGS`): each tree's processes start from it and set their own.
+CALLER_ENV = dict(os.environ)
+
 HERE = Path(__file__).resolve().parent
 
 
@@ -95,7 +99,7 @@ def measure(csv: Path, repeat: int) -> dict:
 
 def cli(csv: Path, cache_dir: Path, tree: Path | None):
     """One whole `gyrojax fit` process (of `tree`'s code when given): wall s, stdout."""
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(cache_dir))
+    env = dict(CALLER_ENV, JAX_COMPILATION_CACHE_DIR=str(cache_dir))
     if tree is not None:
         env["PYTHONPATH"] = str(tree)
     t0 = time.perf_counter()
@@ -112,7 +116,7 @@ def cli(csv: Path, cache_dir: Path, tree: Path | None):
 
 def worker(csv: Path, repeat: int, tree: Path | None) -> dict:
     """`measure` in a subprocess running `tree`'s code (this checkout's when None)."""
-    env = dict(os.environ)
+    env = dict(CALLER_ENV)
     if tree is not None:
         env["PYTHONPATH"] = str(tree)
     out = subprocess.run(

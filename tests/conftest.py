@@ -1,5 +1,6 @@
 """Strict test setup: float64 on, deterministic keys, shared problems in `helpers.py`."""
 
+import ctypes
 import faulthandler
 import gc
 import os
@@ -133,9 +134,22 @@ def _release_compiled_programs():
     if _mappings() > _max_mappings() // 4 or _resident_bytes() > _MAX_RSS_BYTES:
         jax.clear_caches()
     gc.collect()
+    _return_free_heap()
 
 
 _MAX_RSS_BYTES = 2 << 30  # per worker: two stay well inside a 7 GiB runner
+
+
+def _return_free_heap() -> None:
+    """Give the heap's free pages back to the OS (glibc's `malloc_trim`; elsewhere nothing).
+
+    glibc keeps what Python and XLA freed, so without it a worker's resident size does not
+    fall when the programs are dropped and, once over `_MAX_RSS_BYTES`, every later file
+    would drop the programs the next one shares."""
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 def _mappings() -> int:
