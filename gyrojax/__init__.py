@@ -21,15 +21,14 @@ import os
 import sys
 from typing import TYPE_CHECKING
 
+from . import _xla_flags
 from .errors import ConfigError as ConfigError
 from .errors import GyrojaxError as GyrojaxError
 from .errors import RecordingError as RecordingError
 
 __version__ = "0.1.0"
 
-from ._xla_flags import apply_cpu_flags  # noqa: E402  (XLA's CPU flags, before JAX starts)
-
-apply_cpu_flags()
+_xla_flags.apply_cpu_flags()  # before JAX's backend starts
 
 if "jax" in sys.modules:  # already imported: switch it now
     from . import _x64  # noqa: F401
