@@ -5,7 +5,8 @@ virtual environment as the README says, and times `python3 -m pytest` (the full 
 what `.ci/run` runs) and/or `python3 -m pytest -m "not slow"` (the quick check), with
 the counts of tests and the slowest files from the suite's own summary, and the seconds
 the pytest processes spent tracing, lowering and compiling JAX programs
-(`compile_seconds.py`, a listener plugin). Writes `benchmarks/results/suite.md`.
+(`compile_seconds.py`, a listener plugin), and `machine_speed.py`'s fixed workload
+before and after each tier. Writes `benchmarks/results/suite.md`.
 
 `--jaxtyping FILE ...`: runs those test files on one core with the shape checks on (the
 suite's default) and off, alternated, and reports the medians of wall and CPU time.
@@ -30,6 +31,7 @@ import time
 from pathlib import Path
 
 from compile_seconds import totals
+from machine_speed import reference
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -98,6 +100,7 @@ def run_tiers(tiers: list[str]) -> None:
         python = fresh_install(Path(tmp))
         install_s = time.perf_counter() - t0
         measured = commit_of(python.parents[2])
+        speed = [reference(str(python))["total_s"]]
         for tier in tiers:
             print(f"pytest, {tier} ...", flush=True)
             log = Path(tempfile.gettempdir()) / f"gyrojax-suite-{tier}.log"
@@ -118,10 +121,12 @@ def run_tiers(tiers: list[str]) -> None:
                     env=env,
                 )
             wall = time.perf_counter() - t0
+            speed.append(reference(str(python))["total_s"])
             out = log.read_text(encoding="utf-8")
             rows.append(
                 f"| {tier_command(tier)} | {measured} | {wall / 60:.1f} | {proc.returncode} |"
-                f" {summary_counts(out)} | {compile_cell(seconds_dir)} | {slowest_files(out)} |"
+                f" {speed[-2]:.2f} → {speed[-1]:.2f} | {summary_counts(out)} |"
+                f" {compile_cell(seconds_dir)} | {slowest_files(out)} |"
             )
     command = f"python benchmarks/bench_suite.py --tiers {' '.join(tiers)}"
     lines = header("Test suite wall time", command, measured)
@@ -132,11 +137,13 @@ def run_tiers(tiers: list[str]) -> None:
         "commit column says which tree it measured). JAX compilation: the seconds all "
         "pytest processes spent tracing + lowering + XLA-compiling (a `jax.monitoring` "
         "listener, `compile_seconds.py`; subprocesses and notebook kernels not counted), "
-        "and the files that spent most.",
+        "and the files that spent most. Machine reference: `machine_speed.py`'s fixed "
+        "workload (no gyrojax code; median of 3 fresh processes) just before and just "
+        "after the tier, in seconds: the machine's own speed during the tier.",
         "",
-        "| command | commit | wall (min) | exit | tests | JAX compilation (worker-s) |"
-        " slowest files (worker-seconds) |",
-        "|---|---|---:|---:|---|---|---|",
+        "| command | commit | wall (min) | exit | machine reference (s) | tests |"
+        " JAX compilation (worker-s) | slowest files (worker-seconds) |",
+        "|---|---|---:|---:|---:|---|---|---|",
         *rows,
         *kept_rows(RESULTS / "suite.md", tiers),
         "",
@@ -157,7 +164,7 @@ def tier_command(tier: str) -> str:
 
 
 def kept_rows(path: Path, tiers: list[str]) -> list[str]:
-    """The rows of `path`'s table for tiers other than `tiers`, in the seven-column form."""
+    """The rows of `path`'s table for tiers other than `tiers`, in the eight-column form."""
     if not path.exists():
         return []
     text = path.read_text(encoding="utf-8")
@@ -173,6 +180,8 @@ def kept_rows(path: Path, tiers: list[str]) -> list[str]:
             cells.insert(1, old_commit)
         if len(cells) == 6:  # a row from before the compilation column
             cells.insert(5, "(not measured)")
+        if len(cells) == 7:  # a row from before the machine reference
+            cells.insert(4, "(not measured)")
         kept.append("| " + " | ".join(cells) + " |")
     return kept
 
