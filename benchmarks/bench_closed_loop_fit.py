@@ -151,10 +151,12 @@ def main(argv=None) -> int:
         return 0
 
     import jax
+    from machine_speed import describe, reference
 
     sc, csv = _recording(args.seconds)
     steps = sc.config.n_steps
     load0 = os.getloadavg()[0]
+    speed0 = reference()
     trees = {"this": None}
     if args.baseline is not None:
         trees = {"before": args.baseline.resolve(), "this": None}
@@ -181,6 +183,7 @@ def main(argv=None) -> int:
             warm[name].append(w)
             lines_fit[name] = next((ln for ln in text.splitlines() if ln.startswith("model:")), "")
     load1 = os.getloadavg()[0]
+    speed1 = reference()
 
     names = list(trees)
     head = " | ".join(f"{n}: steady (s) | {n}: first (s) | {n}: vs its primal" for n in names)
@@ -194,6 +197,9 @@ def main(argv=None) -> int:
         f"controller steps, {sc.config.n_rows} rows). Medians of {args.repeat} calls in "
         f"each of {args.rounds} worker processes per tree, alternated"
         + (f"; `before` is {args.baseline}, run in the same invocation." if args.baseline else "."),
+        "",
+        f"Machine reference (`machine_speed.py`, a fixed workload without gyrojax code, "
+        f"median of 3 fresh processes): {describe(speed0)} before, {describe(speed1)} after.",
         "",
         f"| what | {head} |",
         "|---|" + "---:|" * (3 * len(names)),
