@@ -211,7 +211,8 @@ def _where(pred, a, b):
 
 
 class _MarquardtState(eqx.Module):
-    model: GaussNewtonModel  # at the last accepted point
+    grad: Float[Array, " p"]  # g = J^T r at the last accepted point
+    hess: Float[Array, "p p"]  # H = J^T J there
     diag: Float[Array, " p"]  # running maximum of the accepted Jacobians' column norms
 
 
@@ -231,17 +232,21 @@ class MarquardtDescent(optx.AbstractDescent):
 
     def init(self, y, f_info_struct) -> _MarquardtState:
         del f_info_struct
-        return _MarquardtState(_unit_model(y.shape[0], y.dtype), jnp.zeros_like(y))
+        p = y.shape[0]
+        return _MarquardtState(jnp.zeros_like(y), jnp.eye(p, dtype=y.dtype), jnp.zeros_like(y))
 
     def query(self, y, f_info, state: _MarquardtState) -> _MarquardtState:
-        model = _model_of(f_info, self.noise, self.noise_floor)
-        diag = jnp.maximum(state.diag, jnp.sqrt(jnp.diagonal(model.hess)))
-        return _MarquardtState(model, diag)
+        # The point's undamped step and length are the search's (`StatisticalSearch`
+        # keeps the accepted point's `GaussNewtonModel`): only g and H are needed here.
+        jac, residual = f_info.jac.as_matrix(), f_info.residual
+        hess = jac.T @ jac
+        diag = jnp.maximum(state.diag, jnp.sqrt(jnp.diagonal(hess)))
+        return _MarquardtState(jac.T @ residual, hess, diag)
 
     def step(self, step_size: Scalar, state: _MarquardtState):
         safe = jnp.where(state.diag > 0, state.diag, 1.0)
         damping = 1.0 / step_size
-        step = -_equilibrated_solve(state.model.hess, state.model.grad, safe, damping)
+        step = -_equilibrated_solve(state.hess, state.grad, safe, damping)
         return step, optx.RESULTS.successful
 
 
@@ -353,7 +358,7 @@ class StatisticalLevenbergMarquardt(optx.AbstractGaussNewton):
 
     def terminate(self, fn, y, args, options, state, tags):
         del fn, y, args, options, tags
-        model = state.descent_state.model
+        model = state.search_state.accepted
         accepted = state.num_accepted_steps >= 1
         failed = (state.num_steps >= 1) & ~accepted
         done = (accepted & (model.length < self.atol)) | failed
@@ -364,7 +369,7 @@ class StatisticalLevenbergMarquardt(optx.AbstractGaussNewton):
 
     def postprocess(self, fn, y, aux, args, options, state, tags, result):
         del fn, args, options, tags, result
-        model = state.descent_state.model
+        model = state.search_state.accepted
         jac = state.f_info.jac.as_matrix()
         stats = {
             "residual": state.f_info.residual + jac @ model.step,
