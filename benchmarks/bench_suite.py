@@ -100,7 +100,7 @@ def run_tiers(tiers: list[str]) -> None:
         python = fresh_install(Path(tmp))
         install_s = time.perf_counter() - t0
         measured = commit_of(python.parents[2])
-        speed = [reference(str(python))["total_s"]]
+        speed = [reference(str(python))]
         for tier in tiers:
             print(f"pytest, {tier} ...", flush=True)
             log = Path(tempfile.gettempdir()) / f"gyrojax-suite-{tier}.log"
@@ -121,11 +121,11 @@ def run_tiers(tiers: list[str]) -> None:
                     env=env,
                 )
             wall = time.perf_counter() - t0
-            speed.append(reference(str(python))["total_s"])
+            speed.append(reference(str(python)))
             out = log.read_text(encoding="utf-8")
             rows.append(
                 f"| {tier_command(tier)} | {measured} | {wall / 60:.1f} | {proc.returncode} |"
-                f" {speed[-2]:.2f} → {speed[-1]:.2f} | {summary_counts(out)} |"
+                f" {_speed_cell(speed[-2])} → {_speed_cell(speed[-1])} | {summary_counts(out)} |"
                 f" {compile_cell(seconds_dir)} | {slowest_files(out)} |"
             )
     command = f"python benchmarks/bench_suite.py --tiers {' '.join(tiers)}"
@@ -139,7 +139,8 @@ def run_tiers(tiers: list[str]) -> None:
         "listener, `compile_seconds.py`; subprocesses and notebook kernels not counted), "
         "and the files that spent most. Machine reference: `machine_speed.py`'s fixed "
         "workload (no gyrojax code; median of 3 fresh processes) just before and just "
-        "after the tier, in seconds: the machine's own speed during the tier.",
+        "after the tier, in seconds, one process (two at once, each): the machine's own "
+        "speed during the tier.",
         "",
         "| command | commit | wall (min) | exit | machine reference (s) | tests |"
         " JAX compilation (worker-s) | slowest files (worker-seconds) |",
@@ -149,6 +150,10 @@ def run_tiers(tiers: list[str]) -> None:
         "",
     ]
     write(RESULTS / "suite.md", "\n".join(lines))
+
+
+def _speed_cell(ref: dict[str, float]) -> str:
+    return f"{ref['total_s']:.2f} ({ref['pair_s']:.2f})"
 
 
 def compile_cell(folder: Path) -> str:

@@ -3,8 +3,9 @@
 It does not use gyrojax, so it reads the same on any commit: a pure-Python loop, a NumPy
 solve, and XLA:CPU compiling and running a fixed JAX program (a scan of a small
 nonlinear state update and its forward-mode Jacobian, the kind of program the suite
-compiles). Each repeat is a fresh process without `XLA_FLAGS`; `reference(python)`
-returns the medians. `python benchmarks/machine_speed.py [--repeat N]` prints them.
+compiles). Each repeat is a fresh process without `XLA_FLAGS`, then two at once (the
+suite's two workers); `reference(python)` returns the medians.
+`python benchmarks/machine_speed.py [--repeat N]` prints them.
 """
 
 from __future__ import annotations
@@ -57,24 +58,37 @@ print(json.dumps(dict(python_s=python_s, numpy_s=numpy_s, compile_s=compile_s, r
 PARTS = ("python_s", "numpy_s", "compile_s", "run_s")
 
 
-def reference(python: str = sys.executable, repeat: int = 3) -> dict[str, float]:
-    """Medians over `repeat` fresh processes of `python` of each part's seconds, and their sum."""
+def _start(python: str) -> subprocess.Popen:
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    runs = []
+    return subprocess.Popen([python, "-c", WORKLOAD], stdout=subprocess.PIPE, text=True, env=env)
+
+
+def _result(proc: subprocess.Popen) -> dict[str, float]:
+    out, _ = proc.communicate()
+    if proc.returncode:
+        raise RuntimeError(f"the machine-speed workload exited {proc.returncode}")
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def reference(python: str = sys.executable, repeat: int = 3) -> dict[str, float]:
+    """Medians over `repeat` fresh processes of `python`: each part's seconds, their sum
+    (`total_s`), and the sum's mean over two processes run at once (`pair_s`, as the
+    suite's two workers run)."""
+    runs, pairs = [], []
     for _ in range(repeat):
-        out = subprocess.run(
-            [python, "-c", WORKLOAD], capture_output=True, text=True, env=env, check=True
-        )
-        runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
+        runs.append(_result(_start(python)))
+        both = [_result(p) for p in (_start(python), _start(python))]
+        pairs.append(statistics.mean(sum(r[k] for k in PARTS) for r in both))
     med = {k: statistics.median(r[k] for r in runs) for k in PARTS}
     med["total_s"] = statistics.median(sum(r[k] for k in PARTS) for r in runs)
+    med["pair_s"] = statistics.median(pairs)
     return med
 
 
 def describe(ref: dict[str, float]) -> str:
-    """`ref` as one table cell: the total, then its parts."""
+    """`ref` as one table cell: the total, its parts, and two at once."""
     parts = ", ".join(f"{k[:-2]} {ref[k]:.2f}" for k in PARTS)
-    return f"{ref['total_s']:.2f} s ({parts})"
+    return f"{ref['total_s']:.2f} s ({parts}); two at once {ref['pair_s']:.2f} s each"
 
 
 def main(argv=None) -> int:
