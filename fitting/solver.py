@@ -221,14 +221,10 @@ class MarquardtDescent(optx.AbstractDescent):
 
     $D$ is the running maximum of the accepted Jacobians' column norms, so the iteration
     does not depend on the solver's units (optimistix's `DampedNewtonDescent` damps by
-    $\lambda I$). The step size the search passes is $1/\lambda$.
-
-    **Arguments:** `noise`, the residual's known standard deviation per entry (None:
-    estimated from the residual), and `noise_floor` (`gauss_newton_model`).
+    $\lambda I$). The step size the search passes is $1/\lambda$. It keeps $g$ and $H$
+    of the accepted point; that point's undamped step and its length in standard
+    deviations are the search's (`StatisticalSearch`), which termination reads.
     """
-
-    noise: float | None = None
-    noise_floor: float = 0.0
 
     def init(self, y, f_info_struct) -> _MarquardtState:
         del f_info_struct
@@ -236,8 +232,6 @@ class MarquardtDescent(optx.AbstractDescent):
         return _MarquardtState(jnp.zeros_like(y), jnp.eye(p, dtype=y.dtype), jnp.zeros_like(y))
 
     def query(self, y, f_info, state: _MarquardtState) -> _MarquardtState:
-        # The point's undamped step and length are the search's (`StatisticalSearch`
-        # keeps the accepted point's `GaussNewtonModel`): only g and H are needed here.
         jac, residual = f_info.jac.as_matrix(), f_info.residual
         hess = jac.T @ jac
         diag = jnp.maximum(state.diag, jnp.sqrt(jnp.diagonal(hess)))
@@ -345,7 +339,7 @@ class StatisticalLevenbergMarquardt(optx.AbstractGaussNewton):
         self.rtol = 0.0
         self.atol = atol
         self.norm = optx.max_norm
-        self.descent = MarquardtDescent(noise=noise, noise_floor=noise_floor)
+        self.descent = MarquardtDescent()
         self.search = StatisticalSearch(
             initial_damping=initial_damping,
             linear_sigma=linear_sigma,
