@@ -125,7 +125,7 @@ def run_tiers(tiers: list[str]) -> None:
             out = log.read_text(encoding="utf-8")
             rows.append(
                 f"| {tier_command(tier)} | {measured} | {wall / 60:.1f} | {proc.returncode} |"
-                f" {_speed_cell(speed[-2])} → {_speed_cell(speed[-1])} | {summary_counts(out)} |"
+                f" {speed_cell(speed[-2])} → {speed_cell(speed[-1])} | {summary_counts(out)} |"
                 f" {compile_cell(seconds_dir)} | {slowest_files(out)} |"
             )
     command = f"python benchmarks/bench_suite.py --tiers {' '.join(tiers)}"
@@ -152,7 +152,7 @@ def run_tiers(tiers: list[str]) -> None:
     write(RESULTS / "suite.md", "\n".join(lines))
 
 
-def _speed_cell(ref: dict[str, float]) -> str:
+def speed_cell(ref: dict[str, float]) -> str:
     return f"{ref['total_s']:.2f} ({ref['pair_s']:.2f})"
 
 
