@@ -21,6 +21,7 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int, PyTree, Scalar
 
@@ -468,9 +469,9 @@ def _step(solver, y, problem, state):
 
 
 @eqx.filter_jit
-def _finish(solver, y, problem, state, result):
+def _finish(solver, y, problem, state, result, num_steps):
     y, _, stats = solver.postprocess(_fn, y, None, problem, {}, state, frozenset(), result)
-    return y, stats
+    return _output(problem, y, result, {**stats, "num_steps": num_steps})
 
 
 def solve_stepwise(
@@ -501,5 +502,4 @@ def solve_stepwise(
         if bool(done):
             result = step_result
             break
-    y, stats = _finish(solver, y, problem, state, result)
-    return _output(problem, y, result, {**stats, "num_steps": jnp.asarray(n)})
+    return _finish(solver, y, problem, state, result, np.asarray(n))  # an array: traced

@@ -290,7 +290,7 @@ def read_csv_columns(path: str | Path, columns) -> dict[str, np.ndarray]:
                 f"{path}: missing column '{missing[0]}' (header has {', '.join(header)}; "
                 f"expected {', '.join(columns)})"
             )
-        cols = {h: [] for h in header}
+        rows, linenos = [], []
         blank_at = None
         lineno = 1
         try:
@@ -307,21 +307,36 @@ def read_csv_columns(path: str | Path, columns) -> dict[str, np.ndarray]:
                     raise RecordingError(
                         f"{path}: row {lineno} has {len(row)} fields, expected {len(header)}"
                     )
-                for h, cell in zip(header, row, strict=True):
-                    try:
-                        v = float(cell)
-                    except ValueError:
-                        raise RecordingError(
-                            f"{path}: row {lineno}, column '{h}': {cell!r} is not a number"
-                        ) from None
-                    if not math.isfinite(v):
-                        raise RecordingError(
-                            f"{path}: row {lineno}, column '{h}': {cell!r} is not finite"
-                        )
-                    cols[h].append(v)
+                rows.append(row)
+                linenos.append(lineno)
         except (UnicodeDecodeError, csv.Error) as e:
             raise RecordingError(f"{path}: row {lineno + 1}: unreadable ({e})") from None
-    return {h: np.asarray(v, dtype=np.float64) for h, v in cols.items()}
+    try:
+        # NumPy parses text as `float` does, all cells in one call.
+        values = np.array(rows, dtype=np.float64).reshape(len(rows), len(header))
+    except ValueError:
+        values = None
+    if values is None or not np.all(np.isfinite(values)):
+        values = _cell_by_cell(path, header, rows, linenos)
+    return {h: np.ascontiguousarray(values[:, i]) for i, h in enumerate(header)}
+
+
+def _cell_by_cell(path, header, rows, linenos) -> np.ndarray:
+    """The cells as floats (rows, columns), row by row; the first that is not a finite
+    number raises a `RecordingError` naming its row and column."""
+    out = np.empty((len(rows), len(header)))
+    for i, (lineno, row) in enumerate(zip(linenos, rows, strict=True)):
+        for j, (h, cell) in enumerate(zip(header, row, strict=True)):
+            try:
+                v = float(cell)
+            except ValueError:
+                raise RecordingError(
+                    f"{path}: row {lineno}, column '{h}': {cell!r} is not a number"
+                ) from None
+            if not math.isfinite(v):
+                raise RecordingError(f"{path}: row {lineno}, column '{h}': {cell!r} is not finite")
+            out[i, j] = v
+    return out
 
 
 def _check_rows(path: str | Path, cols, config: SweepConfig):

@@ -635,3 +635,23 @@ def test_row_messages_show_plain_numbers(tiny):
     with pytest.raises(RecordingError) as err:
         read_sweep(tiny)
     assert "np.float64" not in str(err.value) and "column 'time_s'" in str(err.value)
+
+
+def test_cells_read_as_python_floats(tmp_path):
+    # The column-at-once conversion against Python's `float` of each cell (the oracle):
+    # spaces, signs, underscores, exponents, subnormals and the largest double.
+    cells = [" 2", "+1.5 ", "-0.0", "1_000", "1e-310", "1.7976931348623157e308", "7", ".5"]
+    path = tmp_path / "cells.csv"
+    path.write_text("a,b\n" + "".join(f"{c},{c}\n" for c in cells))
+    cols = io.read_csv_columns(path, ["a", "b"])
+    expected = np.array([float(c) for c in cells])
+    for name in ("a", "b"):
+        np.testing.assert_array_equal(cols[name], expected)
+        assert np.array_equal(np.signbit(cols[name]), np.signbit(expected))
+
+
+def test_header_only_csv_reads_empty_columns(tmp_path):
+    path = tmp_path / "empty.csv"
+    path.write_text("a,b\n")
+    cols = io.read_csv_columns(path, ["a"])
+    assert [len(v) for v in cols.values()] == [0, 0]

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import equinox as eqx
-import jax.numpy as jnp
+import jax
 import numpy as np
 from jaxtyping import Array, Float
 
@@ -380,7 +380,6 @@ def fit_closed_loop(
     loop_delay_s, gain, phase_delay_deg}`. Raises `NotIdentified` (the lock never
     moved, or the Jacobian is singular) or `FitNotConverged`.
     """
-    import jax
     from tqdm import tqdm
 
     from gyrojax.loop.noise_response import linear_noise_supported
@@ -402,13 +401,14 @@ def fit_closed_loop(
     sigma = channel_noise(data)
     name = str(recording.path) if recording.path is not None else "<memory>"
 
-    theta0 = np.asarray(RESONATOR.from_device(start_device, ref))
+    theta0 = np.asarray(_theta_of(start_device, ref))
+    # `device_put`, not `jnp.asarray`: the host arrays reach the device without a program.
     problem = ClosedLoopProblem(
         model=model,
-        data=jnp.asarray(data),
-        sigma=jnp.asarray(sigma),
-        theta0=jnp.asarray(theta0),
-        scale=jnp.ones(len(theta0)),
+        data=jax.device_put(data),
+        sigma=jax.device_put(sigma),
+        theta0=jax.device_put(theta0),
+        scale=jax.device_put(np.ones(len(theta0))),
         start_row=window.start,
     )
     # The residual is in units of each channel's noise, so the solver's step lengths are
@@ -548,6 +548,12 @@ def fit_closed_loop(
         final_step_sigma=step_sigma,
         quality=quality,
     )
+
+
+@jax.jit
+def _theta_of(device: DriveMode, ref: ParameterReference):
+    """$\\theta$ of `device` about `ref` (`RESONATOR.from_device`), one program."""
+    return RESONATOR.from_device(device, ref)
 
 
 def _rows_at_a_limit(recording, window) -> np.ndarray:

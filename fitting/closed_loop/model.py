@@ -91,11 +91,14 @@ class ClosedLoopModel(eqx.Module):
         self.config = model_config(config, params)
         self.ref = ref
         self.channels = fit_channels(config) if channels is None else tuple(channels)
-        # From `params_at`'s tangents at two points (a structural zero is zero at both).
+        # From `params_at`'s tangents at two points (a structural zero is zero at both),
+        # in one program: eagerly, the tangents' many small operations each dispatch.
         p = len(RESONATOR.names)
+        thetas = np.stack([np.zeros(p), np.full(p, 0.1)])
+        both = jax.device_get(_tangents_at(self.params, self.ref, thetas))
         moved = set()
-        for theta in (jnp.zeros(p), jnp.full(p, 0.1)):
-            moved.update(plant_tangents(self._tangents(theta)))
+        for i in range(2):
+            moved.update(plant_tangents(jax.tree.map(lambda a, i=i: a[i], both)))
         self.plant_directions = tuple(sorted(moved))
 
     def device(self, theta) -> DriveMode:
@@ -104,25 +107,7 @@ class ClosedLoopModel(eqx.Module):
 
     def params_at(self, theta) -> LoopParams:
         """The recording's `LoopParams` with the drive mode of $\\theta$ (differentiable)."""
-        d = self.device(theta)
-        p = self.params
-        th, env = p.thermal, p.environment
-        dT = jnp.asarray(env.temperature_c)[0] - th.reference_c
-        # The fitted values hold at T(0); the resonator states them at T_ref.
-        fx = d.f_hz - th.fx_hz_per_c * dT
-        qx = d.Q / (1.0 + th.qx_rel_per_c * dT)
-        tau = d.loop_delay_s - th.loop_delay_s_per_c * dT
-        dac_x = d.gain / p.electronics.adc_gain_x
-        return eqx.tree_at(
-            lambda q: (
-                q.resonator.fx_hz,
-                q.resonator.Qx,
-                q.electronics.loop_delay_s,
-                q.electronics.dac_gain_x,
-            ),
-            p,
-            (fx, qx, tau, dac_x),
-        )
+        return _params_at(self.params, self.ref, theta)
 
     def predict(self, theta) -> np.ndarray:
         """The channels at $\\theta$, shape (C, rows)."""
@@ -142,14 +127,49 @@ class ClosedLoopModel(eqx.Module):
     def _tangents(self, theta) -> LoopParams:
         """The `LoopParams`' tangents along each θ direction (leading axis p): a cheap
         `jvp` of `params_at`; leaves that θ does not move have zero tangents."""
-        theta = jnp.asarray(theta, float)
-        basis = jnp.eye(theta.shape[0])
-        return jax.vmap(lambda e: jax.jvp(self.params_at, (theta,), (e,))[1])(basis)
+        return _tangents(self.params, self.ref, theta)
 
     def predict_and_jacobian(self, theta) -> tuple[np.ndarray, np.ndarray]:
         """`values_and_jacobian` on the host (numpy arrays)."""
         values, jac = self.values_and_jacobian(theta)
         return np.asarray(values), np.asarray(jac)
+
+
+@jax.jit
+def _params_at(p: LoopParams, ref: ParameterReference, theta) -> LoopParams:
+    """`ClosedLoopModel.params_at` of the recording's `p` about `ref` (one program where
+    it runs eagerly)."""
+    d = RESONATOR.to_device(jnp.asarray(theta), ref)[0]
+    th, env = p.thermal, p.environment
+    dT = jnp.asarray(env.temperature_c)[0] - th.reference_c
+    # The fitted values hold at T(0); the resonator states them at T_ref.
+    fx = d.f_hz - th.fx_hz_per_c * dT
+    qx = d.Q / (1.0 + th.qx_rel_per_c * dT)
+    tau = d.loop_delay_s - th.loop_delay_s_per_c * dT
+    dac_x = d.gain / p.electronics.adc_gain_x
+    return eqx.tree_at(
+        lambda q: (
+            q.resonator.fx_hz,
+            q.resonator.Qx,
+            q.electronics.loop_delay_s,
+            q.electronics.dac_gain_x,
+        ),
+        p,
+        (fx, qx, tau, dac_x),
+    )
+
+
+def _tangents(p: LoopParams, ref: ParameterReference, theta) -> LoopParams:
+    """`ClosedLoopModel._tangents`: `_params_at`'s tangents along each θ direction."""
+    theta = jnp.asarray(theta, float)
+    basis = jnp.eye(theta.shape[0])
+    return jax.vmap(lambda e: jax.jvp(lambda t: _params_at(p, ref, t), (theta,), (e,))[1])(basis)
+
+
+@jax.jit
+def _tangents_at(p: LoopParams, ref: ParameterReference, thetas) -> LoopParams:
+    """`_tangents` at each of `thetas` (leading axis)."""
+    return jax.vmap(lambda t: _tangents(p, ref, t))(thetas)
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2))

@@ -4,8 +4,8 @@ About a noise-free run the channels move by $e = L w$, $w$ the per-sample additi
 noise (force per unit mass on x, y; measurement LSB on x, y; `noise_variances`, the
 ADC's rounding as uniform noise of LSB²/12). `noise_gram` gives the Gram matrix
 $U L \Sigma_w L^\top U^\top$ of cotangents $U$ on the channels exactly, by an adjoint
-sweep (each row's blocks rerun from the row states a primal sweep stored, memory
-O(rows), and pulled back by `adjoint.control_block_adjoint`); `linear_realisations`
+sweep (pulled back by `adjoint.control_block_adjoint` from the block states a primal
+sweep stored, memory O(rows)); `linear_realisations`
 gives $L w_k$ for random $w_k$ at $\Sigma_w$, by forward tangents. docs/design.md §15.
 """
 
@@ -32,7 +32,7 @@ from .run import (
     splitmix64,
     start_groups,
 )
-from .step import BlockInputs, control_block, initial_state
+from .step import REG_FREQ, REG_PHASE, BlockInputs, block_carriers, control_block, initial_state
 
 ROUNDING_VARIANCE_LSB2 = 1.0 / 12.0
 """Variance of rounding to integer LSB, the error uniform on ±½ LSB."""
@@ -165,9 +165,10 @@ def noise_gram(params: LoopParams, config: LoopConfig, channels, cotangents, var
     of `linear_realisations(..., seed, probes)`: equal to $U L w_k$ (duality, a check of
     the adjoint against the forward tangents).
 
-    A primal sweep stores each row's starting state; the reverse sweep reruns the row's
-    blocks from it (their states) and pulls the $m$ cotangents back through them with
-    `adjoint.control_block_adjoint`, accumulating the Gram sum row by row.
+    A primal sweep stores every block's starting state but its carriers; the reverse
+    sweep recomputes the carriers (`step.block_carriers`) and pulls the $m$ cotangents
+    back through the blocks with `adjoint.control_block_adjoint`, accumulating the Gram
+    sum row by row.
     """
     _check_noise_free(config)
     rc = run_constants(params, config, jax.random.PRNGKey(0))
@@ -176,39 +177,60 @@ def noise_gram(params: LoopParams, config: LoopConfig, channels, cotangents, var
     row_s = config.decimation * config.sample_period_s
     n_blocks = config.decimation // config.control_decimation
 
-    def blocks(state, n):
-        """Row `n` from `state`: each block's starting state, the row's end and inputs."""
+    def inputs_of(n):
+        """Row `n`'s kernels and gates (`row_inputs`), as `row_step` makes them."""
         t0 = n * row_s
-        rate_dps = environment_rate_dps(env, config, t0)
-        omega = rate_dps * DEG
-        kern = _row_kernels(rc, g0, omega, config)
-        ref_amp, comp_gate, setpoint_deg, setpoint = row_inputs(params, config, t0)
+        kern = _row_kernels(rc, g0, environment_rate_dps(env, config, t0) * DEG, config)
+        return (kern, *row_inputs(params, config, t0))
+
+    def telemetry(n, end, reg, setpoint_deg):
+        """Row `n`'s channels from its end state `end` with registers `reg`."""
+        rate_dps = environment_rate_dps(env, config, n * row_s)
+        tel = row_telemetry(
+            params, config, end._replace(reg=reg), n, setpoint_deg, rate_dps,
+            rc.loop_delay0_s, rc.temperature0_c,
+        )  # fmt: skip
+        return jnp.stack([getattr(tel, c) for c in channels])
+
+    def blocks(state, n):
+        """Row `n` from `state`: each block's starting state and the row's end."""
+        kern, ref_amp, comp_gate, _, setpoint = inputs_of(n)
         inputs = BlockInputs(kern, ref_amp, comp_gate, setpoint, None)
 
         def body(s, _):
             return control_block(s, inputs, rc.step, config), s
 
         end, starts = jax.lax.scan(body, state, None, length=n_blocks)
+        return starts, end
 
-        def telemetry(reg):
-            tel = row_telemetry(
-                params, config, end._replace(reg=reg), n, setpoint_deg, rate_dps,
-                rc.loop_delay0_s, rc.temperature0_c,
-            )  # fmt: skip
-            return jnp.stack([getattr(tel, c) for c in channels])
+    def bare(st):
+        """`st` without its carriers (`with_carriers` recomputes them)."""
+        return st._replace(carrier=None)
 
-        return starts, end, (kern, ref_amp, comp_gate, setpoint), telemetry
+    def with_carriers(st):
+        """The carriers of block states `st` (leading axis), as `block_update` made them."""
+        carrier = jax.vmap(
+            lambda dds, reg: block_carriers(rc.step, config, dds, reg[REG_FREQ], reg[REG_PHASE])
+        )(st.dds, st.reg)
+        return st._replace(carrier=carrier)
 
+    def forward(state, n):
+        starts, end = blocks(state, n)
+        return end, (bare(starts), bare(end))
+
+    # Every block's starting state, without its carriers: the reverse sweep reads them
+    # instead of rerunning the blocks (memory: rows x dec/M x ~60 numbers).
     n_idx = jnp.arange(config.n_rows)
-    _, states = jax.lax.scan(lambda s, n: (blocks(s, n)[1], s), g0.state, n_idx)
+    _, (all_starts, all_ends) = jax.lax.scan(forward, g0.state, n_idx)
     m = cotangents.shape[0]
     sd = jnp.sqrt(variances)
 
     def backward(carry, x):
         bar, gram, cross = carry
-        n, state, u = x
-        starts, end, (kern, ref_amp, comp_gate, setpoint), telemetry = blocks(state, n)
-        _, pullback = jax.vjp(telemetry, end.reg)
+        n, starts, end, u = x
+        starts = with_carriers(starts)
+        kern, ref_amp, comp_gate, setpoint_deg, setpoint = inputs_of(n)
+        _, pullback = jax.vjp(lambda reg: telemetry(n, end, reg, setpoint_deg), end.reg)
         bar = bar._replace(reg=bar.reg + jax.vmap(pullback)(u)[0])
         integ_next = jnp.concatenate([starts.integ[1:], end.integ[None]])
         K = kern.matrix
@@ -233,7 +255,8 @@ def noise_gram(params: LoopParams, config: LoopConfig, channels, cotangents, var
     bar0 = bar0._replace(carrier=jnp.zeros((m, 4)))  # in phase (`adjoint.phase_pullback`)
     init = (bar0, jnp.zeros((m, m)), jnp.zeros((m, probes)))
     u_rows = jnp.moveaxis(cotangents, 2, 0)  # (rows, m, C)
-    (_, gram, cross), _ = jax.lax.scan(backward, init, (n_idx, states, u_rows), reverse=True)
+    xs = (n_idx, all_starts, all_ends, u_rows)
+    (_, gram, cross), _ = jax.lax.scan(backward, init, xs, reverse=True)
     gram = 0.5 * (gram + gram.T)
     return (gram, cross) if probes else gram
 
