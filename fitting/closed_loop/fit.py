@@ -13,6 +13,7 @@ mismatch (`ClosedLoopQuality`). docs/design.md §15.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -30,7 +31,12 @@ from ..interfaces import AbstractQuality
 from ..parameters import RESONATOR, ParameterReference
 from ..result import FitResult
 from ..solver import ResidualProblem, solve_stepwise
-from .model import ClosedLoopModel, linearised_noise, noise_realisations
+from .model import (
+    ClosedLoopModel,
+    compile_linearised_noise,
+    linearised_noise,
+    noise_realisations,
+)
 from .start import SettledLevel, at_a_loop_limit, first_lock_row, pf_start
 
 __all__ = [
@@ -411,13 +417,25 @@ def fit_closed_loop(
         scale=jax.device_put(np.ones(len(theta0))),
         start_row=window.start,
     )
+    cfg = recording.config
+    given = realisations is not None
+    unsupported = linear_noise_supported(cfg)
+    linear = covariance == "linearised" and not given and noise_runs > 0 and cfg.noise
+    background = _Background()
+
+    def on_step(n):
+        bar.update(1)
+        # Once the first evaluation has run (its tracing done), the covariance's
+        # programs compile beside the next ones, on the core the loop leaves idle.
+        if n == 1 and linear and unsupported is None:
+            background.start(compile_linearised_noise, model, cfg, theta0, LINEAR_PROBES, seed)
+
     # The residual is in units of each channel's noise, so the solver's step lengths are
     # read against noise 1 (it also ends a noise-free recording of the model itself,
     # whose residual is round-off).
     with tqdm(total=max_steps, unit="eval", desc="closed-loop fit", disable=not progress) as bar:
-        out = solve_stepwise(
-            problem, max_steps=max_steps, atol=atol, noise=1.0, on_step=lambda n: bar.update(1)
-        )
+        out = solve_stepwise(problem, max_steps=max_steps, atol=atol, noise=1.0, on_step=on_step)
+    background.join()
     evaluations = int(out.num_steps)
     jac_final = np.asarray(out.jacobian).reshape(len(channels), -1, len(theta0))
     ev = _Evaluation(np.asarray(out.theta), np.zeros(data.shape), jac_final, float("nan"))
@@ -429,10 +447,6 @@ def fit_closed_loop(
         )
     theta = np.asarray(out.theta)
     step_sigma = float(out.final_step_sigma)
-    cfg = recording.config
-    given = realisations is not None
-    unsupported = linear_noise_supported(cfg)
-    linear = covariance == "linearised" and not given and noise_runs > 0 and cfg.noise
     # The residual at the final point (one primal run) with the last Jacobian: within
     # `atol` std the model is linear far below the noise. The linearised covariance's
     # probes run on lanes beside that primal run (one program, one run).
@@ -554,6 +568,33 @@ def fit_closed_loop(
 def _theta_of(device: DriveMode, ref: ParameterReference):
     """$\\theta$ of `device` about `ref` (`RESONATOR.from_device`), one program."""
     return RESONATOR.from_device(device, ref)
+
+
+class _Background:
+    """One function run in a daemon thread (a failing fit does not wait for it); `join`
+    waits for it and raises what it raised."""
+
+    def __init__(self):
+        self._thread = None
+        self._error = None
+
+    def start(self, fn, *args) -> None:
+        def run():
+            try:
+                fn(*args)
+            except BaseException as e:  # re-raised by `join`, in the caller's thread
+                self._error = e
+
+        self._thread = threading.Thread(target=run, daemon=True)
+        self._thread.start()
+
+    def join(self) -> None:
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
 
 
 def _rows_at_a_limit(recording, window) -> np.ndarray:

@@ -230,3 +230,22 @@ def linearised_noise(model: ClosedLoopModel, recording_config: LoopConfig, theta
     if cotangents is not None:
         gram = np.asarray(noise_gram(params, cfg, ch, jnp.asarray(cotangents), var))
     return mean, real, gram
+
+
+def compile_linearised_noise(model: ClosedLoopModel, recording_config: LoopConfig, theta,
+                             probes: int, seed: int = 0) -> None:  # fmt: skip
+    r"""Compile the two programs `linearised_noise` runs at this recording's shapes
+    (`probes` realisations, then a Gram of $p$ cotangents), without running them.
+
+    A program depends on $	heta$ only through its values, so any $	heta$ (the start)
+    compiles what the fit's final one calls; `fit_closed_loop` does this in a thread
+    while the solver's runs, which keep one core busy, go on.
+    """
+    from gyrojax.loop.noise_response import linear_realisations, noise_gram
+
+    params = model.params_at(theta)
+    cfg, ch = model.config, model.channels
+    var = jax.ShapeDtypeStruct((4,), jnp.float64)
+    linear_realisations.lower(params, cfg, ch, var, jnp.uint64(seed), probes).compile()
+    u = jax.ShapeDtypeStruct((len(RESONATOR.names), len(ch), cfg.n_rows), jnp.float64)
+    noise_gram.lower(params, cfg, ch, u, var).compile()
