@@ -366,7 +366,7 @@ def paper_warmup_c(sample_rate_hz: float = 200_000.0) -> float:
     r"""Warm-up amplitude $A$ (K) that gives Fig. 16's raw bias stability, 23.3 °/h.
 
     The device heats by $A(1 - e^{-t/\tau_w})$ after switch-on, which the raw ZRO follows
-    at Fig. 18's −0.009 °/s/°C (the calibrated $k'$, $d'$ and $d	au/dT$); the std of the
+    at Fig. 18's −0.009 °/s/°C (the calibrated $k'$, $d'$ and $d\tau/dT$); the std of the
     1 s means of the record ($t$ from `ZRO_WARMUP_S` for `ZRO_RECORD_S`) is
     `gyrojax.noise.warmup_bias_stability`, linear in $A$, with the ARW's $N^2/1\,$s
     added, so $A = \sqrt{23.3^2 - N^2}/s_1$, $s_1$ the trend's std at $A$ = 1 K. Only the raw

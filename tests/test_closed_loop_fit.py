@@ -404,14 +404,19 @@ def test_rows_at_a_loop_limit_are_found(short_recording):
 
 
 def test_covariance_programs_compile_before_they_run(caplog):
-    """`compile_linearised_noise` at one θ compiles what `linearised_noise` then runs at
-    another: the fit's covariance, compiled during its solve, compiles nothing after it.
+    """`compile_linearised_noise` at one θ compiles what `linearised_noise` and
+    `sweep_states` then run at another: the fit's covariance, compiled during its solve,
+    compiles nothing after it.
 
     The shortest pf-sweep (6.5 s), of its own: no other test has compiled its programs.
     """
     import logging
 
-    from fitting.closed_loop.model import compile_linearised_noise, linearised_noise
+    from fitting.closed_loop.model import (
+        compile_linearised_noise,
+        linearised_noise,
+        sweep_states,
+    )
 
     sc = build_scenario("pf-sweep", duration_s=6.5)
     model = ClosedLoopModel(sc.params, sc.config, ParameterReference.of(_truth_device(sc)))
@@ -420,8 +425,10 @@ def test_covariance_programs_compile_before_they_run(caplog):
     u = np.ones((4, len(model.channels), model.config.n_rows))
     with jax.log_compiles(), caplog.at_level(logging.DEBUG):
         mean, real, _ = linearised_noise(model, sc.config, theta, 4, seed=5)
-        *_, gram = linearised_noise(model, sc.config, theta, 0, cotangents=u)
+        states = sweep_states(model, theta)
+        *_, gram = linearised_noise(model, sc.config, theta, 0, cotangents=u, states=states)
     compiled = [r.getMessage() for r in caplog.records if r.getMessage().startswith("Compiling")]
     assert compiled, "no compilation was logged: the check below would be vacuous"
-    assert not [c for c in compiled if "linear_realisations" in c or "noise_gram" in c], compiled
+    names = ("linear_realisations", "block_states", "noise_gram")
+    assert not [c for c in compiled if any(f"jit({n})" in c for n in names)], compiled
     assert real.shape == (4, len(model.channels), model.config.n_rows) and gram.shape == (4, 4)

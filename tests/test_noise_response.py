@@ -18,6 +18,7 @@ from fitting.closed_loop.model import ClosedLoopModel, noise_realisations
 from fitting.parameters import RESONATOR, ParameterReference
 from gyrojax.loop.adjoint import control_block_adjoint, phase_pullback
 from gyrojax.loop.noise_response import (
+    block_states,
     drawn_noise,
     driven_channels,
     linear_noise_supported,
@@ -237,3 +238,18 @@ def test_block_adjoint_matches_reverse_mode(scenario, adc_bits, inputs_at_s):
         scale = np.max(np.abs(np.asarray(ref)))
         assert np.max(np.abs(np.asarray(ref) - np.asarray(mine))) <= 1e-9 * scale
     assert np.max(np.abs(np.asarray(ref_noise))) > 0
+
+
+def test_gram_from_a_separate_sweep_is_the_same(case):
+    """`noise_gram` given `block_states` (the fit's two programs) against `noise_gram`
+    running its own sweep (one program): the same arithmetic in the same order, so the
+    same numbers bit for bit."""
+    model, cfg, theta, params, key, w = case
+    ch = model.channels
+    var = noise_variances(params, cfg)
+    u = jax.random.normal(jax.random.PRNGKey(4), (2, len(ch), model.config.n_rows))
+    whole = noise_gram(params, model.config, ch, u, var)
+    states = block_states(params, model.config)
+    np.testing.assert_array_equal(
+        noise_gram(params, model.config, ch, u, var, states=states), whole
+    )

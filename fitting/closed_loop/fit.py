@@ -36,6 +36,7 @@ from .model import (
     compile_linearised_noise,
     linearised_noise,
     noise_realisations,
+    sweep_states,
 )
 from .start import SettledLevel, at_a_loop_limit, first_lock_row, pf_start
 
@@ -449,9 +450,13 @@ def fit_closed_loop(
     step_sigma = float(out.final_step_sigma)
     # The residual at the final point (one primal run) with the last Jacobian: within
     # `atol` std the model is linear far below the noise. The linearised covariance's
-    # probes run on lanes beside that primal run (one program, one run).
+    # probes run on lanes beside that primal run (one program, one run), and its Gram's
+    # primal sweep beside them, in a thread (on the other core).
+    states = None
     if linear and unsupported is None:
+        background.start(sweep_states, model, theta)
         predicted, real, _ = linearised_noise(model, cfg, theta, LINEAR_PROBES, seed)
+        states = background.join()
     else:
         predicted = model.predict(theta)
     res = (predicted[:, window] - data) / sigma[:, None]
@@ -476,7 +481,9 @@ def fit_closed_loop(
         notes.append(f"the linearised covariance does not carry {unsupported}: simulated runs")
         linear = False
     if linear:
-        cov, ratio = _linearised_covariance(model, cfg, theta, ev, res, sigma, window, a_inv, real)
+        cov, ratio = _linearised_covariance(
+            model, cfg, theta, ev, res, sigma, window, a_inv, real, states
+        )
         method = (
             "the score's covariance through the linearised loop (force, pick-off and ADC noise)"
         )
@@ -571,30 +578,34 @@ def _theta_of(device: DriveMode, ref: ParameterReference):
 
 
 class _Background:
-    """One function run in a daemon thread (a failing fit does not wait for it); `join`
-    waits for it and raises what it raised."""
+    """One function at a time run in a daemon thread (a failing fit does not wait for
+    it); `join` waits for it and returns what it returned or raises what it raised."""
 
     def __init__(self):
         self._thread = None
-        self._error = None
+        self._out = self._error = None
 
     def start(self, fn, *args) -> None:
+        self.join()
+
         def run():
             try:
-                fn(*args)
+                self._out = fn(*args)
             except BaseException as e:  # re-raised by `join`, in the caller's thread
                 self._error = e
 
         self._thread = threading.Thread(target=run, daemon=True)
         self._thread.start()
 
-    def join(self) -> None:
+    def join(self):
         if self._thread is not None:
             self._thread.join()
             self._thread = None
-        if self._error is not None:
-            error, self._error = self._error, None
+        out, error = self._out, self._error
+        self._out = self._error = None
+        if error is not None:
             raise error
+        return out
 
 
 def _rows_at_a_limit(recording, window) -> np.ndarray:
@@ -627,14 +638,16 @@ def _simulated_covariance(ev: _Evaluation, res, realisations, a_inv):
     return a_inv @ omega @ a_inv, kappa
 
 
-def _linearised_covariance(model, cfg, theta, ev: _Evaluation, res, sigma, window, a_inv, real):
+def _linearised_covariance(model, cfg, theta, ev: _Evaluation, res, sigma, window, a_inv, real,
+                           states):  # fmt: skip
     r"""$A^{-1}\,\mathrm{Cov}(S)\,A^{-1}$ with the noise through the linearised loop.
 
     $S_i = \sum_c \sqrt{\kappa_c} \sum_n J_{cni}\, e_{cn}/\sigma_c$ is linear in the
     channels' noise $e = L w$, so $\mathrm{Cov}(S)$ is the Gram matrix of the cotangents
     $U_i = \sqrt{\kappa_c} J_{c\cdot i}/\sigma_c$ (`linearised_noise`, exact); $\kappa_c$
     is the data residual's variance over that of `LINEAR_PROBES` tangent-linear
-    realisations `real` (probes, C, rows; as `_simulated_covariance` scales its runs).
+    realisations `real` (probes, C, rows; as `_simulated_covariance` scales its runs);
+    `states`: the Gram's primal sweep at $\theta$ (`sweep_states`).
 
     **Returns:** `(covariance, kappa)`.
     """
@@ -643,5 +656,5 @@ def _linearised_covariance(model, cfg, theta, ev: _Evaluation, res, sigma, windo
     kappa = np.mean(res**2, axis=1) / np.maximum(np.mean(real**2, axis=(0, 2)), 1e-300)
     u = np.zeros((p, n_ch, model.config.n_rows))
     u[:, :, window] = np.transpose(ev.jacobian * (np.sqrt(kappa) / sigma)[:, None, None], (2, 0, 1))
-    *_, omega = linearised_noise(model, cfg, theta, 0, cotangents=u)
+    *_, omega = linearised_noise(model, cfg, theta, 0, cotangents=u, states=states)
     return a_inv @ omega @ a_inv, kappa

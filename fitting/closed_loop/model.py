@@ -207,7 +207,7 @@ def noise_realisations(
 
 
 def linearised_noise(model: ClosedLoopModel, recording_config: LoopConfig, theta, probes: int,
-                     seed: int = 0, cotangents=None):  # fmt: skip
+                     seed: int = 0, cotangents=None, states=None):  # fmt: skip
     r"""What the recording's noise does to the channels, through the linearised loop.
 
     The loop linearised about the model's noise-free run at $\theta$, driven by the
@@ -215,8 +215,9 @@ def linearised_noise(model: ClosedLoopModel, recording_config: LoopConfig, theta
     `linear_noise_supported(recording_config)` must be None): with `probes` > 0 the
     noise-free channels (C, rows; `predict` to round-off) and `probes` tangent-linear
     realisations $e_k$ (probes, C, rows) from one run on lanes (else None, None); given
-    `cotangents` $U$ (m, C, rows), the exact $\mathrm{Cov}(U e)$ (m, m) (else None). On
-    the host: `(mean, realisations, gram)`.
+    `cotangents` $U$ (m, C, rows), the exact $\mathrm{Cov}(U e)$ (m, m) (else None),
+    from the adjoint sweep's `states` at $\theta$ where given (`sweep_states`). On the
+    host: `(mean, realisations, gram)`.
     """
     from gyrojax.loop.noise_response import linear_realisations, noise_gram, noise_variances
 
@@ -228,24 +229,36 @@ def linearised_noise(model: ClosedLoopModel, recording_config: LoopConfig, theta
         mean, real = linear_realisations(params, cfg, ch, var, jnp.uint64(seed), probes)
         mean, real = np.asarray(mean), np.asarray(real)
     if cotangents is not None:
-        gram = np.asarray(noise_gram(params, cfg, ch, jnp.asarray(cotangents), var))
+        u = jnp.asarray(cotangents)
+        gram = np.asarray(noise_gram(params, cfg, ch, u, var, states=states))
     return mean, real, gram
+
+
+def sweep_states(model: ClosedLoopModel, theta):
+    """The primal sweep of `linearised_noise`'s Gram at $\\theta$
+    (`noise_response.block_states`), on the device: it can run while the probes do."""
+    from gyrojax.loop.noise_response import block_states
+
+    return jax.block_until_ready(block_states(model.params_at(theta), model.config))
 
 
 def compile_linearised_noise(model: ClosedLoopModel, recording_config: LoopConfig, theta,
                              probes: int, seed: int = 0) -> None:  # fmt: skip
-    r"""Compile the two programs `linearised_noise` runs at this recording's shapes
-    (`probes` realisations, then a Gram of $p$ cotangents), without running them.
+    r"""Compile the programs `linearised_noise` and `sweep_states` run at this
+    recording's shapes (`probes` realisations, the sweep, a Gram of $p$ cotangents from
+    it), without running them.
 
-    A program depends on $	heta$ only through its values, so any $	heta$ (the start)
+    A program depends on $\theta$ only through its values, so any $\theta$ (the start)
     compiles what the fit's final one calls; `fit_closed_loop` does this in a thread
     while the solver's runs, which keep one core busy, go on.
     """
-    from gyrojax.loop.noise_response import linear_realisations, noise_gram
+    from gyrojax.loop.noise_response import block_states, linear_realisations, noise_gram
 
     params = model.params_at(theta)
     cfg, ch = model.config, model.channels
     var = jax.ShapeDtypeStruct((4,), jnp.float64)
     linear_realisations.lower(params, cfg, ch, var, jnp.uint64(seed), probes).compile()
+    sweep = block_states.lower(params, cfg)
+    sweep.compile()
     u = jax.ShapeDtypeStruct((len(RESONATOR.names), len(ch), cfg.n_rows), jnp.float64)
-    noise_gram.lower(params, cfg, ch, u, var).compile()
+    noise_gram.lower(params, cfg, ch, u, var, states=sweep.out_info).compile()

@@ -86,10 +86,10 @@ class TimeDomainModel(eqx.Module):
     Wraps the `SweepModel` of the configuration (its precomputed drive code, references
     and LPF kernels, and its chain: `SweepModel.block_displacement`,
     `SweepModel.demodulate_rows`), with the drive mode discretised in closed form
-    (`discretize_drive`) and the drive code read one sample ahead at $	au + T_s$: the
+    (`discretize_drive`) and the drive code read one sample ahead at $\tau + T_s$: the
     same arithmetic up to round-off, but delays down to $-T_s$ are representable
     (`SweepModel` clips the whole-sample delay at 0), so a loop without delay sits in
-    the interior of the parameter space. Outside $(-T_s, 	au_\max)$
+    the interior of the parameter space. Outside $(-T_s, \tau_\max)$
     (`max_loop_delay_s`, at least `gyrojax.sweep.MAX_LOOP_DELAY_S`) the output is NaN,
     which the least-squares solver rejects as a failed step.
 

@@ -32,7 +32,15 @@ from .run import (
     splitmix64,
     start_groups,
 )
-from .step import REG_FREQ, REG_PHASE, BlockInputs, block_carriers, control_block, initial_state
+from .step import (
+    REG_FREQ,
+    REG_PHASE,
+    BlockInputs,
+    LoopState,
+    block_carriers,
+    control_block,
+    initial_state,
+)
 
 ROUNDING_VARIANCE_LSB2 = 1.0 / 12.0
 """Variance of rounding to integer LSB, the error uniform on ±½ LSB."""
@@ -154,83 +162,98 @@ def linear_realisations(params: LoopParams, config: LoopConfig, channels, varian
     return mean, jnp.stack([getattr(d, c) for c in channels], axis=1)
 
 
+class _Sweep:
+    """The constant-plant run's rows as the adjoint sweep reads them (`noise_gram`)."""
+
+    def __init__(self, params: LoopParams, config: LoopConfig):
+        _check_noise_free(config)
+        self.params, self.config = params, config
+        self.rc = run_constants(params, config, jax.random.PRNGKey(0))
+        self.g0 = start_groups(self.rc, config, initial_state(params, config))
+        self.row_s = config.decimation * config.sample_period_s
+
+    def inputs(self, n):
+        """Row `n`'s kernels and gates (`row_inputs`), as `row_step` makes them."""
+        env, t0 = self.params.environment, n * self.row_s
+        omega = environment_rate_dps(env, self.config, t0) * DEG
+        kern = _row_kernels(self.rc, self.g0, omega, self.config)
+        return (kern, *row_inputs(self.params, self.config, t0))
+
+    def telemetry(self, n, end, reg, setpoint_deg, channels):
+        """Row `n`'s channels from its end state `end` with registers `reg`."""
+        rc, env = self.rc, self.params.environment
+        rate_dps = environment_rate_dps(env, self.config, n * self.row_s)
+        tel = row_telemetry(
+            self.params, self.config, end._replace(reg=reg), n, setpoint_deg, rate_dps,
+            rc.loop_delay0_s, rc.temperature0_c,
+        )  # fmt: skip
+        return jnp.stack([getattr(tel, c) for c in channels])
+
+    def states(self) -> tuple[LoopState, LoopState]:
+        """Every block's starting state (rows, dec/M, ...) and every row's end (rows, ...),
+        without carriers (`with_carriers` recomputes them): ~60 numbers a block."""
+        config = self.config
+        n_blocks = config.decimation // config.control_decimation
+
+        def row(state, n):
+            kern, ref_amp, comp_gate, _, setpoint = self.inputs(n)
+            inputs = BlockInputs(kern, ref_amp, comp_gate, setpoint, None)
+
+            def body(s, _):
+                return control_block(s, inputs, self.rc.step, config), s
+
+            end, starts = jax.lax.scan(body, state, None, length=n_blocks)
+            return end, (starts._replace(carrier=None), end._replace(carrier=None))
+
+        _, out = jax.lax.scan(row, self.g0.state, jnp.arange(config.n_rows))
+        return out
+
+    def with_carriers(self, st: LoopState) -> LoopState:
+        """Block states `st` (leading axis) with the carriers `block_update` made them."""
+        consts, config = self.rc.step, self.config
+        carrier = jax.vmap(
+            lambda dds, reg: block_carriers(consts, config, dds, reg[REG_FREQ], reg[REG_PHASE])
+        )(st.dds, st.reg)
+        return st._replace(carrier=carrier)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def block_states(params: LoopParams, config: LoopConfig) -> tuple[LoopState, LoopState]:
+    """The primal sweep of `noise_gram` alone: its `states`, to run beside other work."""
+    return _Sweep(params, config).states()
+
+
 @functools.partial(jax.jit, static_argnums=(1, 2, 6))
 def noise_gram(params: LoopParams, config: LoopConfig, channels, cotangents, variances,
-               seed=None, probes: int = 0):  # fmt: skip
+               seed=None, probes: int = 0, states=None):  # fmt: skip
     r"""$U L \Sigma_w L^\top U^\top$ (m, m): the covariance of $U e$ under the linear response.
 
     **Arguments:** `params`, `config`, `channels` as `linear_realisations`;
     `cotangents` $U$ (m, C, rows); `variances` (4,) the diagonal of $\Sigma_w$. With
     `probes` > 0 also returns $\langle L^\top U, w_k\rangle$ (m, probes) for the $w_k$
     of `linear_realisations(..., seed, probes)`: equal to $U L w_k$ (duality, a check of
-    the adjoint against the forward tangents).
+    the adjoint against the forward tangents). `states`: `block_states(params, config)`,
+    when already run (else the sweep runs it).
 
     A primal sweep stores every block's starting state but its carriers; the reverse
     sweep recomputes the carriers (`step.block_carriers`) and pulls the $m$ cotangents
     back through the blocks with `adjoint.control_block_adjoint`, accumulating the Gram
     sum row by row.
     """
-    _check_noise_free(config)
-    rc = run_constants(params, config, jax.random.PRNGKey(0))
-    g0 = start_groups(rc, config, initial_state(params, config))
-    env = params.environment
-    row_s = config.decimation * config.sample_period_s
-    n_blocks = config.decimation // config.control_decimation
-
-    def inputs_of(n):
-        """Row `n`'s kernels and gates (`row_inputs`), as `row_step` makes them."""
-        t0 = n * row_s
-        kern = _row_kernels(rc, g0, environment_rate_dps(env, config, t0) * DEG, config)
-        return (kern, *row_inputs(params, config, t0))
-
-    def telemetry(n, end, reg, setpoint_deg):
-        """Row `n`'s channels from its end state `end` with registers `reg`."""
-        rate_dps = environment_rate_dps(env, config, n * row_s)
-        tel = row_telemetry(
-            params, config, end._replace(reg=reg), n, setpoint_deg, rate_dps,
-            rc.loop_delay0_s, rc.temperature0_c,
-        )  # fmt: skip
-        return jnp.stack([getattr(tel, c) for c in channels])
-
-    def blocks(state, n):
-        """Row `n` from `state`: each block's starting state and the row's end."""
-        kern, ref_amp, comp_gate, _, setpoint = inputs_of(n)
-        inputs = BlockInputs(kern, ref_amp, comp_gate, setpoint, None)
-
-        def body(s, _):
-            return control_block(s, inputs, rc.step, config), s
-
-        end, starts = jax.lax.scan(body, state, None, length=n_blocks)
-        return starts, end
-
-    def bare(st):
-        """`st` without its carriers (`with_carriers` recomputes them)."""
-        return st._replace(carrier=None)
-
-    def with_carriers(st):
-        """The carriers of block states `st` (leading axis), as `block_update` made them."""
-        carrier = jax.vmap(
-            lambda dds, reg: block_carriers(rc.step, config, dds, reg[REG_FREQ], reg[REG_PHASE])
-        )(st.dds, st.reg)
-        return st._replace(carrier=carrier)
-
-    def forward(state, n):
-        starts, end = blocks(state, n)
-        return end, (bare(starts), bare(end))
-
-    # Every block's starting state, without its carriers: the reverse sweep reads them
-    # instead of rerunning the blocks (memory: rows x dec/M x ~60 numbers).
-    n_idx = jnp.arange(config.n_rows)
-    _, (all_starts, all_ends) = jax.lax.scan(forward, g0.state, n_idx)
+    sweep = _Sweep(params, config)
+    all_starts, all_ends = sweep.states() if states is None else states
+    rc = sweep.rc
     m = cotangents.shape[0]
     sd = jnp.sqrt(variances)
 
     def backward(carry, x):
         bar, gram, cross = carry
         n, starts, end, u = x
-        starts = with_carriers(starts)
-        kern, ref_amp, comp_gate, setpoint_deg, setpoint = inputs_of(n)
-        _, pullback = jax.vjp(lambda reg: telemetry(n, end, reg, setpoint_deg), end.reg)
+        starts = sweep.with_carriers(starts)
+        kern, ref_amp, comp_gate, setpoint_deg, setpoint = sweep.inputs(n)
+        _, pullback = jax.vjp(
+            lambda reg: sweep.telemetry(n, end, reg, setpoint_deg, channels), end.reg
+        )
         bar = bar._replace(reg=bar.reg + jax.vmap(pullback)(u)[0])
         integ_next = jnp.concatenate([starts.integ[1:], end.integ[None]])
         K = kern.matrix
@@ -251,11 +274,11 @@ def noise_gram(params: LoopParams, config: LoopConfig, channels, cotangents, var
             cross = cross + ct_w @ w.T
         return (bar, gram + a @ a.T, cross), None
 
-    bar0 = jax.tree.map(lambda a: jnp.zeros((m, *a.shape), a.dtype), g0.state)
+    bar0 = jax.tree.map(lambda a: jnp.zeros((m, *a.shape), a.dtype), sweep.g0.state)
     bar0 = bar0._replace(carrier=jnp.zeros((m, 4)))  # in phase (`adjoint.phase_pullback`)
     init = (bar0, jnp.zeros((m, m)), jnp.zeros((m, probes)))
     u_rows = jnp.moveaxis(cotangents, 2, 0)  # (rows, m, C)
-    xs = (n_idx, all_starts, all_ends, u_rows)
+    xs = (jnp.arange(config.n_rows), all_starts, all_ends, u_rows)
     (_, gram, cross), _ = jax.lax.scan(backward, init, xs, reverse=True)
     gram = 0.5 * (gram + gram.T)
     return (gram, cross) if probes else gram

@@ -159,7 +159,7 @@ class NoiseParams(eqx.Module):
       $S_f = 4k_BT\,\omega/(Qm)$ on each mode (1 = physical, 0 = off).
     - `pickoff_x_m_rthz`, `pickoff_y_m_rthz`: white pick-off noise referred to
       displacement, m/√Hz (one-sided): the front end's and converters' white noise.
-    - `delay_drift_s`: stationary rms of a Gauss–Markov drift of $	au$ (s); needs
+    - `delay_drift_s`: stationary rms of a Gauss–Markov drift of $\tau$ (s); needs
       `time_varying_plant`.
     - `delay_drift_time_s`: its correlation time.
     - `bias_instability_dph`: $B$ (°/h), flicker (1/f) noise of the rate: two-sided PSD
@@ -173,11 +173,11 @@ class NoiseParams(eqx.Module):
       $f^{-2}$; at two sections per decade it follows $1/f$ within 4 % from a decade
       inside either end (`gyrojax.noise.flicker_psd`, docs/design.md §4).
     - `rate_random_walk_dph_rth`: $K$ (°/h/√h), a random walk of the rate: two-sided
-      PSD $K^2/(2\pi f)^2$, Allan variance $K^2	au/3$; the integrated drift of the
+      PSD $K^2/(2\pi f)^2$, Allan variance $K^2\tau/3$; the integrated drift of the
       bias (stress relaxation, the electronics' slow offsets). Starts at 0; needs
       `LoopConfig.rate_noise`.
     - `warmup_c`, `warmup_time_s`: a warm-up transient: the device's temperature is
-      $T(t) + A(1 - e^{-t/	au_w})$ (K; s, 0 = a step at switch-on), the die and the
+      $T(t) + A(1 - e^{-t/\tau_w})$ (K; s, 0 = a step at switch-on), the die and the
       electronics heating themselves after switch-on; it acts through the `Thermal`
       coefficients, so it needs `time_varying_plant`.
     """
