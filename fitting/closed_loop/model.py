@@ -5,8 +5,9 @@ r"""The closed-loop simulator as a differentiable model of a telemetry recording
 rest, noise-free with an ideal ADC, the drive mode replaced (`params_at`), and gives its
 Jacobian by forward-mode tangents (`values_and_jacobian`); `noise_realisations`
 simulates what the recording's noise does to the channels, `linearised_noise` propagates
-it through the linearised loop; `fit_channels`, `model_config`. Its `truth` block is
-never read. docs/design.md §15.
+it through the linearised loop (`sweep_states` runs its Gram's primal sweep apart,
+`compile_linearised_noise` compiles its programs ahead); `fit_channels`, `model_config`.
+Its `truth` block is never read. docs/design.md §15.
 """
 
 from __future__ import annotations
