@@ -290,7 +290,7 @@ def read_csv_columns(path: str | Path, columns) -> dict[str, np.ndarray]:
                 f"{path}: missing column '{missing[0]}' (header has {', '.join(header)}; "
                 f"expected {', '.join(columns)})"
             )
-        rows, linenos = [], []
+        rows = []
         blank_at = None
         lineno = 1
         try:
@@ -308,7 +308,6 @@ def read_csv_columns(path: str | Path, columns) -> dict[str, np.ndarray]:
                         f"{path}: row {lineno} has {len(row)} fields, expected {len(header)}"
                     )
                 rows.append(row)
-                linenos.append(lineno)
         except (UnicodeDecodeError, csv.Error) as e:
             raise RecordingError(f"{path}: row {lineno + 1}: unreadable ({e})") from None
     try:
@@ -317,15 +316,17 @@ def read_csv_columns(path: str | Path, columns) -> dict[str, np.ndarray]:
     except ValueError:
         values = None
     if values is None or not np.all(np.isfinite(values)):
-        values = _cell_by_cell(path, header, rows, linenos)
+        values = _cell_by_cell(path, header, rows)
     return {h: np.ascontiguousarray(values[:, i]) for i, h in enumerate(header)}
 
 
-def _cell_by_cell(path, header, rows, linenos) -> np.ndarray:
+def _cell_by_cell(path, header, rows) -> np.ndarray:
     """The cells as floats (rows, columns), row by row; the first that is not a finite
-    number raises a `RecordingError` naming its row and column."""
+    number raises a `RecordingError` naming its row (data row $i$ is file row $i + 2$:
+    blank lines come only at the end) and column."""
     out = np.empty((len(rows), len(header)))
-    for i, (lineno, row) in enumerate(zip(linenos, rows, strict=True)):
+    for i, row in enumerate(rows):
+        lineno = i + 2
         for j, (h, cell) in enumerate(zip(header, row, strict=True)):
             try:
                 v = float(cell)
