@@ -248,6 +248,7 @@ class MarquardtDescent(optx.AbstractDescent):
 class _SearchState(eqx.Module):
     damping: Float[Array, ""]
     accepted: GaussNewtonModel  # the Gauss–Newton model of the last accepted point
+    previous_length: Float[Array, ""]  # the accepted point before it: its step length
 
 
 class StatisticalSearch(optx.AbstractSearch):
@@ -269,7 +270,8 @@ class StatisticalSearch(optx.AbstractSearch):
     def init(self, y, f_info_struct) -> _SearchState:
         del f_info_struct
         damping = jnp.asarray(self.initial_damping, y.dtype)
-        return _SearchState(damping, _unit_model(y.shape[0], y.dtype))
+        inf = jnp.asarray(jnp.inf, y.dtype)
+        return _SearchState(damping, _unit_model(y.shape[0], y.dtype), inf)
 
     def step(self, first_step: Bool[Array, ""], y, y_eval, f_info, f_eval_info, state):
         del f_info
@@ -292,7 +294,9 @@ class StatisticalSearch(optx.AbstractSearch):
         )
         damping = jnp.clip(damping, _MIN_DAMPING, _MAX_DAMPING)
         accepted = _where(accept, trial, last)
-        return 1.0 / damping, accept, optx.RESULTS.successful, _SearchState(damping, accepted)
+        previous = jnp.where(accept, last.length, state.previous_length)
+        state = _SearchState(damping, accepted, previous)
+        return 1.0 / damping, accept, optx.RESULTS.successful, state
 
 
 def _quiet(**kw) -> None:
@@ -320,6 +324,13 @@ class StatisticalLevenbergMarquardt(optx.AbstractGaussNewton):
       data) never lets fall below `atol`.
     - `noise_floor`: a least standard deviation for the estimated one (the model's own
       round-off in the residual's units), so that noise-free data end too.
+    - `contraction`: also stop when the step just taken is estimated to leave the point
+      within `atol` of the optimum: with $\rho = \ell_k/\ell_{k-1}$ the contraction of
+      the last two accepted points' step lengths, when $\rho/(1-\rho)\,\ell_k <$ `atol`
+      (the remaining steps' geometric sum; Hairer and Wanner's stop for simplified
+      Newton, *Solving ODEs II* §IV.8; optimistix's `Newton` with
+      `cauchy_termination=False`). For problems whose evaluation costs seconds: it saves
+      the evaluation that only confirms the step.
     """
 
     rtol: float
@@ -328,6 +339,7 @@ class StatisticalLevenbergMarquardt(optx.AbstractGaussNewton):
     descent: MarquardtDescent
     search: StatisticalSearch
     verbose: Callable[..., None]
+    contraction: bool = eqx.field(static=True)
 
     def __init__(
         self,
@@ -336,8 +348,10 @@ class StatisticalLevenbergMarquardt(optx.AbstractGaussNewton):
         linear_sigma: float = LINEAR_SIGMA,
         noise: float | None = None,
         noise_floor: float = 0.0,
+        contraction: bool = False,
     ):
         self.rtol = 0.0
+        self.contraction = contraction
         self.atol = atol
         self.norm = optx.max_norm
         self.descent = MarquardtDescent()
@@ -356,7 +370,10 @@ class StatisticalLevenbergMarquardt(optx.AbstractGaussNewton):
         model = state.search_state.accepted
         accepted = state.num_accepted_steps >= 1
         failed = (state.num_steps >= 1) & ~accepted
-        done = (accepted & (model.length < self.atol)) | failed
+        small = model.length < self.atol
+        if self.contraction:
+            small = small | (_remaining(state.search_state) < self.atol)
+        done = (accepted & small) | failed
         result = optx.RESULTS.where(
             failed, optx.RESULTS.nonlinear_divergence, optx.RESULTS.successful
         )
@@ -370,9 +387,20 @@ class StatisticalLevenbergMarquardt(optx.AbstractGaussNewton):
             "residual": state.f_info.residual + jac @ model.step,
             "jacobian": jac,
             "final_step_sigma": model.length,
+            "remaining_sigma": _remaining(state.search_state),
             "num_accepted": state.num_accepted_steps,
         }
         return y + model.step, aux, stats
+
+
+def _remaining(search: _SearchState) -> Float[Array, ""]:
+    r"""$\rho/(1-\rho)\,\ell_k$: the estimated distance from the optimum after the step
+    from the accepted point (`contraction`); inf before two accepted points or when the
+    step lengths do not contract ($\rho \ge 1$)."""
+    length, previous = search.accepted.length, search.previous_length
+    rate = length / jnp.where(previous > 0, previous, jnp.inf)
+    ok = jnp.isfinite(previous) & (previous > 0) & (rate < 1.0)
+    return jnp.where(ok, length * rate / jnp.where(ok, 1.0 - rate, 1.0), jnp.inf)
 
 
 class SolveOutput(NamedTuple):
@@ -385,6 +413,9 @@ class SolveOutput(NamedTuple):
     - `residual`, `jacobian`: residual vector and $\\partial r/\\partial\\theta$ at the solution.
     - `final_step_sigma`: length of the final Gauss–Newton step, in standard deviations
       (Mahalanobis).
+    - `remaining_sigma`: the estimated distance of `theta` from the optimum, in standard
+      deviations, from the contraction of the last two steps (inf when unknown; see
+      `StatisticalLevenbergMarquardt`'s `contraction`).
     """
 
     y: Float[Array, " p"]
@@ -394,6 +425,7 @@ class SolveOutput(NamedTuple):
     residual: Float[Array, " n"]
     jacobian: Float[Array, "n p"]
     final_step_sigma: Float[Array, ""]
+    remaining_sigma: Float[Array, ""]
 
 
 def solve(
@@ -447,6 +479,7 @@ def _output(problem: ResidualProblem, sol_value, result, stats) -> SolveOutput:
         residual=r,
         jacobian=stats["jacobian"] / problem.scale,
         final_step_sigma=stats["final_step_sigma"],
+        remaining_sigma=stats["remaining_sigma"],
     )
 
 
@@ -480,6 +513,7 @@ def solve_stepwise(
     max_steps: int = 64,
     atol: float = DEFAULT_ATOL,
     noise: float | None = None,
+    contraction: bool = False,
     on_step: Callable[[int], None] | None = None,
 ) -> SolveOutput:
     """`solve`, stepped from Python: one jitted solver step (one evaluation) at a time.
@@ -488,8 +522,9 @@ def solve_stepwise(
     evaluation takes seconds (the closed loop), so that a progress bar moves
     (`on_step(n)` after the n-th evaluation) and an interrupt lands between steps. Not
     `vmap`-able or differentiable (use `solve`). Every step reuses one compiled program.
+    `contraction`: `StatisticalLevenbergMarquardt`'s.
     """
-    solver = StatisticalLevenbergMarquardt(atol, noise=noise)
+    solver = StatisticalLevenbergMarquardt(atol, noise=noise, contraction=contraction)
     y = jnp.zeros_like(problem.theta0)
     state = _init(solver, y, problem)
     result = optx.RESULTS.nonlinear_max_steps_reached

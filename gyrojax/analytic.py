@@ -21,7 +21,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.signal
 
 from . import _x64  # noqa: F401
 from .params import DriveMode, phase_delay_deg
@@ -477,6 +476,8 @@ def sweep_steady_state(f_drive_hz, device: DriveMode, config, sample_index=None)
     phi0 = np.deg2rad(config.demod_phase_deg)
     sos = config.lpf_sos
     f = float(f_drive_hz)
+    import scipy.signal  # here: a closed-loop fit imports this module, never scipy
+
     _, L = scipy.signal.sosfreqz(sos, worN=np.array([0.0, 2.0 * f]), fs=fs)
     h = sampled_drive_response(f, device, fs)
     half = 0.5 * device.gain * amp * jnp.abs(h)

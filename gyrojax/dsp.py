@@ -1,9 +1,10 @@
 r"""Digital signal processing blocks: NCO, mixers, Butterworth SOS filters.
 
 Each block is a small pure step function `step(state, input, params) -> (state, output)`
-that a `lax.scan` composes. Filter coefficients are designed by scipy
-(`scipy.signal.butter(..., output="sos")`) and run by JAX at the controller rate in
-transposed direct form II, exactly as `scipy.signal.sosfilt` runs them, from zero state.
+that a `lax.scan` composes. Filter coefficients are `butterworth_sos`'s, the numbers
+`scipy.signal.butter(..., output="sos")` designs (scipy is not imported: it would add
+a second to every command's start), and run by JAX at the controller rate in transposed
+direct form II, exactly as `scipy.signal.sosfilt` runs them, from zero state.
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
-import scipy.signal
 from jaxtyping import Array, Float
 
 from . import _x64  # noqa: F401
@@ -59,10 +59,61 @@ class LowPass:
         check_lpf_cutoff_hz(self.cutoff_hz, self.sample_rate_hz, "LPF cutoff_hz")
 
     def sos(self) -> np.ndarray:
-        """scipy's second-order sections, shape (n_sections, 6)."""
-        return scipy.signal.butter(
-            self.order, self.cutoff_hz, fs=self.sample_rate_hz, output="sos"
-        ).astype(np.float64)
+        """The second-order sections, shape (n_sections, 6) (`butterworth_sos`)."""
+        return butterworth_sos(self.order, self.cutoff_hz, self.sample_rate_hz)
+
+
+def butterworth_sos(order: int, cutoff_hz: float, sample_rate_hz: float) -> np.ndarray:
+    r"""A digital Butterworth low-pass in second-order sections, as scipy designs it.
+
+    The analog prototype's poles $-e^{i\pi m/2N}$, $m = 1-N, 3-N, \dots, N-1$, scaled to
+    the prewarped cutoff $4\tan(\pi f_c/f_s)$ (sample rate normalised to 2), map by the
+    bilinear transform $z = (4+s)/(4-s)$; the $N$ zeros sit at $z=-1$. Sections are
+    formed as `scipy.signal.zpk2sos`'s "nearest" pairing forms them: an odd order gets a
+    pole and a zero at the origin; from the last section down, the pole nearest the unit
+    circle with its conjugate (a real pole with the worst remaining real one) and the two
+    zeros nearest it; the gain in the first section. The arithmetic is scipy's, so the
+    coefficients equal `scipy.signal.butter(order, cutoff_hz, fs=sample_rate_hz,
+    output="sos")` bit for bit (tests/test_dsp.py).
+    """
+    n = int(order)
+    warped = 4.0 * np.tan(np.pi * (float(cutoff_hz) / (float(sample_rate_hz) / 2.0)) / 2.0)
+    s = warped * -np.exp(1j * np.pi * np.arange(1 - n, n, 2, dtype=np.float64) / (2 * n))
+    p = (4.0 + s) / (4.0 - s)
+    gain = warped**n * np.real(1.0 / np.prod(4.0 - s))
+    zeros = [-1.0] * n + [0.0] * (n % 2)
+    p = np.concatenate([p, [0.0] * (n % 2)])
+    # Conjugate pairs by their upper pole, ordered by real part and, within a run of one
+    # real part (to 100 eps), by imaginary part; each averaged with its partner.
+    tol = 100 * np.finfo(np.float64).eps
+    real = np.abs(p.imag) <= tol * np.abs(p)
+    upper = p[~real & (p.imag > 0)]
+    upper = upper[np.lexsort((upper.imag, upper.real))]
+    run = np.concatenate([[0], np.cumsum(np.diff(upper.real) > tol * np.abs(upper[:-1]))])
+    upper = upper[np.lexsort((upper.imag, run[: upper.size]))]
+    lower = p[~real & (p.imag < 0)]
+    partner = [int(np.argmin(np.abs(lower.conj() - u))) for u in upper]
+    poles = [*((upper + lower[partner].conj()) / 2), *sorted(p[real].real)]
+
+    def pop_worst(candidates):  # the pole nearest the unit circle
+        return candidates.pop(int(np.argmin([abs(1.0 - abs(c)) for c in candidates])))
+
+    def pop_nearest(target):
+        return zeros.pop(int(np.argmin([abs(z - target) for z in zeros])))
+
+    sos = np.zeros(((n + 1) // 2, 6))
+    for i in range(len(sos) - 1, -1, -1):
+        p1 = pop_worst(poles)
+        if np.isreal(p1):
+            p2 = pop_worst([c for c in poles if np.isreal(c)])
+            poles.remove(p2)
+        else:
+            p2 = np.conj(p1)
+        z1 = pop_nearest(p1)
+        sos[i, :3] = np.poly([z1, pop_nearest(p1)]).real
+        sos[i, 3:] = np.poly([p1, p2]).real
+    sos[0, :3] *= gain
+    return sos
 
 
 def sos_init(sos, batch_shape=()) -> Float[Array, "..."]:

@@ -8,7 +8,9 @@ form), central finite differences of the simulator (derivatives), the simulated 
 from __future__ import annotations
 
 import dataclasses
+import decimal
 import json
+import math
 
 import jax
 import jax.numpy as jnp
@@ -17,7 +19,12 @@ import pytest
 from scipy.stats import binom
 from solver_cases import assert_matches_reference, summary
 
-from fitting.closed_loop.fit import autocorrelation, fit_closed_loop, long_run_covariance
+from fitting.closed_loop.fit import (
+    autocorrelation,
+    chi2_sf,
+    fit_closed_loop,
+    long_run_covariance,
+)
 from fitting.closed_loop.model import ClosedLoopModel
 from fitting.closed_loop.start import locked_state, pf_start, settled_levels
 from fitting.parameters import RESONATOR, ParameterReference
@@ -188,6 +195,49 @@ def test_long_run_covariance_against_direct_sums(rng):
     x = rng.standard_normal((2, 300))
     g = autocorrelation(x, 5)
     np.testing.assert_allclose(g[1, 3], np.dot(x[1, :-3], x[1, 3:]) / 300, rtol=1e-10)
+
+
+def _chi2_sf_decimal(x: float, dof: int) -> float:
+    r"""$Q(\nu/2, x/2) = 1 - y^a e^{-y}\sum_n y^n/\Gamma(a+n+1)$ in decimal arithmetic,
+    with digits to spare for the cancellation (the sum is $\sim e^y$: $y\log_{10}e$ digits)."""
+    with decimal.localcontext() as ctx:
+        ctx.prec = 40 + int(x)
+        one = decimal.Decimal(1)
+        y, a = decimal.Decimal(x) / 2, decimal.Decimal(dof) / 2
+        if dof % 2:  # Γ(1/2) = √π, π by Machin's formula
+
+            def atan_inv(n):
+                total, k, power = decimal.Decimal(0), 0, one / n
+                while power > decimal.Decimal(10) ** -(ctx.prec + 2):
+                    total += (-1) ** k * power / (2 * k + 1)
+                    power, k = power / (n * n), k + 1
+                return total
+
+            gamma, b = (16 * atan_inv(5) - 4 * atan_inv(239)).sqrt(), one / 2
+        else:
+            gamma, b = one, one
+        while b < a + 1:  # Γ(b + 1) = b Γ(b), up to Γ(a + 1)
+            gamma, b = gamma * b, b + 1
+        term, total, n = one / gamma, decimal.Decimal(0), 0
+        while term > total * decimal.Decimal(10) ** -(ctx.prec + 2):
+            total += term
+            n += 1
+            term = term * y / (a + n)
+        return float(one - y**a * (-y).exp() * total)
+
+
+@pytest.mark.parametrize("dof", [1, 2, 3, 16, 17, 101, 400])
+def test_chi2_sf_against_exact_decimal_arithmetic(dof):
+    """The level test's p-value. Each term is exp(E) with |E| <= x/2 + dof/2 |ln(x/2)| +
+    lgamma(dof/2 + 1), whose round-off eps|E| is the term's relative error; the terms are
+    positive, so the sum's relative error is that bound, times a few (the sum, erfc). The
+    oracle is exact to the last digit (`_chi2_sf_decimal`); scipy's `chi2.sf` is not:
+    it is 2.6e-14 off at x = 2 for one degree of freedom."""
+    for x in (1e-8, 0.01, 0.5, 1.0, 2.0, 3.0, dof - 0.5, dof, dof + 5.0, 2.0 * dof, 5.0 * dof + 50):
+        e = x / 2 + dof / 2 * abs(math.log(x / 2)) + math.lgamma(dof / 2 + 1)
+        rtol = 4 * np.finfo(float).eps * (e + 1.0)
+        np.testing.assert_allclose(chi2_sf(float(x), dof), _chi2_sf_decimal(x, dof), rtol=rtol)
+    assert chi2_sf(0.0, dof) == 1.0
 
 
 def test_no_pf_sweep_is_not_identified(tmp_path):

@@ -180,6 +180,38 @@ def test_stops_at_the_stated_step_length(atol):
     assert float(sol.stats["final_step_sigma"]) < atol
 
 
+@pytest.mark.parametrize("atol", [0.1, 1e-3])
+def test_contraction_stop_lands_within_atol_of_the_optimum(atol):
+    """The contraction stop (`contraction=True`) trusts $\\rho/(1-\\rho)\\,\\ell_k$ in place
+    of one more evaluation. Oracle: scipy's MINPACK optimum run to round-off. From starts
+    near and far, the result is within `atol` std of it (Mahalanobis, `NOISE` per entry),
+    the estimate `remaining_sigma` is not below the true distance (up to the 1e-6 std at
+    which two converged solves here agree: the plain stop at 1e-3 lands 1e-8..4e-7 std from
+    scipy's point), and the stop never costs more evaluations than the plain one."""
+    saved = 0
+    for seed in range(3):
+        for start in [(1.0, 1.5, 0.0), (1.8, 0.8, 0.25), (3.0, 0.3, 0.5)]:
+            problem = _decay(seed, start)
+            ref = scipy.optimize.least_squares(
+                lambda th, p=problem: np.asarray(p.residual_theta(jnp.asarray(th))),
+                TRUE,
+                xtol=1e-15,
+                ftol=1e-15,
+                gtol=1e-15,
+            ).x
+            fast = solve_stepwise(problem, atol=atol, noise=NOISE, contraction=True)
+            plain = solve_stepwise(problem, atol=atol, noise=NOISE)
+            assert bool(fast.successful)
+            jac = np.asarray(fast.jacobian)
+            d = np.asarray(fast.theta) - ref
+            distance = float(np.sqrt(d @ jac.T @ jac @ d)) / NOISE
+            assert distance < atol
+            assert float(fast.remaining_sigma) >= distance - 1e-6
+            assert int(fast.num_steps) <= int(plain.num_steps)
+            saved += int(plain.num_steps) - int(fast.num_steps)
+    assert saved > 0  # it does stop early somewhere (else the test shows nothing)
+
+
 def test_stepwise_solves_of_new_problems_reuse_one_compilation():
     """Each `solve_stepwise` makes its own solver, a static argument of its programs: two
     instances must be equal, or every fit of a new recording compiles them again (the

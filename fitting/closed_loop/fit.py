@@ -262,8 +262,6 @@ def _level_test(residual, tails, bandwidth, variances=None):
     realisations, their tails' mean squares, or from the linearised loop), else it is
     the residual's Bartlett long-run variance over the tail's length.
     """
-    from scipy.stats import chi2
-
     w = 1.0 - np.arange(bandwidth + 1) / (bandwidth + 1.0)
     stat, dof = 0.0, 0
     for k, (c, tail) in enumerate(tails):
@@ -276,8 +274,29 @@ def _level_test(residual, tails, bandwidth, variances=None):
         if var > 0:
             stat += float(np.mean(r[tail]) ** 2 / var)
             dof += 1
-    p = float(chi2.sf(stat, dof)) if dof else 1.0
+    p = chi2_sf(stat, dof) if dof else 1.0
     return stat, dof, p
+
+
+def chi2_sf(x: float, dof: int) -> float:
+    r"""$P(\chi^2_\nu > x)$, the regularised upper gamma function $Q(\nu/2, x/2)$.
+
+    By its recurrence $Q(a+1, y) = Q(a, y) + y^a e^{-y}/\Gamma(a+1)$ from $Q(1, y) =
+    e^{-y}$ or $Q(\tfrac12, y) = \mathrm{erfc}\sqrt y$: a finite sum of positive terms
+    for an integer $\nu$, each formed in logarithms (no overflow for large $x$). Here,
+    not `scipy.stats.chi2`: that import alone costs a fit's command a second.
+    """
+    y = 0.5 * float(x)
+    if y <= 0.0:
+        return 1.0
+    if dof % 2:
+        total, a = math.erfc(math.sqrt(y)), 0.5
+    else:
+        total, a = math.exp(-y), 1.0
+    while a < 0.5 * dof:
+        total += math.exp(a * math.log(y) - y - math.lgamma(a + 1.0))
+        a += 1.0
+    return min(total, 1.0)
 
 
 class _Evaluation(NamedTuple):
@@ -435,7 +454,9 @@ def fit_closed_loop(
     # read against noise 1 (it also ends a noise-free recording of the model itself,
     # whose residual is round-off).
     with tqdm(total=max_steps, unit="eval", desc="closed-loop fit", disable=not progress) as bar:
-        out = solve_stepwise(problem, max_steps=max_steps, atol=atol, noise=1.0, on_step=on_step)
+        out = solve_stepwise(
+            problem, max_steps=max_steps, atol=atol, noise=1.0, contraction=True, on_step=on_step
+        )
     background.join()
     evaluations = int(out.num_steps)
     jac_final = np.asarray(out.jacobian).reshape(len(channels), -1, len(theta0))
@@ -448,6 +469,7 @@ def fit_closed_loop(
         )
     theta = np.asarray(out.theta)
     step_sigma = float(out.final_step_sigma)
+    remaining = float(out.remaining_sigma)
     # The residual at the final point (one primal run) with the last Jacobian: within
     # `atol` std the model is linear far below the noise. The linearised covariance's
     # probes run on lanes beside that primal run (one program, one run), and its Gram's
@@ -543,6 +565,12 @@ def fit_closed_loop(
         f"closed-loop fit: {len(levels)} settled levels, {data.shape[1]} rows of "
         f"{', '.join(channels)} from t = {time_s[0]:.3g} s (the first lock; the acquisition "
         f"before it is simulated, not fitted); std from {method}",
+        f"the solve stopped after a Gauss-Newton step of {step_sigma:.3g} std"
+        + (
+            f"; the steps' contraction puts the result {remaining:.2g} std from the optimum"
+            if math.isfinite(remaining)
+            else ""
+        ),
         *notes,
         *quality.notes(),
     ]

@@ -15,7 +15,6 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-import scipy.signal
 
 from ..errors import ConfigError
 from ..params import Resonator, phase_delay_deg
@@ -40,6 +39,8 @@ class LoopDesign(NamedTuple):
 
 
 def _lpf_response(sos, f_hz, fs):
+    import scipy.signal  # here, not at import: a closed-loop fit designs no loop
+
     _, h = scipy.signal.sosfreqz(sos, worN=np.atleast_1d(np.asarray(f_hz, float)), fs=fs)
     return h
 
@@ -75,6 +76,8 @@ def ftr_baseband(res_fx, res_fy, Qy, sos_order, cutoff_hz, ki_norm, rotation_deg
     wy = TWO_PI * res_fy
     sig = wy / (2.0 * Qy)
     dp = (wy**2 - w**2) / (2.0 * w)
+    import scipy.signal
+
     b, a = scipy.signal.butter(sos_order, TWO_PI * cutoff_hz, analog=True)
     Af, Bf, Cf, Df = scipy.signal.tf2ss(b, a)
     n = Af.shape[0]
