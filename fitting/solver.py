@@ -329,8 +329,9 @@ class StatisticalLevenbergMarquardt(optx.AbstractGaussNewton):
       the last two accepted points' step lengths, when $\rho/(1-\rho)\,\ell_k <$ `atol`
       (the remaining steps' geometric sum; Hairer and Wanner's stop for simplified
       Newton, *Solving ODEs II* §IV.8; optimistix's `Newton` with
-      `cauchy_termination=False`). For problems whose evaluation costs seconds: it saves
-      the evaluation that only confirms the step.
+      `cauchy_termination=False`), and $\ell_k$ within `linear_sigma`, where the
+      quadratic model holds. For problems whose evaluation costs seconds: it saves the
+      evaluation that only confirms the step.
     """
 
     rtol: float
@@ -371,8 +372,9 @@ class StatisticalLevenbergMarquardt(optx.AbstractGaussNewton):
         accepted = state.num_accepted_steps >= 1
         failed = (state.num_steps >= 1) & ~accepted
         small = model.length < self.atol
-        if self.contraction:
-            small = small | (_remaining(state.search_state) < self.atol)
+        if self.contraction:  # where the quadratic model holds (`linear_sigma`) only
+            near = model.length < self.search.linear_sigma
+            small = small | (near & (_remaining(state.search_state) < self.atol))
         done = (accepted & small) | failed
         result = optx.RESULTS.where(
             failed, optx.RESULTS.nonlinear_divergence, optx.RESULTS.successful
