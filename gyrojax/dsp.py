@@ -2,9 +2,9 @@ r"""Digital signal processing blocks: NCO, mixers, Butterworth SOS filters.
 
 Each block is a small pure step function `step(state, input, params) -> (state, output)`
 that a `lax.scan` composes. Filter coefficients are `butterworth_sos`'s, the numbers
-`scipy.signal.butter(..., output="sos")` designs (scipy is not imported: it would add
-a second to every command's start), and run by JAX at the controller rate in transposed
-direct form II, exactly as `scipy.signal.sosfilt` runs them, from zero state.
+`scipy.signal.butter(..., output="sos")` designs (without importing scipy, whose import
+is a large part of a command's start), and run by JAX at the controller rate in
+transposed direct form II, exactly as `scipy.signal.sosfilt` runs them, from zero state.
 """
 
 from __future__ import annotations

@@ -284,7 +284,7 @@ def chi2_sf(x: float, dof: int) -> float:
     By its recurrence $Q(a+1, y) = Q(a, y) + y^a e^{-y}/\Gamma(a+1)$ from $Q(1, y) =
     e^{-y}$ or $Q(\tfrac12, y) = \mathrm{erfc}\sqrt y$: a finite sum of positive terms
     for an integer $\nu$, each formed in logarithms (no overflow for large $x$). Here,
-    not `scipy.stats.chi2`: that import alone costs a fit's command a second.
+    not `scipy.stats.chi2`, so that a closed-loop fit's process never imports scipy.
     """
     y = 0.5 * float(x)
     if y <= 0.0:

@@ -76,7 +76,7 @@ def ftr_baseband(res_fx, res_fy, Qy, sos_order, cutoff_hz, ki_norm, rotation_deg
     wy = TWO_PI * res_fy
     sig = wy / (2.0 * Qy)
     dp = (wy**2 - w**2) / (2.0 * w)
-    import scipy.signal
+    import scipy.signal  # as in `_lpf_response`
 
     b, a = scipy.signal.butter(sos_order, TWO_PI * cutoff_hz, analog=True)
     Af, Bf, Cf, Df = scipy.signal.tf2ss(b, a)
