@@ -108,6 +108,9 @@ def run_tiers(tiers: list[str]) -> None:
             seconds_dir = Path(tmp) / f"compile-{tier}"
             seconds_dir.mkdir()
             env = dict(os.environ, GYROJAX_COMPILE_SECONDS_DIR=str(seconds_dir))
+            # The fresh venv's scripts first, as an activated venv has them: the tests
+            # that run `gyrojax` as a command (`test_interrupts.py`) find this install's.
+            env["PATH"] = os.pathsep.join([str(python.parent), env.get("PATH", "")])
             env["PYTHONPATH"] = os.pathsep.join(
                 p for p in (str(python.parents[2] / "benchmarks"), env.get("PYTHONPATH")) if p
             )
