@@ -400,9 +400,9 @@ def _remaining(search: _SearchState) -> Float[Array, ""]:
     from the accepted point (`contraction`); inf before two accepted points or when the
     step lengths do not contract ($\rho \ge 1$)."""
     length, previous = search.accepted.length, search.previous_length
-    rate = length / jnp.where(previous > 0, previous, jnp.inf)
-    ok = jnp.isfinite(previous) & (previous > 0) & (rate < 1.0)
-    return jnp.where(ok, length * rate / jnp.where(ok, 1.0 - rate, 1.0), jnp.inf)
+    rate = length / previous  # where not `ok` (inf, 0/0, > 1) its value is not used
+    ok = jnp.isfinite(previous) & (rate < 1.0)
+    return jnp.where(ok, length * rate / (1.0 - rate), jnp.inf)
 
 
 class SolveOutput(NamedTuple):
