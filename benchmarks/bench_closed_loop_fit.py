@@ -47,6 +47,24 @@ def timed(fn, repeat):
     return first, statistics.median(runs)
 
 
+def timed_pair(fa, fb, repeat):
+    """`timed` of `fa` and of `fb`, their timed calls alternated call by call, and the
+    ratios b/a of each alternated pair (a drifting machine's speed cancels in them)."""
+    firsts = []
+    for fn in (fa, fb):
+        t0 = time.perf_counter()
+        fn()
+        firsts.append(time.perf_counter() - t0)
+    runs_a, runs_b = [], []
+    for _ in range(repeat):
+        for fn, runs in ((fa, runs_a), (fb, runs_b)):
+            t0 = time.perf_counter()
+            fn()
+            runs.append(time.perf_counter() - t0)
+    ratios = [b / a for a, b in zip(runs_a, runs_b, strict=True)]
+    return (firsts[0], statistics.median(runs_a)), (firsts[1], statistics.median(runs_b)), ratios
+
+
 def _recording(seconds):
     import jax
 
@@ -76,8 +94,9 @@ def measure(csv: Path, repeat: int) -> dict:
     model = ClosedLoopModel(rec.params, rec.config, ref)
     theta = RESONATOR.from_device(start, ref)
     out = {}
-    out["primal"] = timed(lambda: model.predict(theta), repeat)
-    out["jacobian"] = timed(lambda: model.predict_and_jacobian(theta), repeat)
+    out["primal"], out["jacobian"], out["jacobian_ratios"] = timed_pair(
+        lambda: model.predict(theta), lambda: model.predict_and_jacobian(theta), repeat
+    )
     keys = jax.random.split(jax.random.PRNGKey(1), 8)
     out["noise8"] = timed(
         lambda: noise_realisations(model, rec.config, theta, keys), max(1, repeat - 1)
@@ -168,8 +187,15 @@ def main(argv=None) -> int:
             rounds[name].append(worker(csv, args.repeat, tree))
     inproc = {
         name: {
-            key: [statistics.median(r[key][i] for r in runs) for i in range(2)] for key in runs[0]
+            key: [statistics.median(r[key][i] for r in runs) for i in range(2)]
+            for key in runs[0]
+            if key != "jacobian_ratios"
         }
+        for name, runs in rounds.items()
+    }
+    # The Jacobian against its primal: the median over every alternated pair of calls.
+    jacobian_ratio = {
+        name: statistics.median(x for r in runs for x in r["jacobian_ratios"])
         for name, runs in rounds.items()
     }
     cold = {name: [] for name in trees}
@@ -195,7 +221,9 @@ def main(argv=None) -> int:
         f"jax {jax.__version__}; load average {load0:.1f} -> {load1:.1f}. pf-sweep "
         f"{sc.config.duration_s:g} s at {sc.config.sample_rate_hz:g} Hz ({steps / 1e6:.1f} M "
         f"controller steps, {sc.config.n_rows} rows). Medians of {args.repeat} calls in "
-        f"each of {args.rounds} worker processes per tree, alternated"
+        f"each of {args.rounds} worker processes per tree, alternated; the Jacobian's "
+        f"ratio to its primal is the median over its calls alternated call by call with "
+        f"the primal's (the other ratios divide medians)"
         + (f"; `before` is {args.baseline}, run in the same invocation." if args.baseline else "."),
         "",
         f"Machine reference (`machine_speed.py`, a fixed workload without gyrojax code, "
@@ -217,11 +245,10 @@ def main(argv=None) -> int:
                 cells += ["—", "—", "—"]
                 continue
             first, steady = inproc[n][key]
-            cells += [
-                f"{steady / per:.2f}",
-                f"{first / per:.2f}",
-                f"{steady / per / inproc[n]['primal'][1]:.2f}×",
-            ]
+            ratio = steady / per / inproc[n]["primal"][1]
+            if key == "jacobian":
+                ratio = jacobian_ratio[n]
+            cells += [f"{steady / per:.2f}", f"{first / per:.2f}", f"{ratio:.2f}×"]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     lines += [
         "",

@@ -296,6 +296,16 @@ def row_inputs(params, config, t0):
     return ref_amp, comp_gate, setpoint_deg, setpoint
 
 
+BLOCK_UNROLL = 4
+"""Control blocks per iteration of a single trajectory's block scan (`row_step`'s
+`unroll`). XLA:CPU runs a scan body as a graph of small kernels, and dispatching them
+(the executor's bookkeeping per iteration, the carry's copies) is most of a block's
+time, not its arithmetic: four blocks per iteration share that. The values are the
+same bit for bit (`tests/test_loop.py`). The batched layout and the tangent lanes keep
+one: their blocks carry more arithmetic, and unrolled they gained little or nothing
+while compiling longer (docs/design.md §7)."""
+
+
 def row_step(
     rc: RunConstants, config: LoopConfig, batched: bool, carry: RowCarry, xs, unroll: int = 1
 ) -> tuple[RowCarry, Telemetry]:
@@ -399,8 +409,9 @@ def group_step(
     else:
         temperature, res, tau, plant = rc.temperature0_c, rc.resonator0, rc.loop_delay0_s, rc.plant0
     row_carry = RowCarry(st, plant, kern, omega_prev, tau, res, temperature)
+    unroll = 1 if batched else BLOCK_UNROLL
     row_carry, tel = jax.lax.scan(
-        functools.partial(row_step, rc, config, batched), row_carry, (rows, keys)
+        functools.partial(row_step, rc, config, batched, unroll=unroll), row_carry, (rows, keys)
     )
     return GroupCarry(row_carry.state, row_carry.kernels, row_carry.omega), tel
 
