@@ -510,23 +510,17 @@ def test_paper_calibration_numbers():
 
 
 @pytest.mark.parametrize("decimation", [200, 160])  # 10 blocks a row (4 + 4 + 2), 8 (4 + 4)
-def test_unrolled_block_scan_is_the_same_run(monkeypatch, decimation):
-    """The block scan unrolled by `BLOCK_UNROLL` is the run of one block per iteration,
-    bit for bit: noise, ADC rounding, the compensator's switch-on, and rows whose block
-    count is not a multiple of the unroll."""
-    from gyrojax.loop import run as loop_run
+def test_unrolled_block_scan_is_the_same_run(decimation):
+    """The block scan unrolled by `BLOCK_UNROLL` (the default) is the run of one block
+    per iteration, bit for bit: noise, ADC rounding, the compensator's switch-on, and
+    rows whose block count is not a multiple of the unroll."""
+    from gyrojax.loop.run import BLOCK_UNROLL
 
     cfg = LoopConfig(duration_s=0.04, decimation=decimation, noise=True)
     params = paper_params(cfg, design={"reference_on_s": 0.01, "compensation_on_s": 0.02})
     key = jax.random.PRNGKey(11)
-
-    def run_with(unroll):
-        monkeypatch.setattr(loop_run, "BLOCK_UNROLL", unroll)
-        # A fresh trace: `BLOCK_UNROLL` is read when the scan is traced.
-        return jax.jit(lambda p, k: loop_run._run(p, cfg, k, batched=False))(params, key)
-
-    assert loop_run.BLOCK_UNROLL > 1
-    unrolled = run_with(loop_run.BLOCK_UNROLL)
-    one = run_with(1)
+    assert BLOCK_UNROLL > 1
+    unrolled = run_closed_loop_jit(params, cfg, key)
+    one = run_closed_loop_jit(params, cfg, key, block_unroll=1)
     for name in one._fields:
         np.testing.assert_array_equal(getattr(unrolled, name), getattr(one, name), err_msg=name)

@@ -52,7 +52,10 @@ def fit_channels(config: LoopConfig) -> tuple[str, ...]:
 
 @functools.partial(jax.jit, static_argnums=(1, 2))
 def _primal(params: LoopParams, config: LoopConfig, channels: tuple[str, ...]):
-    tel = run_closed_loop_jit(params, config, jax.random.PRNGKey(0))
+    # One block per iteration (not `BLOCK_UNROLL`): the fit runs this a few times, so
+    # the unrolled scan's longer compile outweighs its gain, and the tangent lanes of
+    # `_with_tangents` (not unrolled) set the fit's cost.
+    tel = run_closed_loop_jit(params, config, jax.random.PRNGKey(0), block_unroll=1)
     return jnp.stack([getattr(tel, c) for c in channels])
 
 

@@ -298,12 +298,13 @@ def row_inputs(params, config, t0):
 
 BLOCK_UNROLL = 4
 """Control blocks per iteration of a single trajectory's block scan (`row_step`'s
-`unroll`). XLA:CPU runs a scan body as a graph of small kernels, and dispatching them
-(the executor's bookkeeping per iteration, the carry's copies) is most of a block's
-time, not its arithmetic: four blocks per iteration share that. The values are the
-same bit for bit (`tests/test_loop.py`). The batched layout and the tangent lanes keep
-one: their blocks carry more arithmetic, and unrolled they gained little or nothing
-while compiling longer (docs/design.md §7)."""
+`unroll`; `run_closed_loop`'s `block_unroll`). XLA:CPU runs a scan body as a graph of
+small kernels, and dispatching them (the executor's bookkeeping per iteration, the
+carry's copies) is most of a block's time, not its arithmetic: four blocks per
+iteration share that. The values are the same bit for bit (`tests/test_loop.py`). The
+batched layout and the tangent lanes keep one block (unrolled they gained little or
+nothing and compiled longer), and so does the closed-loop fit's model run, whose cost
+is its tangent lanes' (docs/design.md §7)."""
 
 
 def row_step(
@@ -378,9 +379,9 @@ def row_telemetry(params, config, st, n, setpoint_deg, rate_dps, tau, temperatur
 
 
 def group_step(
-    rc: RunConstants, config: LoopConfig, batched: bool, carry: GroupCarry, g
+    rc: RunConstants, config: LoopConfig, batched: bool, carry: GroupCarry, g, unroll: int = 1
 ) -> tuple[GroupCarry, Telemetry]:
-    """`rows_per_group` rows on one discretisation of the plant."""
+    """`rows_per_group` rows on one discretisation of the plant (`unroll`: `row_step`'s)."""
     ts = config.sample_period_s
     dec = config.decimation
     rows_per_group = config.rows_per_group
@@ -409,7 +410,6 @@ def group_step(
     else:
         temperature, res, tau, plant = rc.temperature0_c, rc.resonator0, rc.loop_delay0_s, rc.plant0
     row_carry = RowCarry(st, plant, kern, omega_prev, tau, res, temperature)
-    unroll = 1 if batched else BLOCK_UNROLL
     row_carry, tel = jax.lax.scan(
         functools.partial(row_step, rc, config, batched, unroll=unroll), row_carry, (rows, keys)
     )
@@ -441,10 +441,13 @@ def start_groups(
     return GroupCarry(st, kern, omega0)
 
 
-def scan_rows(params, config, key, state, group0, n_groups, batched=False):
-    """`n_groups` groups of rows from `state`, starting at group `group0`."""
+def scan_rows(params, config, key, state, group0, n_groups, batched=False, unroll=None):
+    """`n_groups` groups of rows from `state`, starting at group `group0`; `unroll`
+    blocks per iteration of the block scan (default `BLOCK_UNROLL`, 1 when `batched`)."""
     rc = run_constants(params, config, key)
-    group = functools.partial(group_step, rc, config, batched)
+    if unroll is None:
+        unroll = 1 if batched else BLOCK_UNROLL
+    group = functools.partial(group_step, rc, config, batched, unroll=unroll)
     (state, *_), tel = jax.lax.scan(
         group, start_groups(rc, config, state, False), group0 + jnp.arange(n_groups)
     )
@@ -455,14 +458,14 @@ def scan_rows(params, config, key, state, group0, n_groups, batched=False):
 # --- the public runners ----------------------------------------------------------------
 
 
-def _run(params, config, key, batched):
+def _run(params, config, key, batched, unroll=None):
     state = initial_state(params, config)
-    _, tel = scan_rows(params, config, key, state, 0, config.n_groups, batched)
+    _, tel = scan_rows(params, config, key, state, 0, config.n_groups, batched, unroll)
     return jax.tree.map(lambda a: a[: config.n_rows], tel)
 
 
 @functools.lru_cache(maxsize=64)
-def _vmappable(config: LoopConfig):
+def _vmappable(config: LoopConfig, block_unroll: int | None = None):
     """`_run` for one config, with a `vmap` rule that switches to the batched layout.
 
     Unbatched arguments stay unbatched inside (`in_axes=None`), so for example the
@@ -471,7 +474,7 @@ def _vmappable(config: LoopConfig):
 
     @jax.custom_batching.custom_vmap
     def run(params, key):
-        return _run(params, config, key, batched=False)
+        return _run(params, config, key, batched=False, unroll=block_unroll)
 
     @run.def_vmap
     def _rule(axis_size, in_batched, params, key):
@@ -498,7 +501,9 @@ def _vmappable(config: LoopConfig):
     return differentiable
 
 
-def run_closed_loop(params: LoopParams, config: LoopConfig, key) -> Telemetry:
+def run_closed_loop(
+    params: LoopParams, config: LoopConfig, key, block_unroll: int | None = None
+) -> Telemetry:
     """Simulate the closed loop from rest for `config.duration_s`; pure, jittable, vmappable.
 
     **Arguments:**
@@ -511,6 +516,8 @@ def run_closed_loop(params: LoopParams, config: LoopConfig, key) -> Telemetry:
     - `key`: PRNG key of the noise (ignored when `config.noise` is False). Row $n$'s
       Gaussians depend on the key and $n$ only (`row_normals`), so the result does not
       depend on how the run is chunked.
+    - `block_unroll`: control blocks per iteration of a single trajectory's block scan
+      (default `BLOCK_UNROLL`; static). The same values whatever it is.
 
     Under `jax.vmap` a custom batching rule runs the same arithmetic with batch-friendly
     contractions (`control_block`'s `batched`); results agree with single runs to
@@ -521,10 +528,10 @@ def run_closed_loop(params: LoopParams, config: LoopConfig, key) -> Telemetry:
 
     **Returns:** `Telemetry`, arrays of length `config.n_rows`.
     """
-    return _vmappable(config)(params, key)
+    return _vmappable(config, block_unroll)(params, key)
 
 
-run_closed_loop_jit = jax.jit(run_closed_loop, static_argnums=1)
+run_closed_loop_jit = jax.jit(run_closed_loop, static_argnums=1, static_argnames="block_unroll")
 """`run_closed_loop` under `jax.jit` with `config` static."""
 
 
