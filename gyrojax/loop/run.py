@@ -532,7 +532,7 @@ def run_closed_loop(
 
 
 run_closed_loop_jit = jax.jit(run_closed_loop, static_argnums=1, static_argnames="block_unroll")
-"""`run_closed_loop` under `jax.jit` with `config` static."""
+"""`run_closed_loop` under `jax.jit` with `config` and `block_unroll` static."""
 
 
 def closed_loop_jvp(params: LoopParams, config: LoopConfig, key, tangents: LoopParams,
