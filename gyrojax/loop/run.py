@@ -302,9 +302,9 @@ BLOCK_UNROLL = 4
 small kernels, and dispatching them (the executor's bookkeeping per iteration, the
 carry's copies) is most of a block's time, not its arithmetic: four blocks per
 iteration share that. The values are the same bit for bit (`tests/test_loop.py`). The
-batched layout and the tangent lanes keep one block (unrolled they gained little or
-nothing and compiled longer), and so does the closed-loop fit's model run, whose cost
-is its tangent lanes' (docs/design.md §7)."""
+batched layout and the tangent lanes keep one block (unrolled, the batched runs gained
+little, the lanes lost, and both compiled longer), and so does the closed-loop fit's
+model run, whose cost is its tangent lanes' (docs/design.md §7)."""
 
 
 def row_step(
