@@ -35,34 +35,27 @@ CALLER_ENV = dict(os.environ)
 HERE = Path(__file__).resolve().parent
 
 
-def timed(fn, repeat):
+def _seconds(fn) -> float:
+    """Wall seconds of one call of `fn`."""
     t0 = time.perf_counter()
     fn()
-    first = time.perf_counter() - t0
-    runs = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        runs.append(time.perf_counter() - t0)
-    return first, statistics.median(runs)
+    return time.perf_counter() - t0
+
+
+def timed(fn, repeat):
+    """The first call's seconds and the median of `repeat` more."""
+    first = _seconds(fn)
+    return first, statistics.median(_seconds(fn) for _ in range(repeat))
 
 
 def timed_pair(fa, fb, repeat):
     """`timed` of `fa` and of `fb`, their timed calls alternated call by call, and the
     ratios b/a of each alternated pair (a drifting machine's speed cancels in them)."""
-    firsts = []
-    for fn in (fa, fb):
-        t0 = time.perf_counter()
-        fn()
-        firsts.append(time.perf_counter() - t0)
-    runs_a, runs_b = [], []
-    for _ in range(repeat):
-        for fn, runs in ((fa, runs_a), (fb, runs_b)):
-            t0 = time.perf_counter()
-            fn()
-            runs.append(time.perf_counter() - t0)
-    ratios = [b / a for a, b in zip(runs_a, runs_b, strict=True)]
-    return (firsts[0], statistics.median(runs_a)), (firsts[1], statistics.median(runs_b)), ratios
+    first_a, first_b = _seconds(fa), _seconds(fb)
+    pairs = [(_seconds(fa), _seconds(fb)) for _ in range(repeat)]
+    runs_a, runs_b = zip(*pairs, strict=True)
+    ratios = [b / a for a, b in pairs]
+    return (first_a, statistics.median(runs_a)), (first_b, statistics.median(runs_b)), ratios
 
 
 def _recording(seconds):
