@@ -292,6 +292,33 @@ def _best(fn, repeat):
     return float(np.median(times))
 
 
+ONE_BLOCK = "jax, 1 trajectory, noise on (splitmix), one block per iteration"
+
+
+def unroll_breakeven(single, params, config, key, times, steps, repeat):
+    """Compile seconds of `config`'s program at one block per iteration and at
+    `BLOCK_UNROLL` (fresh programs: the run length moved by a row each time), seconds per
+    step from the alternated `times`, and the run length where the two costs meet."""
+    from gyrojax.loop.run import BLOCK_UNROLL
+
+    compile_s = {1: [], BLOCK_UNROLL: []}
+    row_s = config.decimation * config.sample_period_s
+    for i in range(repeat):
+        cfg = config.with_(duration_s=config.duration_s + (i + 1) * row_s)
+        for u in compile_s:
+            t = time.perf_counter()
+            single.lower(params, cfg, key, block_unroll=u).compile()
+            compile_s[u].append(time.perf_counter() - t)
+    per_step = {
+        1: float(np.median(times[ONE_BLOCK])) / steps,
+        BLOCK_UNROLL: float(np.median(times["jax, 1 trajectory, noise on (splitmix)"])) / steps,
+    }
+    rows = {u: (float(np.median(compile_s[u])), per_step[u]) for u in compile_s}
+    extra = rows[BLOCK_UNROLL][0] - rows[1][0]
+    saved = per_step[1] - per_step[BLOCK_UNROLL]
+    return {"rows": rows, "steps": extra / saved if saved > 0 else math.inf}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=2.0, help="simulated time per run")
@@ -310,6 +337,7 @@ def main(argv=None) -> int:
 
     from gyrojax.calibration import paper_params
     from gyrojax.loop import LoopConfig, run_closed_loop, with_drive_mode
+    from gyrojax.loop.run import BLOCK_UNROLL, UNROLL_MIN_STEPS
 
     cfg = LoopConfig(duration_s=args.seconds, noise=False, compensation=True)
     params = paper_params(cfg)
@@ -322,10 +350,14 @@ def main(argv=None) -> int:
     print(problem, flush=True)
 
     key = jax.random.PRNGKey(0)
-    single = jax.jit(run_closed_loop, static_argnums=1)
+    single = jax.jit(run_closed_loop, static_argnums=1, static_argnames="block_unroll")
 
-    def jax_run(c):
-        return lambda: jax.block_until_ready(single(params, c, key))
+    # The single trajectories run in the layout of a long run (the block scan unrolled by
+    # `BLOCK_UNROLL`, the default from `UNROLL_MIN_STEPS` steps on): the rate per step
+    # does not depend on the length once compiled. A shorter run's default (one block per
+    # iteration) is timed beside it, and the break-even length after the table.
+    def jax_run(c, unroll=BLOCK_UNROLL):
+        return lambda: jax.block_until_ready(single(params, c, key, block_unroll=unroll))
 
     # One trajectory: every run alternated call by call, so that a shared machine's load
     # falls on all alike (the ratios against numba are the targets'). Noise on: the
@@ -335,6 +367,7 @@ def main(argv=None) -> int:
     singles = {
         "jax, 1 trajectory": jax_run(cfg),
         "jax, 1 trajectory, noise on (splitmix)": jax_run(noisy),
+        ONE_BLOCK: jax_run(noisy, unroll=1),
         "jax, 1 trajectory, noise on (threefry)": jax_run(noisy.with_(noise_generator="threefry")),
         "jax, 1 trajectory, noise on, time-varying plant": jax_run(
             noisy.with_(time_varying_plant=True)
@@ -374,6 +407,7 @@ def main(argv=None) -> int:
         t = _best(lambda fb=fb, d=draws: jax.block_until_ready(fb(*d)), args.repeat)
         rows.append((f"jax, vmap batch {b} (f_x, Q, τ draws)", steps / t, b * steps / t))
     rows += [(name, rate[name], rate[name]) for name in singles if name not in order]
+    breakeven = unroll_breakeven(single, params, noisy, key, times, steps, args.repeat)
 
     lines = [
         "# Closed-loop step rate (`benchmarks/bench_closed_loop.py`)",
@@ -401,6 +435,25 @@ def main(argv=None) -> int:
         lines.append(
             f"| {name} | {per / 1e6:.2f} M | {total / 1e6:.2f} M | {ratio:.2f} | {ratio_n:.2f} |"
         )
+    lines += [
+        "",
+        f"Single trajectories: the block scan unrolled by {BLOCK_UNROLL} (the default for "
+        f"runs of at least `UNROLL_MIN_STEPS` = {UNROLL_MIN_STEPS:,} steps), except the "
+        "row marked one block per iteration (the default for shorter runs).",
+        "",
+        "Unrolled block scan, noise on (`gyrojax.loop.run.UNROLL_MIN_STEPS`): compilation "
+        f"(trace, lower, XLA) of the one-trajectory program, median of {args.repeat} "
+        "fresh compilations alternated, and the break-even run length, the extra "
+        "compilation over the time each step saves (from the alternated timings above):",
+        "",
+        "| blocks per iteration | compile (s) | µs per step |",
+        "|---|---|---|",
+        *(f"| {u} | {c:.2f} | {1e6 * t:.4f} |" for u, (c, t) in breakeven["rows"].items()),
+        "",
+        f"Break-even: {breakeven['steps'] / 1e6:.1f} M steps "
+        f"({breakeven['steps'] / noisy.sample_rate_hz:.0f} s at "
+        f"{noisy.sample_rate_hz:g} Hz).",
+    ]
     text = "\n".join(lines) + "\n"
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_name(args.out.name + ".tmp")

@@ -511,16 +511,28 @@ def test_paper_calibration_numbers():
 
 @pytest.mark.parametrize("decimation", [200, 160])  # 10 blocks a row (4 + 4 + 2), 8 (4 + 4)
 def test_unrolled_block_scan_is_the_same_run(decimation):
-    """The block scan unrolled by `BLOCK_UNROLL` (the default) is the run of one block
-    per iteration, bit for bit: noise, ADC rounding, the compensator's switch-on, and
-    rows whose block count is not a multiple of the unroll."""
+    """The block scan unrolled by `BLOCK_UNROLL` (a long run's default) is the run of one
+    block per iteration, bit for bit: noise, ADC rounding, the compensator's switch-on,
+    and rows whose block count is not a multiple of the unroll."""
     from gyrojax.loop.run import BLOCK_UNROLL
 
     cfg = LoopConfig(duration_s=0.04, decimation=decimation, noise=True)
     params = paper_params(cfg, design={"reference_on_s": 0.01, "compensation_on_s": 0.02})
     key = jax.random.PRNGKey(11)
     assert BLOCK_UNROLL > 1
-    unrolled = run_closed_loop_jit(params, cfg, key)
-    one = run_closed_loop_jit(params, cfg, key, block_unroll=1)
+    unrolled = run_closed_loop_jit(params, cfg, key, block_unroll=BLOCK_UNROLL)
+    one = run_closed_loop_jit(params, cfg, key)  # a short run's default
     for name in one._fields:
         np.testing.assert_array_equal(getattr(unrolled, name), getattr(one, name), err_msg=name)
+
+
+def test_only_long_single_runs_unroll_by_default():
+    from gyrojax.loop.run import BLOCK_UNROLL, UNROLL_MIN_STEPS, default_block_unroll
+
+    fs = LoopConfig().sample_rate_hz
+    long = LoopConfig(duration_s=UNROLL_MIN_STEPS / fs)
+    short = LoopConfig(duration_s=(UNROLL_MIN_STEPS - 1000) / fs)
+    assert long.n_steps >= UNROLL_MIN_STEPS > short.n_steps
+    assert default_block_unroll(long) == BLOCK_UNROLL
+    assert default_block_unroll(short) == 1
+    assert default_block_unroll(long, batched=True) == 1

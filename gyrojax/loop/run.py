@@ -297,14 +297,25 @@ def row_inputs(params, config, t0):
 
 
 BLOCK_UNROLL = 4
-"""Control blocks per iteration of a single trajectory's block scan (`row_step`'s
+"""Control blocks per iteration of a long single trajectory's block scan (`row_step`'s
 `unroll`; `run_closed_loop`'s `block_unroll`). XLA:CPU runs a scan body as a graph of
 small kernels, and dispatching them (the executor's bookkeeping per iteration, the
 carry's copies) is most of a block's time, not its arithmetic: four blocks per
 iteration share that. The values are the same bit for bit (`tests/test_loop.py`). The
 batched layout and the tangent lanes keep one block (unrolled, the batched runs gained
-little, the lanes lost, and both compiled longer), and so does the closed-loop fit's
-model run, whose cost is its tangent lanes' (docs/design.md §7)."""
+little, the lanes lost, and both compiled longer), and so do runs shorter than
+`UNROLL_MIN_STEPS` and the closed-loop fit's model run (docs/design.md §7)."""
+
+UNROLL_MIN_STEPS = 20_000_000
+"""The shortest run (`LoopConfig.n_steps`, chunks counted together) whose block scan is
+unrolled by default: the four-block body compiles longer than a one-block body, and only
+a run of about this length gains that time back (`benchmarks/bench_closed_loop.py`
+measures both; docs/design.md §7)."""
+
+
+def default_block_unroll(config: LoopConfig, batched: bool = False) -> int:
+    """`BLOCK_UNROLL` for a single trajectory of at least `UNROLL_MIN_STEPS`, else 1."""
+    return BLOCK_UNROLL if not batched and config.n_steps >= UNROLL_MIN_STEPS else 1
 
 
 def row_step(
@@ -443,10 +454,10 @@ def start_groups(
 
 def scan_rows(params, config, key, state, group0, n_groups, batched=False, unroll=None):
     """`n_groups` groups of rows from `state`, starting at group `group0`; `unroll`
-    blocks per iteration of the block scan (default `BLOCK_UNROLL`, 1 when `batched`)."""
+    blocks per iteration of the block scan (default `default_block_unroll`)."""
     rc = run_constants(params, config, key)
     if unroll is None:
-        unroll = 1 if batched else BLOCK_UNROLL
+        unroll = default_block_unroll(config, batched)
     group = functools.partial(group_step, rc, config, batched, unroll=unroll)
     (state, *_), tel = jax.lax.scan(
         group, start_groups(rc, config, state, False), group0 + jnp.arange(n_groups)
@@ -517,7 +528,8 @@ def run_closed_loop(
       Gaussians depend on the key and $n$ only (`row_normals`), so the result does not
       depend on how the run is chunked.
     - `block_unroll`: control blocks per iteration of a single trajectory's block scan
-      (default `BLOCK_UNROLL`; static). The same values whatever it is.
+      (static; default `default_block_unroll`: `BLOCK_UNROLL` for runs of at least
+      `UNROLL_MIN_STEPS`, else 1). The same values whatever it is.
 
     Under `jax.vmap` a custom batching rule runs the same arithmetic with batch-friendly
     contractions (`control_block`'s `batched`); results agree with single runs to
