@@ -12,7 +12,8 @@ Usage::
 
 Writes `--out` (default `benchmarks/results/closed_loop.md`): steps per second (medians
 of `--repeat` calls) for numba, JAX single and `vmap` batches, noise off and on (both
-noise generators), and the ratios against numba measured in the same run
+noise generators), and the ratios against numba measured in the same run; then the
+unrolled block scan's compilation against one block's and the run length where it pays
 (benchmarks/README.md).
 """
 
@@ -292,7 +293,8 @@ def _best(fn, repeat):
     return float(np.median(times))
 
 
-ONE_BLOCK = "jax, 1 trajectory, noise on (splitmix), one block per iteration"
+NOISY = "jax, 1 trajectory, noise on (splitmix)"
+ONE_BLOCK = f"{NOISY}, one block per iteration"
 
 
 def unroll_breakeven(single, params, config, key, times, steps, repeat):
@@ -311,7 +313,7 @@ def unroll_breakeven(single, params, config, key, times, steps, repeat):
             compile_s[u].append(time.perf_counter() - t)
     per_step = {
         1: float(np.median(times[ONE_BLOCK])) / steps,
-        BLOCK_UNROLL: float(np.median(times["jax, 1 trajectory, noise on (splitmix)"])) / steps,
+        BLOCK_UNROLL: float(np.median(times[NOISY])) / steps,
     }
     rows = {u: (float(np.median(compile_s[u])), per_step[u]) for u in compile_s}
     extra = rows[BLOCK_UNROLL][0] - rows[1][0]
@@ -366,7 +368,7 @@ def main(argv=None) -> int:
     noisy = cfg.with_(noise=True, noise_generator="splitmix")
     singles = {
         "jax, 1 trajectory": jax_run(cfg),
-        "jax, 1 trajectory, noise on (splitmix)": jax_run(noisy),
+        NOISY: jax_run(noisy),
         ONE_BLOCK: jax_run(noisy, unroll=1),
         "jax, 1 trajectory, noise on (threefry)": jax_run(noisy.with_(noise_generator="threefry")),
         "jax, 1 trajectory, noise on, time-varying plant": jax_run(
