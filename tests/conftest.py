@@ -127,17 +127,21 @@ def _release_compiled_programs():
     A worker that keeps every program it compiled grows by thousands of memory mappings per
     minute; near the kernel's `vm.max_map_count` (65 530 by default) XLA's compiler then
     fails to map memory and the worker dies (the crashes this suite's dumps showed, always
-    late in a worker's life, never on rerun). Below a quarter of that limit (and of
-    `_MAX_RSS_BYTES` resident) the programs stay, so the next file reuses what it shares
-    with this one (the bundled chirp's fitter, the paper's loop)."""
+    late in a worker's life, never on rerun). Below half that limit (and `_MAX_RSS_BYTES`
+    resident, counted once the file's garbage and free heap are returned) the programs
+    stay, so the next file reuses what it shares with this one (the bundled chirp's fitter,
+    the paper's loop). One file adds at most ~10 000 mappings (`tests/test_fit.py`), so a
+    worker stays below three quarters of the limit."""
     yield
-    if _mappings() > _max_mappings() // 4 or _resident_bytes() > _MAX_RSS_BYTES:
-        jax.clear_caches()
     gc.collect()
     _return_free_heap()
+    if _mappings() > _max_mappings() // 2 or _resident_bytes() > _MAX_RSS_BYTES:
+        jax.clear_caches()
+        gc.collect()
+        _return_free_heap()
 
 
-_MAX_RSS_BYTES = 2 << 30  # per worker: two stay well inside a 7 GiB runner
+_MAX_RSS_BYTES = 6 << 30  # per worker: CI's machine, like this one, has 24 GiB for two
 
 
 def _return_free_heap() -> None:
